@@ -1,0 +1,133 @@
+"""Freshness of inputs: is each input alive, at its rate, and valid?
+
+Every consumer keeps one ``InputMonitor`` per input. Times are nanoseconds on the consumer's monotonic clock
+(injected: the simulated clock in lockstep and replay tests). The monitor answers:
+
+* alive    -- the last message is younger than the key's staleness budget;
+* rate_ok  -- the rate measured over a sliding window is at least the key's minimum rate;
+* valid    -- the last message decoded, passed validation and carried ``valid = true``;
+
+and ``ok = alive and rate_ok and valid``, with ``reason`` naming what failed. During the startup grace period an
+input that has not arrived yet is reported as ``waiting`` (not ok, but not an error worth logging).
+A change of the publisher's generation (the driver restarted or was swapped) is reported by ``observe``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+from nodes.keys import KeySpec
+
+NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class InputStatus:
+    name: str
+    ok: bool
+    alive: bool
+    rate_ok: bool
+    valid: bool
+    waiting: bool  # nothing received yet, still inside the startup grace period
+    age_s: float | None
+    rate_hz: float | None
+    reason: str  # "" when ok
+
+    def as_dict(self) -> dict:
+        return {"ok": self.ok, "alive": self.alive, "rate_ok": self.rate_ok, "valid": self.valid,
+                "age_s": None if self.age_s is None else round(self.age_s, 3),
+                "rate_hz": None if self.rate_hz is None else round(self.rate_hz, 2), "reason": self.reason}
+
+
+class InputMonitor:
+    def __init__(self, spec: KeySpec, start_ns: int, grace_s: float = 3.0, name: str | None = None,
+                 window_s: float | None = None):
+        self.spec = spec
+        self.name = name or spec.name
+        self.start_ns = start_ns
+        self.grace_ns = int(grace_s * NS)
+        # Long enough to hold a few periods of the nominal rate, so one late message does not flap the state.
+        period = 1.0 / spec.rate_hz if spec.rate_hz > 0 else 1.0
+        self.window_ns = int((window_s or max(2.0, 5 * period)) * NS)
+        self._times: deque[int] = deque()
+        self.last_ns: int | None = None
+        self.first_ns: int | None = None
+        self.valid = False
+        self.invalid_reason = "nothing received"
+        self.generation: int | None = None
+        self.received = 0
+        self.rejected = 0
+
+    def observe(self, recv_ns: int, valid: bool, gen: int | None = None, error: str | None = None) -> bool:
+        """Records one arrival. ``error`` is the decode/validation failure of a rejected message (it still
+        proves the publisher is alive, but makes the input invalid). Returns True when the publisher's
+        generation changed (not on the first message)."""
+        self.received += 1
+        self.last_ns = recv_ns
+        if self.first_ns is None:
+            self.first_ns = recv_ns
+        self._times.append(recv_ns)
+        while self._times and recv_ns - self._times[0] > self.window_ns:
+            self._times.popleft()
+        if error is not None:
+            self.rejected += 1
+            self.valid, self.invalid_reason = False, f"rejected: {error}"
+            return False
+        self.valid = bool(valid)
+        self.invalid_reason = "" if valid else "publisher marked it invalid"
+        changed = gen is not None and self.generation is not None and gen != self.generation
+        if gen is not None:
+            self.generation = gen
+        return changed
+
+    def rate_hz(self, now_ns: int) -> float | None:
+        """Messages per second over the window ending now; None until a full window has been observed."""
+        if self.first_ns is None or now_ns - self.first_ns < self.window_ns:
+            return None
+        n = sum(1 for t in self._times if now_ns - t <= self.window_ns)
+        return n / (self.window_ns / NS)
+
+    def status(self, now_ns: int) -> InputStatus:
+        s = self.spec
+        if self.last_ns is None:
+            waiting = now_ns - self.start_ns < self.grace_ns
+            return InputStatus(self.name, False, False, False, False, waiting, None, None,
+                               "waiting for the first message" if waiting else "never received")
+        age = (now_ns - self.last_ns) / NS
+        alive = s.stale_s is None or age <= s.stale_s
+        rate = self.rate_hz(now_ns) if s.rate_hz > 0 else None
+        rate_ok = rate is None or rate >= s.min_rate_hz
+        reasons = []
+        if not alive:
+            reasons.append(f"stale (age {age:.2f} s > {s.stale_s:g} s)")
+        if not rate_ok:
+            reasons.append(f"rate {rate:.1f} Hz < {s.min_rate_hz:.1f} Hz")
+        if not self.valid:
+            reasons.append(f"invalid ({self.invalid_reason})")
+        return InputStatus(self.name, not reasons, alive, rate_ok, self.valid, False, age, rate, "; ".join(reasons))
+
+
+class FreshnessSet:
+    """The monitors of one consumer, by input name."""
+
+    def __init__(self, specs: dict[str, KeySpec], start_ns: int, grace_s: float = 3.0):
+        self.monitors = {name: InputMonitor(spec, start_ns, grace_s, name) for name, spec in specs.items()}
+
+    def __getitem__(self, name: str) -> InputMonitor:
+        return self.monitors[name]
+
+    def statuses(self, now_ns: int) -> dict[str, InputStatus]:
+        return {n: m.status(now_ns) for n, m in self.monitors.items()}
+
+    def all_ok(self, now_ns: int, names: tuple[str, ...] | None = None) -> bool:
+        return all(self.monitors[n].status(now_ns).ok for n in (names or self.monitors))
+
+    def failures(self, now_ns: int, names: tuple[str, ...] | None = None) -> list[str]:
+        """'name: reason' for every input that is not ok, e.g. 'camera.rgbd: stale (age 0.52 s > 0.35 s)'."""
+        out = []
+        for n in names or self.monitors:
+            st = self.monitors[n].status(now_ns)
+            if not st.ok:
+                out.append(f"{n}: {st.reason}")
+        return out
