@@ -211,3 +211,33 @@ def schema(msg_type: str, version: int | None = None) -> Schema:
             raise KeyError(f"unsupported version {version} of {msg_type} (known: v{_LATEST[msg_type].version})")
         raise KeyError(f"unknown message type {msg_type!r}")
     return s
+
+
+def example(msg_type: str, version: int | None = None, height: int = 4, width: int = 6) -> tuple[dict, dict]:
+    """A valid (fields, arrays) of a message type, built from its schema: for tests, fuzzing and benches."""
+    s = schema(msg_type, version)
+    fields: dict[str, Any] = {}
+    for name, fl in s.fields.items():
+        if fl.kind in ("float", "int"):
+            lo = fl.lo if fl.lo is not None else (fl.hi - 1.0 if fl.hi is not None else 0.0)
+            hi = fl.hi if fl.hi is not None else lo + 1.0
+            v = (lo + hi) / 2
+            fields[name] = int(math.ceil(v)) if fl.kind == "int" else float(v)
+        elif fl.kind == "bool":
+            fields[name] = False
+        elif fl.kind == "str":
+            fields[name] = fl.choices[0] if fl.choices else "example"
+        elif fl.kind == "vec":
+            fields[name] = np.zeros(fl.shape).tolist()
+        elif fl.kind == "map":
+            fields[name] = {}
+        elif fl.kind == "list":
+            fields[name] = []
+    dims = {"H": height, "W": width}
+    arrays = {name: np.zeros(tuple(dims.get(d, d) for d in a.shape), dtype=a.dtype)
+              for name, a in s.arrays.items()}
+    if msg_type == "RGBD":
+        fields.update(width=width, height=height)
+    if msg_type == "GnssFix":
+        fields.update(fix_quality=4, rtk="fixed")
+    return fields, arrays

@@ -1,0 +1,179 @@
+"""Zenoh sessions with loopback-safe, tuned defaults, and the zenoh-python convention flags.
+
+Why these defaults (measured with eclipse-zenoh 1.10.2, see DESIGN.md):
+
+* Zenoh's own defaults listen on every interface and scout by multicast; on a vehicle or a CI box that means
+  talking to whatever else is on the network. Here every process is a *client* of one router on
+  ``tcp/127.0.0.1:7447`` unless told otherwise, and multicast scouting is off.
+* Reconnect after a router restart follows 1/2/4 s back-off by default; we retry every 50 ms doubling up to
+  500 ms, so a restarted router is rejoined within ~1 s.
+* A frozen process is noticed when its lease expires (default 10 s); lease 1000 ms with 4 keep-alives per lease
+  makes that ~1 s at a cost of 4 tiny messages per second per link.
+* A client's ``open()`` fails at once when no router is up; we wait ``connect_timeout_s`` (default 10 s, so a
+  launcher can start router and nodes together) and then fail with an error that says which endpoint was tried.
+* The shared-memory pool is raised from 16 MiB to 48 MiB: a 1280x720 RGBD frame is ~6.5 MiB and a few are in
+  flight at once (camera -> inference, recorder).
+
+Everything can be overridden with the same flags as the zenoh-python examples:
+``-m/--mode``, ``-e/--connect``, ``-l/--listen``, ``-c/--config FILE`` and ``--cfg KEY:VALUE`` (JSON5 value).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import threading
+from dataclasses import dataclass, field
+
+from nodes.keys import Qos
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENDPOINT_ENV = "DEEPIPC_ZENOH_ENDPOINT"  # lets a launcher move the whole system to another port
+SHM_POOL_BYTES = 48 * 1024 * 1024
+LEASE_MS = 1000
+KEEP_ALIVE = 4
+RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+
+
+class BusError(RuntimeError):
+    """The bus could not be set up (bad flag, bad config file, no router reachable)."""
+
+
+@dataclass
+class BusArgs:
+    mode: str | None = None
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config: str | None = None
+    cfg: list[str] = field(default_factory=list)
+    connect_timeout_s: float = 10.0
+    shm: bool = True
+
+    @classmethod
+    def from_namespace(cls, ns: argparse.Namespace) -> "BusArgs":
+        return cls(mode=ns.mode, connect=list(ns.connect or []), listen=list(ns.listen or []),
+                   config=ns.config, cfg=list(ns.cfg or []),
+                   connect_timeout_s=getattr(ns, "connect_timeout", 10.0), shm=not getattr(ns, "no_shm", False))
+
+
+def add_bus_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("-m", "--mode", choices=("client", "peer", "router"),
+                   help="session mode (default: client of the router)")
+    g.add_argument("-e", "--connect", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT} or ${ENDPOINT_ENV})")
+    g.add_argument("-l", "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
+    g.add_argument("-c", "--config", metavar="FILE", help="a Zenoh JSON5 configuration file (applied first)")
+    g.add_argument("--cfg", action="append", metavar="KEY:VALUE",
+                   help="set one configuration key to a JSON5 value, e.g. --cfg 'transport/link/tx/lease:2000'")
+    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to wait for the router before giving up (default 10)")
+    g.add_argument("--no-shm", action="store_true", help="disable shared memory transport")
+
+
+def default_endpoint() -> str:
+    return os.environ.get(ENDPOINT_ENV) or DEFAULT_ENDPOINT
+
+
+def _insert(conf, key: str, value_json5: str, origin: str) -> None:
+    try:
+        conf.insert_json5(key, value_json5)
+    except Exception as e:  # zenoh raises ZError with a Rust message; name the key and where it came from
+        raise BusError(f"zenoh config {origin}: cannot set {key!r} to {value_json5}: {e}") from None
+
+
+def make_config(a: BusArgs | None = None):
+    """A ``zenoh.Config``: our defaults, then the config file, then -m/-e/-l, then every --cfg."""
+    import zenoh
+
+    a = a or BusArgs()
+    if a.config:
+        if not os.path.isfile(a.config):
+            raise BusError(f"zenoh config file not found: {a.config}")
+        try:
+            conf = zenoh.Config.from_file(a.config)
+        except Exception as e:
+            raise BusError(f"zenoh config file {a.config} is not valid: {e}") from None
+    else:
+        conf = zenoh.Config()
+    mode = a.mode or (json.loads(conf.get_json("mode")) if a.config else None) or "client"
+    defaults = {
+        "mode": json.dumps(mode),
+        "scouting/multicast/enabled": "false",
+        "connect/retry": json.dumps(RETRY),
+        "listen/retry": json.dumps(RETRY),
+        "transport/link/tx/lease": str(LEASE_MS),
+        "transport/link/tx/keep_alive": str(KEEP_ALIVE),
+        "transport/shared_memory/enabled": "true" if a.shm else "false",
+        "transport/shared_memory/transport_optimization/pool_size": str(SHM_POOL_BYTES),
+    }
+    if not a.config:
+        if mode == "router":
+            defaults["listen/endpoints"] = json.dumps(a.listen or [default_endpoint()])
+        else:
+            defaults["connect/endpoints"] = json.dumps(a.connect or [default_endpoint()])
+            # A peer or client does not need to listen; by default it would open tcp/[::]:0 on all interfaces.
+            defaults["listen/endpoints"] = json.dumps(a.listen or [])
+        if mode == "client":
+            defaults["connect/timeout_ms"] = str(int(a.connect_timeout_s * 1000))
+    for k, v in defaults.items():
+        _insert(conf, k, v, "default")
+    if a.config:
+        if a.connect:
+            _insert(conf, "connect/endpoints", json.dumps(a.connect), "--connect")
+        if a.listen:
+            _insert(conf, "listen/endpoints", json.dumps(a.listen), "--listen")
+    for item in a.cfg:
+        if ":" not in item:
+            raise BusError(f"--cfg {item!r}: expected KEY:VALUE, e.g. 'transport/link/tx/lease:2000'")
+        k, v = item.split(":", 1)
+        _insert(conf, k.strip(), v.strip(), f"--cfg {item!r}")
+    return conf
+
+
+def open_session(a: BusArgs | None = None):
+    """Opens a session; a client that finds no router fails with a clear ``BusError``."""
+    import zenoh
+
+    a = a or BusArgs()
+    conf = make_config(a)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        eps = conf.get_json("connect/endpoints")
+        raise BusError(f"cannot open a zenoh session (connect endpoints {eps}): {e}. "
+                       f"Is the router running? Start it with `deepipc router`.") from None
+
+
+_CONGESTION = {"block": "BLOCK", "drop": "DROP"}
+_PRIORITY = {"real_time": "REAL_TIME", "interactive_high": "INTERACTIVE_HIGH", "interactive_low": "INTERACTIVE_LOW",
+             "data_high": "DATA_HIGH", "data": "DATA", "data_low": "DATA_LOW", "background": "BACKGROUND"}
+
+
+def publisher_options(q: Qos) -> dict:
+    """Keyword arguments of ``Session.declare_publisher`` for a key-table QoS."""
+    import zenoh
+
+    return {
+        "congestion_control": getattr(zenoh.CongestionControl, _CONGESTION[q.congestion]),
+        "priority": getattr(zenoh.Priority, _PRIORITY[q.priority]),
+        "express": q.express,
+        "reliability": zenoh.Reliability.RELIABLE if q.reliable else zenoh.Reliability.BEST_EFFORT,
+    }
+
+
+def init_logging(level: str = "error") -> None:
+    """Zenoh's Rust log to stdout at ``level`` unless RUST_LOG says otherwise (once per process)."""
+    global _log_initialised
+    with _log_lock:
+        if _log_initialised:
+            return
+        import zenoh
+
+        zenoh.init_log_from_env_or(level)
+        _log_initialised = True
+
+
+_log_lock = threading.Lock()
+_log_initialised = False

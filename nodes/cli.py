@@ -1,0 +1,129 @@
+"""``deepipc``: one command with subcommands. Each subcommand's module is imported only when it runs, so
+``deepipc hz`` does not pay for importing torch."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from nodes.bus import add_bus_args
+from nodes import keys as K
+
+
+def _vehicle_args(p: argparse.ArgumentParser, any_ok: bool = False) -> None:
+    p.add_argument("--vehicle", default=None, help=f"vehicle id (default ${K.VEHICLE_ENV} or {K.DEFAULT_VEHICLE})"
+                   + ("; '*' for every vehicle" if any_ok else ""))
+    p.add_argument("--prefix", default=K.PREFIX, help=f"key prefix (default {K.PREFIX})")
+
+
+def _router(p):
+    add_bus_args(p)
+    _vehicle_args(p)
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+def _nodes(p):
+    add_bus_args(p)
+    _vehicle_args(p, any_ok=True)
+    p.add_argument("--wait", type=float, default=1.5, help="seconds to wait for heartbeats (default 1.5)")
+    p.add_argument("--json", action="store_true", help="print one JSON list")
+
+
+def _hz(p):
+    add_bus_args(p)
+    _vehicle_args(p)
+    p.add_argument("keys", nargs="+", metavar="KEY", help="key-table name (camera.rgbd) or key expression")
+    p.add_argument("--window", type=float, default=2.0, help="averaging window in seconds (default 2)")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--check", action="store_true", help="decode and validate each message, count rejects")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+
+
+def _echo(p):
+    add_bus_args(p)
+    _vehicle_args(p)
+    p.add_argument("keys", nargs="+", metavar="KEY", help="key-table name (gnss.fix) or key expression")
+    p.add_argument("-n", "--count", type=int, default=0, help="exit after N messages")
+    p.add_argument("--duration", type=float, default=None, help="exit after S seconds")
+    p.add_argument("--fields", default=None, help="comma-separated fields to show (default all)")
+
+
+def _keys(p):
+    p.add_argument("--json", action="store_true")
+
+
+def _launch(p):
+    from nodes.launch import DEFAULT_PROCESSES
+
+    p.add_argument("--processes", default=str(DEFAULT_PROCESSES), help="the process list (TOML)")
+    p.add_argument("--duration", type=float, default=None, help="run headless for S seconds, then stop all")
+    p.add_argument("--device", action="append", metavar="DEVICE=mock|real", help="pick a device variant")
+    p.add_argument("--set", action="append", metavar="VAR=VALUE", help="override a [vars] entry of the list")
+    p.add_argument("--only", default=None, help="comma-separated process names to start (router always)")
+    p.add_argument("--run-dir", default="runs", help="where run folders go (default runs/)")
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
+    p.add_argument("--vehicle", default=None)
+
+
+def _run_keys(args) -> int:
+    import json
+
+    if args.json:
+        print(json.dumps([{"name": s.name, "suffix": s.suffix, "type": s.msg_type, "version": s.version,
+                           "rate_hz": s.rate_hz, "stale_s": s.stale_s, "recorded": s.recorded,
+                           "sim_only": s.sim_only, "qos": vars(s.qos)} for s in K.TABLE]))
+    else:
+        print(K.markdown())
+    return 0
+
+
+# name -> (help, argument builder, "module:function" run with the parsed args)
+COMMANDS: dict[str, tuple[str, object, str]] = {
+    "router": ("run a Zenoh router (a Python session in router mode)", _router, "nodes.router:run"),
+    "nodes": ("list live processes with their generation and status", _nodes, "nodes.inspect:run_nodes"),
+    "hz": ("print measured rates of keys", _hz, "nodes.inspect:run_hz"),
+    "echo": ("print decoded messages (arrays summarised)", _echo, "nodes.inspect:run_echo"),
+    "keys": ("print the key table", _keys, "nodes.cli:_run_keys"),
+    "launch": ("start the router and every process of the process list", _launch, "nodes.launch:run"),
+}
+
+# Subcommands whose arguments live with their module (later issues register theirs here).
+PLUGINS: dict[str, tuple[str, str]] = {
+    "world": ("write pictures of the simulated town and a rendered frame", "drivers_mock.world_cmd"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_, builder, _) in COMMANDS.items():
+        builder(sub.add_parser(name, help=help_, description=help_))
+    for name, (help_, module) in PLUGINS.items():
+        sp = sub.add_parser(name, help=help_, description=help_)
+        try:
+            importlib.import_module(module).add_arguments(sp)
+        except ImportError as e:
+            sp.set_defaults(_unavailable=f"{name} is not available: {e}")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(argv)
+    if getattr(args, "_unavailable", None):
+        print(f"error: {args._unavailable}", file=sys.stderr)
+        return 2
+    if args.command in COMMANDS:
+        target = COMMANDS[args.command][2]
+    else:
+        target = PLUGINS[args.command][1] + ":run"
+    mod, fn = target.split(":")
+    try:
+        return int(getattr(importlib.import_module(mod), fn)(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,247 @@
+"""Pure node cores and the runner that feeds them decoded, freshness-checked inputs.
+
+A *core* is the whole behaviour of a node or device: ``step(inputs, now_ns)`` takes the messages that arrived
+and the time, and returns the messages to publish. It does no I/O, reads no clock and knows nothing of Zenoh.
+The same core then runs
+
+* as a process over Zenoh (``nodes.shell.NodeShell`` binds it to keys),
+* in lockstep with other cores in one process, faster than real time (``nodes.lockstep``), and
+* in replay tests fed from recordings.
+
+``CoreRunner`` is the part shared by all three: it decodes and validates incoming payloads against the key
+table, tracks each input's freshness, counts and logs rejected messages with their reason (rate-limited), calls
+``on_generation_change`` when a publisher restarts or is swapped, and encodes what the core returns with a
+header (type, version, per-key seq, capture stamp, source id, process generation).
+
+Time: ``now_ns`` is the consumer's monotonic clock (freshness); ``Inputs.wall_ns`` is the wall clock used for
+capture stamps. In lockstep and replay both come from the simulated clock.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from nodes import keys as K
+from nodes.codec import Message, MessageError, decode, encode
+from nodes.freshness import FreshnessSet, InputStatus
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Out:
+    """One message a core wants published. ``key`` is a key-table name; ``params`` fill its placeholders."""
+
+    key: str
+    fields: dict[str, Any]
+    arrays: dict[str, np.ndarray] | None = None
+    valid: bool = True
+    stamp_ns: int | None = None  # capture time (wall ns); None = the wall time of this step
+    params: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class Inputs:
+    """What a core sees at one step."""
+
+    new: dict[str, list[Message]]  # messages that arrived since the previous step, oldest first
+    latest: dict[str, Message]  # the newest accepted message of each input (may be stale: check status)
+    status: dict[str, InputStatus]
+    wall_ns: int
+
+    def fresh(self, name: str) -> Message | None:
+        """The newest message of ``name`` if that input is ok (alive, at rate, valid), else None."""
+        st = self.status.get(name)
+        return self.latest.get(name) if st is not None and st.ok else None
+
+    def ok(self, *names: str) -> bool:
+        return all(self.status[n].ok for n in (names or self.status))
+
+    def failures(self, *names: str) -> list[str]:
+        """``"input: reason"`` for every listed input (all when none listed) that is not ok."""
+        return [f"{n}: {self.status[n].reason}" for n in (names or self.status) if not self.status[n].ok]
+
+
+class Core:
+    """Base of every pure core. Subclasses set the class attributes and implement ``step``."""
+
+    name: str = "core"
+    # input name -> key-table name; the input name is what ``Inputs`` uses (usually the same string).
+    inputs: dict[str, str] = {}
+    outputs: tuple[str, ...] = ()
+    # Ticks per second of ``step``; 0 = step only when an input in ``wake_on`` arrives.
+    rate_hz: float = 10.0
+    wake_on: tuple[str, ...] = ()
+    grace_s: float = 3.0
+
+    def __init__(self) -> None:
+        self.counters: dict[str, int] = defaultdict(int)
+        self.note = ""  # one line for the status heartbeat: what the core is doing or why it is degraded
+
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        raise NotImplementedError
+
+    def on_generation_change(self, input_name: str, old_gen: int | None, new_gen: int) -> None:
+        """A publisher of ``input_name`` restarted or was swapped: reset what depends on it (filters, PID)."""
+
+    def degraded(self) -> bool:
+        """True when the core runs but cannot do its job (reported as the node state)."""
+        return False
+
+
+@dataclass
+class Encoded:
+    name: str  # key-table name
+    key: str  # full key expression
+    payload: bytes | bytearray
+    attachment: bytes | None
+    spec: K.KeySpec
+
+
+class _RateLimitedLog:
+    """Logs a repeated complaint once, then at most every ``period_ns`` with the count of repeats."""
+
+    def __init__(self, period_ns: int = 5_000_000_000):
+        self.period_ns = period_ns
+        self._last: dict[tuple, int] = {}
+        self._repeats: dict[tuple, int] = defaultdict(int)
+
+    def __call__(self, level: int, what: tuple, now_ns: int, msg: str) -> None:
+        last = self._last.get(what)
+        if last is not None and now_ns - last < self.period_ns:
+            self._repeats[what] += 1
+            return
+        n = self._repeats.pop(what, 0)
+        self._last[what] = now_ns
+        log.log(level, "%s%s", msg, f" (and {n} more like it)" if n else "")
+
+
+class CoreRunner:
+    def __init__(self, core: Core, *, source: str | None = None, gen: int = 0, start_ns: int = 0,
+                 vehicle: str | None = None, prefix: str = K.PREFIX, input_prefix: dict[str, str] | None = None,
+                 wall_offset_ns: int = 0):
+        self.core = core
+        self.source = source or core.name
+        self.gen = int(gen)
+        self.vehicle = vehicle
+        self.prefix = prefix
+        # Replay and tests can feed an input from another prefix (e.g. replay/ipc/v1).
+        self.input_prefix = input_prefix or {}
+        self.wall_offset_ns = wall_offset_ns
+        self.specs = {name: K.spec(kname) for name, kname in core.inputs.items()}
+        for o in core.outputs:
+            K.spec(o)  # unknown output names fail at construction, not at the first publish
+        self.fresh = FreshnessSet(self.specs, start_ns, core.grace_s)
+        self.latest: dict[str, Message] = {}
+        self.pending: dict[str, list[Message]] = {n: [] for n in self.specs}
+        self.seq: dict[str, int] = defaultdict(int)
+        self.rejected: dict[str, int] = defaultdict(int)
+        self.published: dict[str, int] = defaultdict(int)
+        self.last_reject: dict[str, str] = {}
+        self._log = _RateLimitedLog()
+        self._failing: dict[str, str] = {}
+        self.start_ns = start_ns
+        self.last_step_ns: int | None = None
+
+    # -- inputs ------------------------------------------------------------------------------------------------
+    def input_key(self, name: str) -> str:
+        s = self.specs[name]
+        prefix = self.input_prefix.get(name, self.prefix)
+        return s.pattern(self.vehicle, prefix) if s.placeholders else s.key(self.vehicle, prefix)
+
+    def receive(self, name: str, payload: bytes | bytearray | memoryview, attachment: bytes | None,
+                recv_ns: int) -> Message | None:
+        """Decodes one arrival on input ``name``. A bad message is counted, logged with its reason and makes
+        the input invalid until a good one arrives; it never raises."""
+        s = self.specs[name]
+        mon = self.fresh[name]
+        try:
+            msg = decode(payload, attachment, expect=(s.msg_type, s.version))
+        except MessageError as e:
+            self.rejected[name] += 1
+            self.last_reject[name] = e.reason
+            mon.observe(recv_ns, False, error=e.reason)
+            self._log(logging.WARNING, ("reject", name, e.reason), recv_ns,
+                      f"{self.core.name}: rejected a message on {name}: {e.reason}")
+            return None
+        old_gen = mon.generation
+        if mon.observe(recv_ns, msg.valid, msg.gen):
+            log.info("%s: %s publisher generation changed %s -> %s (%s)", self.core.name, name, old_gen, msg.gen,
+                     msg.source)
+            self.core.on_generation_change(name, old_gen, msg.gen)
+        self.latest[name] = msg
+        self.pending[name].append(msg)
+        return msg
+
+    def inject(self, name: str, msg: Message, recv_ns: int) -> None:
+        """Delivers an already decoded message (lockstep without serialisation)."""
+        mon = self.fresh[name]
+        old_gen = mon.generation
+        if mon.observe(recv_ns, msg.valid, msg.gen):
+            self.core.on_generation_change(name, old_gen, msg.gen)
+        self.latest[name] = msg
+        self.pending[name].append(msg)
+
+    # -- stepping ----------------------------------------------------------------------------------------------
+    def inputs(self, now_ns: int) -> Inputs:
+        status = self.fresh.statuses(now_ns)
+        return Inputs({n: list(v) for n, v in self.pending.items()}, dict(self.latest), status,
+                      now_ns + self.wall_offset_ns)
+
+    def step(self, now_ns: int, wall_ns: int | None = None) -> list[Encoded]:
+        inp = self.inputs(now_ns)
+        if wall_ns is not None:
+            inp.wall_ns = wall_ns
+        for v in self.pending.values():
+            v.clear()
+        self._log_freshness(inp, now_ns)
+        outs = self.core.step(inp, now_ns) or []
+        self.last_step_ns = now_ns
+        return [self.encode(o, inp.wall_ns) for o in outs]
+
+    def encode(self, o: Out, wall_ns: int) -> Encoded:
+        if o.key not in self.core.outputs:
+            raise ValueError(f"{self.core.name} published {o.key!r}, which is not among its outputs "
+                             f"{self.core.outputs}")
+        s = K.spec(o.key)
+        key = s.key(self.vehicle, self.prefix, **o.params)
+        seq = self.seq[key]
+        self.seq[key] += 1
+        payload, att = encode(s.msg_type, o.fields, o.arrays, seq=seq,
+                              stamp_ns=wall_ns if o.stamp_ns is None else o.stamp_ns,
+                              source=self.source, gen=self.gen, valid=o.valid, version=s.version)
+        self.published[o.key] += 1
+        return Encoded(o.key, key, payload, att, s)
+
+    def _log_freshness(self, inp: Inputs, now_ns: int) -> None:
+        """Logs when an input starts or stops failing, naming which input and why (transitions only)."""
+        for n, st in inp.status.items():
+            was = self._failing.get(n)
+            if not st.ok and not st.waiting:
+                if was is None:
+                    log.warning("%s: input %s not ok: %s", self.core.name, n, st.reason)
+                self._failing[n] = st.reason
+            elif st.ok and was is not None:
+                log.info("%s: input %s ok again", self.core.name, n)
+                del self._failing[n]
+
+    # -- status ------------------------------------------------------------------------------------------------
+    def status_fields(self, now_ns: int) -> dict[str, Any]:
+        """The freshness and counters part of a NodeStatus heartbeat."""
+        statuses = self.fresh.statuses(now_ns)
+        counters = {f"published.{k}": v for k, v in self.published.items()}
+        counters.update({f"rejected.{k}": v for k, v in self.rejected.items()})
+        counters.update(self.core.counters)
+        return {
+            "inputs": {n: st.as_dict() for n, st in statuses.items()},
+            "counters": {k: int(v) for k, v in counters.items()},
+            "note": self.core.note[:200],
+        }
+
+
+StepHook = Callable[[str, list[Encoded], int], None]

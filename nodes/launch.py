@@ -1,0 +1,116 @@
+"""``deepipc launch``: the supervisor with a bus watcher for its summary (what ``deploy/run_all.sh`` calls)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+from nodes import keys as K
+from nodes.bus import ENDPOINT_ENV, BusArgs, BusError, init_logging, open_session
+from nodes.codec import MessageError, decode
+from nodes.inspect import RateMeter
+from nodes.supervisor import ProcessListError, Supervisor, load_process_list
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_PROCESSES = REPO / "deploy" / "processes.toml"
+
+
+class BusWatch:
+    """Counts every key of one vehicle and keeps the latest heartbeat of each node, for the summary."""
+
+    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX):
+        self.meter = RateMeter(window_s=3.0)
+        self.statuses: dict[str, dict] = {}
+        self.lock = threading.Lock()
+        self.session = session
+        base = f"{prefix}/{K._vehicle(vehicle)}"
+        self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        key = str(sample.key_expr)
+        now = time.monotonic_ns()
+        with self.lock:
+            self.meter.add(key, now, len(sample.payload))
+        if "/node/" in key and key.endswith("/status"):
+            try:
+                m = decode(sample.payload.to_bytes())
+            except MessageError:
+                return
+            with self.lock:
+                self.statuses[m.fields["node"]] = dict(m.fields)
+
+    def report(self) -> tuple[dict, dict]:
+        with self.lock:
+            rates = {k: v for k, v in self.meter.report(time.monotonic_ns()).items() if "/node/" not in k}
+            return rates, dict(self.statuses)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def _pairs(items: list[str] | None, what: str) -> dict[str, str]:
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise ProcessListError(f"{what} {it!r}: expected NAME=VALUE")
+        k, v = it.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING)
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    try:
+        specs = load_process_list(args.processes, devices=_pairs(args.device, "--device"),
+                                  variables=_pairs(args.set, "--set"),
+                                  only=set(args.only.split(",")) if args.only else None)
+    except ProcessListError as e:
+        print(f"error: {e}")
+        return 2
+    run_dir = Path(args.run_dir) / time.strftime("%Y%m%d-%H%M%S")
+    n = 1
+    while run_dir.exists():  # two launches in the same second get their own folders
+        run_dir = run_dir.with_name(f"{run_dir.name.split('.')[0]}.{n}")
+        n += 1
+    sup = Supervisor(specs, run_dir, env={ENDPOINT_ENV: endpoint, "DEEPIPC_RUN_DIR": str(run_dir)})
+
+    def on_signal(signum, _frame):
+        sup.log(f"{signal.Signals(signum).name}: stopping everything")
+        sup.stop_event.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    sup.log(f"run folder {run_dir}; bus {endpoint}; processes: "
+            + ", ".join(s.name + (f"({s.variant})" if s.device else "") for s in specs))
+    watch = None
+    try:
+        sup.start_all()
+        if not sup.stop_event.is_set():
+            init_logging("error")
+            try:
+                watch = BusWatch(open_session(BusArgs(connect=[endpoint], connect_timeout_s=5.0)), args.vehicle)
+            except BusError as e:
+                sup.log(f"bus watcher not started: {e}")
+        remaining = None if args.duration is None else max(0.0, args.duration - (time.monotonic() - sup.t0))
+        t_end = None if remaining is None else time.monotonic() + remaining
+        while not sup.stop_event.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                sup.log(f"duration {args.duration:g} s reached")
+                break
+            sup.poll()
+            sup.stop_event.wait(0.1)
+        rates, statuses = watch.report() if watch else ({}, {})
+    finally:
+        if watch is not None:
+            watch.close()
+        sup.stop_all()
+    text = sup.summary(rates, statuses)
+    (run_dir / "summary.txt").write_text(text + "\n")
+    print(text, flush=True)
+    return 0

@@ -1,0 +1,316 @@
+"""The launcher: starts the router and every process of a declarative process list, and keeps them running.
+
+The process list (``deploy/processes.toml``) says, per process: its name, its command, which device it stands
+for and the commands for the ``mock`` and the ``real`` variant, its restart policy, and whether the others wait
+for its ``READY`` line. The supervisor
+
+* writes every process's output to ``<run dir>/<name>.log`` and its own to ``supervisor.log``;
+* starts each process in its own process group with a parent-death signal, so neither Ctrl-C races nor a
+  killed supervisor leave orphans;
+* restarts a process that exits (per policy) with exponential back-off, reset after a stable period;
+* on SIGINT/SIGTERM (or at the end of ``--duration``) stops everything: SIGTERM to each group in reverse start
+  order, SIGKILL after a grace period; then prints a one-screen summary (processes, restarts, exit codes, key
+  rates measured on the bus against the key table, node states from their heartbeats).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+NS = 1_000_000_000
+RESTART_POLICIES = ("always", "on-failure", "never")
+_VAR = re.compile(r"{(\w+)}")
+
+
+class ProcessListError(ValueError):
+    """The process list is missing, malformed or asks for something that does not exist."""
+
+
+@dataclass
+class ProcessSpec:
+    name: str
+    command: list[str]
+    device: str | None = None  # the device this process stands for (camera, gnss, imu, whill), if any
+    variant: str | None = None  # "mock" or "real" for a device process
+    restart: str = "on-failure"
+    ready: bool = True  # wait for its READY line before starting the next process
+    ready_timeout_s: float = 60.0
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None,
+                      variables: dict[str, str] | None = None, python: str | None = None,
+                      only: set[str] | None = None) -> list[ProcessSpec]:
+    """Reads and checks a process list. ``devices`` picks mock/real per device (default: the file's
+    ``default`` variant, mock); ``variables`` override ``[vars]`` used as ``{name}`` in commands."""
+    path = Path(path)
+    if not path.is_file():
+        raise ProcessListError(f"process list not found: {path}")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ProcessListError(f"process list {path} is not valid TOML: {e}") from None
+    variables_all = {k: str(v) for k, v in doc.get("vars", {}).items()}
+    for k, v in (variables or {}).items():
+        if k not in variables_all:
+            raise ProcessListError(f"--set {k}: no such variable in {path} (known: {', '.join(variables_all)})")
+        variables_all[k] = str(v)
+    variables_all["python"] = python or sys.executable
+    devices = dict(devices or {})
+    entries = doc.get("process")
+    if not isinstance(entries, list) or not entries:
+        raise ProcessListError(f"{path}: no [[process]] entries")
+    seen_devices = set()
+    out: list[ProcessSpec] = []
+    for i, e in enumerate(entries):
+        where = f"{path}: process #{i + 1}"
+        name = e.get("name")
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_\-]+", name):
+            raise ProcessListError(f"{where}: 'name' missing or not a plain word")
+        where = f"{path}: process {name!r}"
+        if any(p.name == name for p in out):
+            raise ProcessListError(f"{where}: duplicate name")
+        device = e.get("device")
+        variant = None
+        if device is not None:
+            seen_devices.add(device)
+            variant = devices.pop(device, e.get("default", "mock"))
+            if variant not in ("mock", "real"):
+                raise ProcessListError(f"{where}: device variant must be mock or real, got {variant!r}")
+            cmd = e.get(variant)
+            if cmd is None:
+                raise ProcessListError(f"{where}: no {variant!r} command for device {device!r}")
+        else:
+            cmd = e.get("command")
+        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
+            raise ProcessListError(f"{where}: the command must be a non-empty list of strings")
+        try:
+            cmd = [_VAR.sub(lambda m: variables_all[m.group(1)], c) for c in cmd]
+        except KeyError as k:
+            raise ProcessListError(f"{where}: unknown variable {k} in its command") from None
+        restart = e.get("restart", "on-failure")
+        if restart not in RESTART_POLICIES:
+            raise ProcessListError(f"{where}: restart must be one of {', '.join(RESTART_POLICIES)}")
+        env = {str(k): _VAR.sub(lambda m: variables_all.get(m.group(1), m.group(0)), str(v))
+               for k, v in e.get("env", {}).items()}
+        out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
+                               float(e.get("ready_timeout_s", 60.0)), env))
+    if devices:
+        raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
+                               f"(known: {', '.join(sorted(seen_devices))})")
+    if only:
+        unknown = only - {p.name for p in out}
+        if unknown:
+            raise ProcessListError(f"--only names unknown processes: {', '.join(sorted(unknown))}")
+        out = [p for p in out if p.name in only or p.name == "router"]
+    return out
+
+
+def _pdeathsig() -> None:
+    """In the child: die with SIGTERM when the supervisor dies (Linux), whatever killed it."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Proc:
+    spec: ProcessSpec
+    popen: subprocess.Popen | None = None
+    started_mono: float = 0.0
+    restarts: int = 0
+    backoff_s: float = 0.5
+    next_start: float | None = None
+    last_rc: int | None = None
+    ready: threading.Event = field(default_factory=threading.Event)
+    reader: threading.Thread | None = None
+    last_lines: list[str] = field(default_factory=list)
+    gave_up: bool = False
+
+
+class Supervisor:
+    BACKOFF_MAX_S = 10.0
+    STABLE_S = 30.0  # a process that ran this long gets its back-off reset
+    STOP_GRACE_S = 5.0
+
+    def __init__(self, specs: list[ProcessSpec], run_dir: Path, env: dict[str, str] | None = None, out=sys.stdout):
+        self.specs = specs
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.procs = {s.name: Proc(s) for s in specs}
+        self.stop_event = threading.Event()
+        self.out = out
+        self._log = open(self.run_dir / "supervisor.log", "a", buffering=1)
+        self.t0 = time.monotonic()
+        (self.run_dir / "processes.json").write_text(json.dumps(
+            [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
+              "restart": s.restart} for s in specs], indent=1))
+
+    def log(self, msg: str) -> None:
+        line = f"{time.strftime('%H:%M:%S')} supervisor {msg}"
+        self._log.write(line + "\n")
+        print(line, file=self.out, flush=True)
+
+    # -- one process -------------------------------------------------------------------------------------------
+    def _start(self, p: Proc) -> None:
+        s = p.spec
+        logf = open(self.run_dir / f"{s.name}.log", "ab", buffering=0)
+        logf.write(f"--- start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(s.command)}\n".encode())
+        p.ready.clear()
+        try:
+            p.popen = subprocess.Popen(s.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, env={**self.env, **s.env},
+                                       start_new_session=True, preexec_fn=_pdeathsig)
+        except OSError as e:
+            logf.write(f"--- cannot start: {e}\n".encode())
+            logf.close()
+            self.log(f"{s.name}: cannot start {s.command[0]!r}: {e}")
+            p.popen, p.last_rc = None, 127
+            self._schedule_restart(p)
+            return
+        p.started_mono = time.monotonic()
+        p.next_start = None
+        p.reader = threading.Thread(target=self._pump, args=(p, p.popen, logf), daemon=True)
+        p.reader.start()
+        self.log(f"{s.name}: started pid {p.popen.pid}"
+                 + (f" ({s.device}: {s.variant})" if s.device else "") + (f", restart #{p.restarts}" if p.restarts else ""))
+
+    def _pump(self, p: Proc, popen: subprocess.Popen, logf) -> None:
+        """Copies the child's output to its log; notices its READY line."""
+        with logf:
+            for raw in iter(popen.stdout.readline, b""):
+                logf.write(raw)
+                line = raw.decode(errors="replace").rstrip()
+                if line.startswith("READY"):
+                    p.ready.set()
+                p.last_lines = (p.last_lines + [line])[-5:]
+            popen.stdout.close()
+
+    def _schedule_restart(self, p: Proc) -> None:
+        s = p.spec
+        rc = p.last_rc
+        if s.restart == "never" or (s.restart == "on-failure" and rc == 0):
+            p.gave_up = True
+            self.log(f"{s.name}: exited with {rc}; not restarting (policy {s.restart})")
+            return
+        if p.started_mono and time.monotonic() - p.started_mono > self.STABLE_S:
+            p.backoff_s = 0.5
+        p.next_start = time.monotonic() + p.backoff_s
+        self.log(f"{s.name}: exited with {rc}; restarting in {p.backoff_s:.1f} s")
+        p.backoff_s = min(self.BACKOFF_MAX_S, p.backoff_s * 2)
+
+    def _wait_ready(self, p: Proc) -> bool:
+        t_end = time.monotonic() + p.spec.ready_timeout_s
+        while not self.stop_event.is_set() and time.monotonic() < t_end:
+            if p.ready.wait(0.05):
+                return True
+            if p.popen is None or p.popen.poll() is not None:
+                return False
+        return p.ready.is_set()
+
+    # -- the whole set -----------------------------------------------------------------------------------------
+    def start_all(self) -> None:
+        for p in self.procs.values():
+            if self.stop_event.is_set():
+                return
+            self._start(p)
+            if p.spec.ready and p.popen is not None:
+                if self._wait_ready(p):
+                    self.log(f"{p.spec.name}: ready after {time.monotonic() - p.started_mono:.1f} s")
+                elif not self.stop_event.is_set():
+                    self.log(f"{p.spec.name}: not ready within {p.spec.ready_timeout_s:g} s "
+                             f"(see {self.run_dir / (p.spec.name + '.log')}); going on")
+
+    def poll(self) -> None:
+        """Notices exits and performs due restarts (called from the main loop)."""
+        now = time.monotonic()
+        for p in self.procs.values():
+            if p.popen is not None and p.popen.poll() is not None:
+                p.last_rc = p.popen.returncode
+                if p.reader is not None:
+                    p.reader.join(timeout=1)
+                p.popen = None
+                tail = " | ".join(p.last_lines[-2:])
+                self.log(f"{p.spec.name}: died (exit {p.last_rc})" + (f"; last output: {tail}" if tail else ""))
+                self._schedule_restart(p)
+            elif p.popen is None and p.next_start is not None and now >= p.next_start and not p.gave_up:
+                p.restarts += 1
+                self._start(p)
+
+    def run(self, duration_s: float | None = None) -> None:
+        self.start_all()
+        t_end = None if duration_s is None else self.t0 + duration_s
+        while not self.stop_event.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                self.log(f"duration {duration_s:g} s reached")
+                break
+            self.poll()
+            self.stop_event.wait(0.1)
+
+    def stop_all(self) -> None:
+        self.stop_event.set()
+        running = [p for p in reversed(list(self.procs.values())) if p.popen is not None and p.popen.poll() is None]
+        # Nodes first, then the router last, so nodes can publish their last status.
+        nodes = [p for p in running if p.spec.name != "router"]
+        routers = [p for p in running if p.spec.name == "router"]
+        for group in (nodes, routers):
+            for p in group:
+                _signal_group(p.popen, signal.SIGTERM)
+            t_end = time.monotonic() + self.STOP_GRACE_S
+            for p in group:
+                try:
+                    p.popen.wait(max(0.0, t_end - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.log(f"{p.spec.name}: did not stop within {self.STOP_GRACE_S:g} s; killing")
+                    _signal_group(p.popen, signal.SIGKILL)
+                    p.popen.wait()
+                p.last_rc = p.popen.returncode
+                # Anything the process left in its group (a helper child) goes with it.
+                _signal_group(p.popen, signal.SIGKILL)
+                if p.reader is not None:
+                    p.reader.join(timeout=1)
+        self.log("all processes stopped")
+
+    def summary(self, rates: dict | None = None, statuses: dict | None = None) -> str:
+        lines = [f"run folder: {self.run_dir}   ran {time.monotonic() - self.t0:.1f} s",
+                 f"{'process':<14} {'variant':<12} {'restarts':>8} {'exit':>6}  log"]
+        for p in self.procs.values():
+            variant = f"{p.spec.device}:{p.spec.variant}" if p.spec.device else "-"
+            rc = "-" if p.last_rc is None else str(p.last_rc)
+            lines.append(f"{p.spec.name:<14} {variant:<12} {p.restarts:>8} {rc:>6}  {p.spec.name}.log")
+        if statuses:
+            lines.append("")
+            lines.append(f"{'node':<14} {'state':<10} inputs not ok / note")
+            for n, st in sorted(statuses.items()):
+                bad = [f"{k}: {v.get('reason')}" for k, v in st.get("inputs", {}).items() if not v.get("ok")]
+                lines.append(f"{n:<14} {st.get('state', '?'):<10} {'; '.join(bad) or st.get('note', '')}"[:160])
+        if rates:
+            lines.append("")
+            lines.append(f"{'key':<44} {'Hz':>7} {'expected':>8} {'messages':>9}")
+            for k, r in sorted(rates.items()):
+                exp = r.get("expected_hz")
+                flag = "" if r.get("ok", True) else "  LOW"
+                lines.append(f"{k:<44} {r['hz']:>7.2f} {'-' if exp is None else f'{exp:g}':>8} "
+                             f"{r['count']:>9}{flag}")
+        return "\n".join(lines)
+
+
+def _signal_group(popen: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(popen.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass

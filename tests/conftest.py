@@ -1,0 +1,126 @@
+"""Shared fixtures: free ports, a real Zenoh router process on 127.0.0.1, child processes whose output lines can
+be waited for (readiness is a READY line or an event, never a sleep)."""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+PROCS = Path(__file__).resolve().parent / "procs"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Child:
+    """A child process whose merged output is read line by line on a thread."""
+
+    def __init__(self, argv: list[str], env: dict | None = None):
+        self.argv = argv
+        self.lines: list[str] = []
+        self._q: queue.Queue = queue.Queue()
+        self.popen = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+                                      start_new_session=True)
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for raw in iter(self.popen.stdout.readline, b""):
+            line = raw.decode(errors="replace").rstrip()
+            self.lines.append(line)
+            self._q.put(line)
+        self._q.put(None)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def wait_for(self, pattern: str, timeout: float = 20.0) -> re.Match:
+        rx = re.compile(pattern)
+        t_end = time.monotonic() + timeout
+        while True:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                line = self._q.get(timeout=left)
+            except queue.Empty:
+                break
+            if line is None:
+                raise AssertionError(f"{self.argv} exited ({self.popen.wait()}) before printing /{pattern}/:\n"
+                                     + "\n".join(self.lines[-30:]))
+            m = rx.search(line)
+            if m:
+                return m
+        raise AssertionError(f"no /{pattern}/ from {self.argv} within {timeout} s:\n" + "\n".join(self.lines[-30:]))
+
+    def signal(self, sig: int) -> None:
+        try:
+            os.killpg(self.popen.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def stop(self, timeout: float = 5.0) -> int:
+        if self.popen.poll() is None:
+            self.signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.signal(signal.SIGKILL)
+                self.popen.wait()
+        self._t.join(timeout=2)
+        return self.popen.returncode
+
+
+@pytest.fixture
+def children():
+    made: list[Child] = []
+
+    def spawn(argv: list[str], env: dict | None = None) -> Child:
+        c = Child(argv, env)
+        made.append(c)
+        return c
+
+    yield spawn
+    for c in made:
+        c.signal(signal.SIGCONT)
+        c.stop()
+
+
+def start_router(spawn, port: int) -> Child:
+    r = spawn([sys.executable, "-m", "nodes", "router", "-l", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"])
+    r.wait_for(r"^READY router")
+    return r
+
+
+@pytest.fixture
+def router(children):
+    port = free_port()
+    r = start_router(children, port)
+    r.port = port
+    r.endpoint = f"tcp/127.0.0.1:{port}"
+    return r
+
+
+@pytest.fixture
+def session(router):
+    from nodes.bus import BusArgs, open_session
+
+    s = open_session(BusArgs(connect=[router.endpoint], connect_timeout_s=5))
+    yield s
+    s.close()
