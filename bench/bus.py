@@ -1,0 +1,163 @@
+"""Bus latency between two OS processes through the router: a small message and a 1280x720 RGBD frame,
+with and without shared memory, against a raw local copy of the frame measured in the same run.
+
+Latency is end to end as a node sees it: from before ``encode`` in the publisher process to after ``decode``
+(validation included) in the subscriber process, on the shared monotonic clock.
+
+    .venv/bin/python bench/bus.py [--small N] [--frames N] [--json]
+
+With ``--json`` the last line is one JSON object:
+``small_ms_median, small_ms_p99, frame_ms_median, frame_ms_p99, frame_shm_ms_median`` (+ p99, copy baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from nodes.bus import BusArgs, init_logging, open_session  # noqa: E402
+from nodes.codec import decode, encode  # noqa: E402
+from nodes.messages import example  # noqa: E402
+
+KEY = "bench/bus/{kind}"
+
+
+def _frame() -> tuple[dict, dict]:
+    rng = np.random.default_rng(0)
+    f, _ = example("RGBD")
+    f.update(width=1280, height=720)
+    return f, {"rgb": rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8),
+               "depth": (rng.random((720, 1280), dtype=np.float32) * 40)}
+
+
+def publisher(args) -> int:
+    init_logging("error")
+    s = open_session(BusArgs(connect=[args.endpoint], shm=args.shm == "on"))
+    pub = s.declare_publisher(KEY.format(kind=args.kind))
+    # Start only when the subscriber is matched, so no message is lost to discovery.
+    t_end = time.monotonic() + 10
+    while not pub.matching_status.matching and time.monotonic() < t_end:
+        time.sleep(0.01)
+    if args.kind == "small":
+        fields, arrays, t = example("DriveCommand")[0], None, "DriveCommand"
+    else:
+        (fields, arrays), t = _frame(), "RGBD"
+    period = 1.0 / args.hz
+    for i in range(args.n):
+        t0 = time.monotonic_ns()
+        payload, att = encode(t, fields, arrays, seq=i, stamp_ns=t0, source="bench", gen=1)
+        pub.put(payload, attachment=att)
+        time.sleep(max(0.0, period - (time.monotonic_ns() - t0) / 1e9))
+    pub.undeclare()
+    s.close()
+    return 0
+
+
+def measure(endpoint: str, kind: str, n: int, hz: float, shm: bool, warmup: int = 5) -> list[float]:
+    s = open_session(BusArgs(connect=[endpoint], shm=shm))
+    q: queue.Queue = queue.Queue()
+
+    def cb(sample):
+        att = sample.attachment
+        m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+        q.put((time.monotonic_ns() - m.stamp_ns) / 1e6)
+
+    sub = s.declare_subscriber(KEY.format(kind=kind), cb)
+    child = subprocess.Popen([sys.executable, __file__, "--role", "pub", "--endpoint", endpoint, "--kind", kind,
+                              "--n", str(n + warmup), "--hz", str(hz), "--shm", "on" if shm else "off"])
+    out = []
+    try:
+        for _ in range(n + warmup):
+            out.append(q.get(timeout=30))
+    except queue.Empty:
+        pass
+    child.wait(30)
+    sub.undeclare()
+    s.close()
+    return out[warmup:]
+
+
+def copy_ms(repeats: int = 30) -> float:
+    _, arrays = _frame()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for a in arrays.values():
+            a.copy()
+        times.append((time.perf_counter_ns() - t0) / 1e6)
+    return statistics.median(times)
+
+
+def p99(v: list[float]) -> float:
+    return float(np.percentile(v, 99))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--role", default="bench", choices=("bench", "pub"))
+    ap.add_argument("--endpoint")
+    ap.add_argument("--kind", default="small")
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--hz", type=float, default=100.0)
+    ap.add_argument("--shm", default="on")
+    ap.add_argument("--small", type=int, default=300, help="small messages to time (default 300)")
+    ap.add_argument("--frames", type=int, default=60, help="frames to time per mode (default 60)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    if args.role == "pub":
+        return publisher(args)
+    init_logging("error")
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-m", "nodes", "router", "-l", endpoint, "--log-level", "WARNING"],
+                              cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        if not router.stdout.readline().startswith("READY"):
+            print("router did not start", file=sys.stderr)
+            return 1
+        small = measure(endpoint, "small", args.small, 200.0, shm=True)
+        frame = measure(endpoint, "frame", args.frames, 15.0, shm=False)
+        frame_shm = measure(endpoint, "frame", args.frames, 15.0, shm=True)
+    finally:
+        router.terminate()
+        router.wait(10)
+    base = copy_ms()
+    res = {
+        "small_ms_median": round(statistics.median(small), 3), "small_ms_p99": round(p99(small), 3),
+        "frame_ms_median": round(statistics.median(frame), 3), "frame_ms_p99": round(p99(frame), 3),
+        "frame_shm_ms_median": round(statistics.median(frame_shm), 3), "frame_shm_ms_p99": round(p99(frame_shm), 3),
+        "frame_copy_ms_median": round(base, 3),
+        "frame_vs_copy": round(statistics.median(frame) / base, 2),
+        "frame_shm_vs_copy": round(statistics.median(frame_shm) / base, 2),
+        "n_small": len(small), "n_frame": len(frame), "n_frame_shm": len(frame_shm),
+        "cpus": os.cpu_count(),
+    }
+    print(f"small message (DriveCommand): median {res['small_ms_median']} ms, p99 {res['small_ms_p99']} ms "
+          f"({len(small)} messages)")
+    print(f"RGBD 1280x720 frame, no shm: median {res['frame_ms_median']} ms, p99 {res['frame_ms_p99']} ms")
+    print(f"RGBD 1280x720 frame, shm:    median {res['frame_shm_ms_median']} ms, p99 {res['frame_shm_ms_p99']} ms")
+    print(f"raw local copy of the frame arrays: {res['frame_copy_ms_median']} ms; ratios no-shm "
+          f"{res['frame_vs_copy']}x, shm {res['frame_shm_vs_copy']}x")
+    if args.json:
+        print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
