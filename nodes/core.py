@@ -222,6 +222,8 @@ class CoreRunner:
         """Logs when an input starts or stops failing, naming which input and why (transitions only)."""
         for n, st in inp.status.items():
             was = self._failing.get(n)
+            if self.specs[n].stale_s is None and st.reason == "never received":
+                continue  # an event input (engage requests) that has simply not happened yet
             if not st.ok and not st.waiting:
                 if was is None:
                     log.warning("%s: input %s not ok: %s", self.core.name, n, st.reason)

@@ -1,0 +1,147 @@
+"""Localization: the route's two current points in the vehicle frame, from GNSS and the IMU bearing.
+
+Paper eqs. 2-4 (``deepipc.geodesy``) and its switching rule (``deepipc.route.RouteProgress``): two route points are
+given at a time, the first is dropped once the vehicle is within 4 m of it, the last stays until arrival. Runs on
+every GNSS fix (10 Hz), using the latest heading. The output is ``valid`` only when both inputs are fresh and
+valid and the fix is usable (``--min-fix``: RTK fixed by default would stop the vehicle on a float fix, so the
+default accepts float too); otherwise it still publishes (invalid) so consumers can tell a dead node from a
+degraded one.
+
+Routes come from a JSON file (``--route-file``: ``{"name": ..., "points": [[lat, lon], ...]}``) on a vehicle,
+or from the simulated world (``--sim-route NAME --world-seed N``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from deepipc.geodesy import latlon_to_offset_m, route_points_to_local
+from deepipc.route import PAPER_REACH_RADIUS_M, RouteProgress
+from nodes.core import Core, Inputs, Out
+
+RTK_RANK = {"none": 0, "float": 1, "fixed": 2}
+
+
+class Route:
+    """A named list of (lat, lon) route points with its along-route lengths."""
+
+    def __init__(self, name: str, points_latlon_deg) -> None:
+        pts = np.asarray(points_latlon_deg, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 1:
+            raise ValueError(f"route {name!r}: points must be a non-empty list of [lat, lon], got shape {pts.shape}")
+        if not np.isfinite(pts).all() or (np.abs(pts[:, 0]) > 90).any() or (np.abs(pts[:, 1]) > 180).any():
+            raise ValueError(f"route {name!r}: points must be finite lat/lon degrees")
+        self.name = name
+        self.points = pts
+        e, n = latlon_to_offset_m(pts[:, 0], pts[:, 1], pts[0, 0], pts[0, 1])
+        seg = np.hypot(np.diff(e), np.diff(n))
+        # remaining[i] = along-route length from point i to the last point
+        self.remaining = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]) if len(seg) else np.zeros(1)
+        self.length_m = float(self.remaining[0])
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Route":
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"route file not found: {path}")
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"route file {path} is not valid JSON: {e}") from None
+        if not isinstance(doc, dict) or "points" not in doc:
+            raise ValueError(f"route file {path}: expected an object with 'points': [[lat, lon], ...]")
+        return cls(str(doc.get("name", path.stem)), doc["points"])
+
+
+class LocalizationCore(Core):
+    name = "localization"
+    inputs = {"gnss": "gnss.fix", "heading": "imu.heading"}
+    outputs = ("route.local",)
+    rate_hz = 0.0
+    wake_on = ("gnss",)
+
+    def __init__(self, route: Route, *, reach_radius_m: float = PAPER_REACH_RADIUS_M, min_fix: str = "float",
+                 mounting_bias_rad: float = 0.0):
+        super().__init__()
+        if min_fix not in RTK_RANK:
+            raise ValueError(f"min_fix must be one of {', '.join(RTK_RANK)}, got {min_fix!r}")
+        self.route = route
+        self.progress = RouteProgress(route.points, reach_radius_m)
+        self.min_fix = min_fix
+        self.mounting_bias_rad = mounting_bias_rad
+        self.last: tuple[list, list] = ([0.0, 0.0], [0.0, 0.0])
+
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        fix, heading = inp.latest.get("gnss"), inp.latest.get("heading")
+        if fix is None:
+            return []
+        problems = inp.failures("gnss", "heading")
+        if fix.valid and RTK_RANK[fix["rtk"]] < RTK_RANK[self.min_fix]:
+            problems.append(f"gnss: fix {fix['rtk']} below the required {self.min_fix}")
+        usable = fix.valid and math.isfinite(fix["lat_deg"]) and math.isfinite(fix["lon_deg"])
+        dist_to_go = self.route.length_m
+        if usable:
+            lat, lon = fix["lat_deg"], fix["lon_deg"]
+            pair = self.progress.update(lat, lon)
+            i = min(self.progress.index, len(self.route.points) - 1)
+            dist_to_go = self.progress.distance_to(i, lat, lon) + float(self.route.remaining[i])
+            if self.progress.reached_goal:
+                dist_to_go = 0.0
+            if heading is not None:
+                local = route_points_to_local(pair, lat, lon, heading["bearing_rad"], self.mounting_bias_rad)
+                self.last = (local[0].tolist(), local[1].tolist())
+        valid = usable and heading is not None and not problems
+        self.note = f"route {self.route.name}: point {self.progress.index}/{len(self.route.points)}" + (
+            f"; {'; '.join(problems)}" if problems else "")
+        if not valid:
+            self.counters["invalid_outputs"] += 1
+        progress = 1.0 - dist_to_go / self.route.length_m if self.route.length_m > 0 else 1.0
+        return [Out("route.local", {
+            "route": self.route.name, "rp1": self.last[0], "rp2": self.last[1],
+            "index": min(self.progress.index, len(self.route.points) - 1), "count": len(self.route.points),
+            "progress": min(1.0, max(0.0, progress)), "distance_to_go_m": max(0.0, dist_to_go),
+            "arrived": self.progress.reached_goal,
+            "gnss_stamp_ns": fix.stamp_ns, "heading_stamp_ns": heading.stamp_ns if heading is not None else 0,
+        }, valid=valid, stamp_ns=fix.stamp_ns)]
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("localization")
+    g.add_argument("--route-file", help="JSON route file: {\"name\": ..., \"points\": [[lat, lon], ...]}")
+    g.add_argument("--sim-route", help="a route of the simulated world by name (with --world-seed)")
+    g.add_argument("--world-seed", type=int, default=0)
+    g.add_argument("--reach-radius", type=float, default=PAPER_REACH_RADIUS_M,
+                   help="drop a route point once within this many metres (paper: 4)")
+    g.add_argument("--min-fix", default="float", choices=tuple(RTK_RANK), help="the worst GNSS fix accepted")
+    g.add_argument("--mounting-bias-deg", type=float, default=0.0,
+                   help="IMU yaw mounting bias added to the bearing (the authors' vehicle: 7.5)")
+
+
+def load_route(args: argparse.Namespace) -> Route:
+    if bool(args.route_file) == bool(args.sim_route):
+        raise ValueError("give exactly one of --route-file and --sim-route")
+    if args.route_file:
+        return Route.from_file(args.route_file)
+    from drivers_mock.sim import route_latlon  # simulation only: the world's routes
+
+    return Route(args.sim_route, route_latlon(args.sim_route, world_seed=args.world_seed))
+
+
+def build(args: argparse.Namespace) -> LocalizationCore:
+    return LocalizationCore(load_route(args), reach_radius_m=args.reach_radius, min_fix=args.min_fix,
+                            mounting_bias_rad=math.radians(args.mounting_bias_deg))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.shell import node_main
+
+    return node_main("localization", build, argv, add_args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

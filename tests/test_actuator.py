@@ -1,0 +1,134 @@
+"""The actuator gate: no motion before fresh inputs, stop within one cycle of staleness, clamps, re-send rate."""
+
+from __future__ import annotations
+
+import pytest
+
+from nodes.actuator import ActuatorConfig, ActuatorCore
+from nodes.codec import decode, encode
+from nodes.core import CoreRunner
+from nodes.lockstep import Lockstep
+from nodes.messages import example
+
+S = 1_000_000_000
+MS = 1_000_000
+
+
+def _plan(steer, thr, camera_ns):
+    f, a = example("Prediction")
+    f.update(steering=steer, throttle=thr, camera_stamp_ns=camera_ns)
+    return f
+
+
+def _route(arrived=False):
+    f, _ = example("LocalRoute")
+    f.update(arrived=arrived)
+    return f
+
+
+class Feed:
+    """Feeds the actuator's inputs by hand; the wall clock equals the runner clock."""
+
+    def __init__(self, cfg=None):
+        self.r = CoreRunner(ActuatorCore(cfg or ActuatorConfig(engage_at_start=True, grace_s=0.5)), start_ns=0)
+        self.seq = 0
+
+    def put(self, name, mtype, fields, t, valid=True):
+        self.seq += 1
+        self.r.receive(name, *encode(mtype, fields, seq=self.seq, stamp_ns=t, source="t", gen=1, valid=valid), t)
+
+    def plan(self, t, steer=0.0, thr=0.5, camera_ns=None):
+        self.put("plan", "Prediction", _plan(steer, thr, t if camera_ns is None else camera_ns), t)
+
+    def sensors(self, t, arrived=False):
+        self.put("whill", "WhillState", example("WhillState")[0], t)
+        self.put("route", "LocalRoute", _route(arrived), t)
+
+    def step(self, t):
+        outs = self.r.step(t)
+        cmd = decode(outs[0].payload)
+        return cmd, self.r.core
+
+
+def test_no_motion_before_every_input_is_fresh():
+    f = Feed()
+    f.plan(1 * S)
+    cmd, core = f.step(1 * S)
+    assert cmd["throttle"] == 0 and "whill" in core.reason and "route" in core.reason
+    f.sensors(1 * S + MS)
+    cmd, core = f.step(1 * S + 2 * MS)
+    assert cmd["throttle"] == 0.5 and core.engaged and cmd["plan_seq"] >= 0
+
+
+def test_starts_disengaged_and_engages_on_request():
+    f = Feed(ActuatorConfig(grace_s=0.5))
+    f.plan(S)
+    f.sensors(S)
+    cmd, core = f.step(S)
+    assert cmd["throttle"] == 0 and core.reason == "disengaged"
+    f.put("engage", "EngageRequest", {"engage": True, "requester": "test"}, S + MS)
+    cmd, core = f.step(S + 2 * MS)
+    assert cmd["throttle"] == 0.5
+    f.put("engage", "EngageRequest", {"engage": False, "requester": "test"}, S + 3 * MS)
+    cmd, _ = f.step(S + 4 * MS)
+    assert cmd["throttle"] == 0
+
+
+def test_stops_within_one_cycle_when_the_plan_goes_stale():
+    f = Feed()
+    f.plan(S)
+    t = S
+    # 20 Hz cycles with fresh sensors but no new plan: the plan's budget is 0.6 s.
+    while True:
+        t += 50 * MS
+        f.sensors(t)
+        cmd, core = f.step(t)
+        if t - S <= 600 * MS:
+            assert cmd["throttle"] == 0.5, (t - S) / MS
+        else:
+            assert cmd["throttle"] == 0 and "plan: stale" in core.reason
+            break
+
+
+def test_a_plan_from_an_old_camera_frame_is_not_acted_on():
+    f = Feed()
+    f.sensors(2 * S)
+    f.plan(2 * S, camera_ns=1 * S)  # the frame behind it is a second old
+    cmd, core = f.step(2 * S)
+    assert cmd["throttle"] == 0 and "stale camera frame" in core.reason
+
+
+def test_clamps_and_steering_rate_limit_with_filter_flag():
+    f = Feed(ActuatorConfig(engage_at_start=True, max_throttle=0.4, max_steer_step=0.2, grace_s=0.5))
+    f.sensors(S)
+    f.plan(S, steer=1.0, thr=0.9)
+    outs = f.r.step(S)
+    cmd = decode(outs[0].payload)
+    state = decode(outs[1].payload)
+    assert cmd["throttle"] == 0.4 and cmd["steering"] == pytest.approx(0.2)
+    assert state["filter_active"] and state["engaged"]
+    steer = [f.step(S + i * MS)[0]["steering"] for i in range(1, 6)]
+    assert steer == pytest.approx([0.4, 0.6, 0.8, 1.0, 1.0])
+
+
+def test_route_completed_stops():
+    f = Feed()
+    f.plan(S)
+    f.sensors(S, arrived=True)
+    cmd, core = f.step(S)
+    assert cmd["throttle"] == 0 and core.reason == "route completed"
+
+
+def test_resend_rate_is_20_hz_and_state_10_hz():
+    ls = Lockstep()
+    ls.add(ActuatorCore(ActuatorConfig(grace_s=0.5)))
+    ls.run_for(2.0)
+    assert ls.counts["control.cmd"] == 41  # t = 0, 0.05, ..., 2.0
+    assert ls.counts["control.actuator"] == 21
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="200 ms"):
+        ActuatorConfig(rate_hz=5)
+    with pytest.raises(ValueError, match="max_throttle"):
+        ActuatorConfig(max_throttle=0)

@@ -1,0 +1,113 @@
+"""Localization: the paper's switching rule and the transform into the vehicle frame, hand-computed."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from deepipc.geodesy import offset_m_to_latlon
+from nodes.codec import decode, encode
+from nodes.core import CoreRunner
+from nodes.localization import LocalizationCore, Route
+from nodes.messages import example
+
+S = 1_000_000_000
+LAT0, LON0 = 34.0, 135.0  # any origin
+
+
+def ll(east, north):
+    lat, lon = offset_m_to_latlon(east, north, LAT0, LON0)
+    return [float(lat), float(lon)]
+
+
+ROUTE = Route("line", [ll(0, 0), ll(0, 12), ll(0, 24), ll(12, 24)])  # north 24 m, then east 12 m
+
+
+def fix(east, north, valid=True, rtk="fixed"):
+    f, _ = example("GnssFix")
+    lat, lon = ll(east, north)
+    f.update(lat_deg=lat, lon_deg=lon, rtk=rtk, fix_quality=4 if rtk == "fixed" else 5)
+    return f, valid
+
+
+def heading(bearing):
+    f, _ = example("Heading")
+    f.update(bearing_rad=bearing, mag_ok=True)
+    return f
+
+
+def feed(r, t, east, north, bearing, rtk="fixed", valid=True):
+    fields, v = fix(east, north, valid, rtk)
+    r.receive("heading", *encode("Heading", heading(bearing), seq=0, stamp_ns=t, source="t", gen=1), t)
+    r.receive("gnss", *encode("GnssFix", fields, seq=0, stamp_ns=t, source="t", gen=1, valid=v), t)
+    out = r.step(t)
+    return decode(out[0].payload)
+
+
+def test_transform_heading_north_and_east():
+    r = CoreRunner(LocalizationCore(ROUTE), start_ns=0)
+    m = feed(r, S, 0, -10, 0.0)  # 10 m south of the start, heading north
+    assert m.valid
+    np.testing.assert_allclose(m["rp1"], [0, 10], atol=0.05)  # straight ahead
+    np.testing.assert_allclose(m["rp2"], [0, 22], atol=0.05)
+    m = feed(r, 2 * S, 0, -10, math.pi / 2)  # same place, heading east: north is to the left
+    np.testing.assert_allclose(m["rp1"], [-10, 0], atol=0.05)
+    np.testing.assert_allclose(m["rp2"], [-22, 0], atol=0.05)
+
+
+def test_switching_rule_drops_the_first_point_within_4_m_and_keeps_the_last():
+    r = CoreRunner(LocalizationCore(ROUTE), start_ns=0)
+    m = feed(r, S, 0, -4.5, 0.0)
+    assert m["index"] == 0
+    m = feed(r, 2 * S, 0, -3.9, 0.0)  # within 4 m of point 0: now points 1 and 2
+    assert m["index"] == 1
+    np.testing.assert_allclose(m["rp1"], [0, 15.9], atol=0.05)
+    m = feed(r, 3 * S, 0, 20.5, 0.0)  # near point 2, but point 1 was never reached: no skipping ahead
+    assert m["index"] == 1
+    m = feed(r, 4 * S, 0, 8.5, 0.0)  # within 4 m of point 1
+    assert m["index"] == 2
+    np.testing.assert_allclose(m["rp1"], [0, 15.5], atol=0.05)
+    m = feed(r, 5 * S, 0, 20.5, 0.0)  # within 4 m of point 2 (at 0, 24): points 3 and 3
+    assert m["index"] == 3
+    np.testing.assert_allclose(m["rp1"], m["rp2"])
+    np.testing.assert_allclose(m["rp1"], [12, 3.5], atol=0.05)
+    assert not m["arrived"]
+    m = feed(r, 6 * S, 10, 24, 0.0)
+    assert m["arrived"] and m["distance_to_go_m"] == 0 and m["progress"] == 1.0
+
+
+def test_progress_and_distance_to_go():
+    r = CoreRunner(LocalizationCore(ROUTE), start_ns=0)
+    m = feed(r, S, 0, -3, 0.0)  # point 0 reached: next is point 1, 15 m ahead, then 12 + 12 m of route
+    assert m["index"] == 1
+    assert m["distance_to_go_m"] == pytest.approx(15 + 24, abs=0.1)
+    assert m["progress"] == pytest.approx(1 - 39 / 36, abs=0.01) or m["progress"] == 0.0
+    m = feed(r, 2 * S, 0, 9, 0.0)  # point 1 reached: 15 m to point 2, then 12 m
+    assert m["distance_to_go_m"] == pytest.approx(15 + 12, abs=0.1)
+    assert m["progress"] == pytest.approx(1 - 27 / 36, abs=0.01)
+
+
+def test_invalid_inputs_give_an_invalid_output_with_the_reason():
+    r = CoreRunner(LocalizationCore(ROUTE, min_fix="fixed"), start_ns=0)
+    m = feed(r, S, 0, -10, 0.0, rtk="float")
+    assert not m.valid
+    assert "below the required fixed" in r.core.note
+    m = feed(r, 2 * S, 0, -10, 0.0, valid=False)
+    assert not m.valid
+
+
+def test_route_file_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="route file not found"):
+        Route.from_file(tmp_path / "nope.json")
+    p = tmp_path / "r.json"
+    p.write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        Route.from_file(p)
+    p.write_text(json.dumps({"name": "x", "points": [[91, 0]]}))
+    with pytest.raises(ValueError, match="finite lat/lon"):
+        Route.from_file(p)
+    p.write_text(json.dumps({"name": "ok", "points": [ll(0, 0), ll(0, 12)]}))
+    assert Route.from_file(p).length_m == pytest.approx(12, abs=0.01)
