@@ -91,6 +91,7 @@ COMMANDS: dict[str, tuple[str, object, str]] = {
 # Subcommands whose arguments live with their module (later issues register theirs here).
 PLUGINS: dict[str, tuple[str, str]] = {
     "world": ("write pictures of the simulated town and a rendered frame", "drivers_mock.world_cmd"),
+    "swap": ("replace a running device driver, make-before-break", "nodes.swap"),
 }
 
 

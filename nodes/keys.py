@@ -131,6 +131,8 @@ TABLE: tuple[KeySpec, ...] = (
     # -- system --------------------------------------------------------------------------------------------------
     KeySpec("node.status", "node/{node}/status", "NodeStatus", 1, 1.0, 3.0, True, _INFO,
             doc="heartbeat of every process: generation, state, input freshness, counters"),
+    KeySpec("launch.control", "launch/control", "LaunchRequest", 1, 0.0, None, False, _CONTROL,
+            doc="queryable of the launcher: list, start and stop processes (deepipc swap); replies LaunchReply"),
 )
 
 # Liveliness tokens are key expressions without payload: the generation is part of the key.

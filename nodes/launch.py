@@ -11,7 +11,7 @@ from pathlib import Path
 
 from nodes import keys as K
 from nodes.bus import ENDPOINT_ENV, BusArgs, BusError, init_logging, open_session
-from nodes.codec import MessageError, decode
+from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
@@ -22,13 +22,30 @@ DEFAULT_PROCESSES = REPO / "deploy" / "processes.toml"
 class BusWatch:
     """Counts every key of one vehicle and keeps the latest heartbeat of each node, for the summary."""
 
-    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX):
+    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None):
         self.meter = RateMeter(window_s=3.0)
         self.statuses: dict[str, dict] = {}
         self.lock = threading.Lock()
         self.session = session
+        self.supervisor = supervisor
+        self.control_seq = 0
         base = f"{prefix}/{K._vehicle(vehicle)}"
         self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
+        self.queryable = None
+        if supervisor is not None:
+            self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
+
+    def _on_query(self, query) -> None:
+        """The launcher's control endpoint (deepipc swap): decode the request, act, reply."""
+        try:
+            req = decode(query.payload.to_bytes(), expect=("LaunchRequest", 1)).fields
+            rep = self.supervisor.control(req)
+        except MessageError as e:
+            rep = {"ok": False, "error": f"bad request: {e.reason}", "processes": []}
+        self.control_seq += 1
+        payload, _ = encode("LaunchReply", rep, seq=self.control_seq, stamp_ns=time.time_ns(), source="launcher",
+                            gen=0)
+        query.reply(query.key_expr, payload)
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
@@ -49,6 +66,8 @@ class BusWatch:
             return rates, dict(self.statuses)
 
     def close(self) -> None:
+        if self.queryable is not None:
+            self.queryable.undeclare()
         self.sub.undeclare()
         self.session.close()
 
@@ -94,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
         if not sup.stop_event.is_set():
             init_logging("error")
             try:
-                watch = BusWatch(open_session(BusArgs(connect=[endpoint], connect_timeout_s=5.0)), args.vehicle)
+                watch = BusWatch(open_session(BusArgs(connect=[endpoint], connect_timeout_s=5.0)), args.vehicle,
+                                 supervisor=sup)
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
         remaining = None if args.duration is None else max(0.0, args.duration - (time.monotonic() - sup.t0))

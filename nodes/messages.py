@@ -191,6 +191,19 @@ SCHEMAS: tuple[Schema, ...] = (
         "counters": f("map", doc="name -> count (published, rejected, skipped, ...)"),
         "note": f("str"),
     }, doc="heartbeat"),
+    Schema("LaunchRequest", 1, {
+        "op": f("str", choices=("list", "start", "stop")),
+        "name": opt("str", doc="process name (stop)"),
+        "device": opt("str", doc="start: the device slot the new process will fill"),
+        "variant": opt("str", doc="start: mock, real or replay"),
+        "args": opt("list", doc="start: extra arguments appended to the variant's command"),
+        "command": opt("list", doc="start: a full command instead of the process list's (replay stand-in)"),
+    }, doc="a request to the launcher"),
+    Schema("LaunchReply", 1, {
+        "ok": f("bool"), "error": f("str"),
+        "name": opt("str", doc="start: the new process's name"),
+        "processes": f("list", doc="[{name, device, variant, pid, running, restarts}]"),
+    }, doc="the launcher's answer"),
 )
 
 _BY_TYPE: dict[tuple[str, int], Schema] = {(s.type, s.version): s for s in SCHEMAS}

@@ -47,6 +47,8 @@ class ProcessSpec:
     ready: bool = True  # wait for its READY line before starting the next process
     ready_timeout_s: float = 60.0
     env: dict[str, str] = field(default_factory=dict)
+    keys: tuple[str, ...] = ()  # key-table names a device publishes (what a swap waits for)
+    variants: dict[str, list[str]] = field(default_factory=dict)  # every variant's command, for swaps
 
 
 def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None,
@@ -104,8 +106,21 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
             raise ProcessListError(f"{where}: restart must be one of {', '.join(RESTART_POLICIES)}")
         env = {str(k): _VAR.sub(lambda m: variables_all.get(m.group(1), m.group(0)), str(v))
                for k, v in e.get("env", {}).items()}
+        keys = e.get("keys", [])
+        if not (isinstance(keys, list) and all(isinstance(k, str) for k in keys)):
+            raise ProcessListError(f"{where}: keys must be a list of key-table names")
+        from nodes import keys as K
+
+        for k in keys:
+            if k not in K.BY_NAME:
+                raise ProcessListError(f"{where}: unknown key {k!r} (see `deepipc keys`)")
+        variants = {}
+        if device is not None:
+            for v in ("mock", "real"):
+                if isinstance(e.get(v), list):
+                    variants[v] = [_VAR.sub(lambda m: variables_all.get(m.group(1), m.group(0)), c) for c in e[v]]
         out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
-                               float(e.get("ready_timeout_s", 60.0)), env))
+                               float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants))
     if devices:
         raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
                                f"(known: {', '.join(sorted(seen_devices))})")
@@ -139,6 +154,7 @@ class Proc:
     reader: threading.Thread | None = None
     last_lines: list[str] = field(default_factory=list)
     gave_up: bool = False
+    retiring_since: float | None = None  # asked to stop for good (a swap replaced it)
 
 
 class Supervisor:
@@ -155,6 +171,8 @@ class Supervisor:
         self.stop_event = threading.Event()
         self.out = out
         self._log = open(self.run_dir / "supervisor.log", "a", buffering=1)
+        self.lock = threading.RLock()  # poll() and control requests (from the bus) change self.procs
+        self.python = sys.executable
         self.t0 = time.monotonic()
         (self.run_dir / "processes.json").write_text(json.dumps(
             [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
@@ -237,8 +255,24 @@ class Supervisor:
 
     def poll(self) -> None:
         """Notices exits and performs due restarts (called from the main loop)."""
+        with self.lock:
+            self._poll()
+
+    def _poll(self) -> None:
         now = time.monotonic()
-        for p in self.procs.values():
+        for p in list(self.procs.values()):
+            if p.retiring_since is not None:
+                if p.popen is not None and p.popen.poll() is None:
+                    if now - p.retiring_since > self.STOP_GRACE_S:
+                        self.log(f"{p.spec.name}: did not stop within {self.STOP_GRACE_S:g} s; killing")
+                        _signal_group(p.popen, signal.SIGKILL)
+                    continue
+                if p.popen is not None:
+                    p.last_rc = p.popen.returncode
+                    _signal_group(p.popen, signal.SIGKILL)
+                    p.popen = None
+                    self.log(f"{p.spec.name}: stopped (exit {p.last_rc})")
+                continue
             if p.popen is not None and p.popen.poll() is not None:
                 p.last_rc = p.popen.returncode
                 if p.reader is not None:
@@ -260,6 +294,72 @@ class Supervisor:
                 break
             self.poll()
             self.stop_event.wait(0.1)
+
+    # -- control (deepipc swap, through the launcher's queryable) ---------------------------------------------------
+    def process_table(self) -> list[dict]:
+        return [{"name": p.spec.name, "device": p.spec.device, "variant": p.spec.variant,
+                 "pid": p.popen.pid if p.popen is not None else None,
+                 "running": p.popen is not None and p.popen.poll() is None and p.retiring_since is None,
+                 "restarts": p.restarts, "keys": list(p.spec.keys), "command": p.spec.command}
+                for p in self.procs.values()]
+
+    def control(self, req: dict) -> dict:
+        """One launcher request: list, start (a new process for a device slot) or stop (for good)."""
+        with self.lock:
+            op = req.get("op")
+            try:
+                if op == "list":
+                    return {"ok": True, "error": "", "processes": self.process_table()}
+                if op == "start":
+                    name = self._start_for_device(req)
+                    return {"ok": True, "error": "", "name": name, "processes": self.process_table()}
+                if op == "stop":
+                    self._retire(str(req.get("name")))
+                    return {"ok": True, "error": "", "processes": self.process_table()}
+                raise ProcessListError(f"unknown op {op!r}")
+            except ProcessListError as e:
+                return {"ok": False, "error": str(e), "processes": self.process_table()}
+
+    def _start_for_device(self, req: dict) -> str:
+        device, variant = req.get("device"), req.get("variant")
+        slot = [p for p in self.procs.values() if p.spec.device == device]
+        if not slot:
+            known = sorted({p.spec.device for p in self.procs.values() if p.spec.device})
+            raise ProcessListError(f"no device {device!r} in this launch (known: {', '.join(known)})")
+        base = slot[0].spec
+        if req.get("command"):
+            cmd = [c.replace("{python}", self.python) for c in req["command"]]
+        elif variant in base.variants:
+            cmd = list(base.variants[variant])
+        else:
+            raise ProcessListError(f"device {device!r} has no {variant!r} command in the process list "
+                                   f"(has: {', '.join(base.variants) or 'none'})")
+        n = 2
+        while f"{device}-{variant}-{n}" in self.procs:
+            n += 1
+        name = f"{device}-{variant}-{n}"
+        spec = ProcessSpec(name, cmd + ["--name", name] + [str(a) for a in req.get("args") or []], device,
+                           variant, base.restart, False, base.ready_timeout_s, dict(base.env), base.keys,
+                           base.variants)
+        p = Proc(spec)
+        self.procs[name] = p
+        self._start(p)
+        if p.popen is None:
+            raise ProcessListError(f"cannot start {cmd[0]!r} for {name}")
+        return name
+
+    def _retire(self, name: str) -> None:
+        p = self.procs.get(name)
+        if p is None:
+            raise ProcessListError(f"no process {name!r}")
+        if p.spec.name == "router":
+            raise ProcessListError("the router cannot be stopped through itself")
+        p.gave_up = True
+        p.next_start = None
+        p.retiring_since = time.monotonic()
+        if p.popen is not None and p.popen.poll() is None:
+            _signal_group(p.popen, signal.SIGTERM)
+        self.log(f"{name}: stopping for good (requested)")
 
     def stop_all(self) -> None:
         self.stop_event.set()
