@@ -89,6 +89,9 @@ class Core:
     def on_generation_change(self, input_name: str, old_gen: int | None, new_gen: int) -> None:
         """A publisher of ``input_name`` restarted or was swapped: reset what depends on it (filters, PID)."""
 
+    def close(self) -> None:
+        """The node is stopping: flush what the core keeps (the monitor writes its files here)."""
+
     def degraded(self) -> bool:
         """True when the core runs but cannot do its job (reported as the node state)."""
         return False

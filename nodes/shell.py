@@ -267,6 +267,7 @@ def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list
         return 2
     shell = NodeShell(core, session, name=args.name, vehicle=args.vehicle, prefix=args.prefix)
     shell.stop_event = stop
+    rc = 1
     try:
         shell.start()
         print(f"READY {shell.name} gen={shell.gen}", flush=True)
@@ -276,5 +277,10 @@ def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list
     finally:
         shell.close()
         session.close()
+        try:
+            core.close()
+        except Exception:
+            log.error("%s: closing the core failed:\n%s", args.name, traceback.format_exc())
+            rc = 1
     log.info("%s stopped", shell.name)
     return rc
