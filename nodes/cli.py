@@ -64,6 +64,13 @@ def _launch(p):
     p.add_argument("--run-dir", default="runs", help="where run folders go (default runs/)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
     p.add_argument("--vehicle", default=None)
+    g = p.add_argument_group("the drive (shorthands for --set)")
+    g.add_argument("--driver", default=None, help="who drives: deepipc (default) or expert")
+    g.add_argument("--route", default=None, help="route name of the simulated world (default: the list's)")
+    g.add_argument("--condition", default=None, choices=("noon", "evening"))
+    g.add_argument("--world-seed", default=None, help="world seed of the simulated town")
+    g.add_argument("--checkpoint", default=None, help="model checkpoint for the inference node")
+    g.add_argument("--summary-json", default=None, help="also write the drive summary here")
 
 
 def _run_keys(args) -> int:

@@ -13,6 +13,7 @@ from nodes import keys as K
 from nodes.bus import ENDPOINT_ENV, BusArgs, BusError, init_logging, open_session
 from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
+from nodes.files import write_json_atomic
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
 REPO = Path(__file__).resolve().parent.parent
@@ -86,9 +87,14 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING)
     endpoint = f"tcp/127.0.0.1:{args.port}"
     try:
-        specs = load_process_list(args.processes, devices=_pairs(args.device, "--device"),
-                                  variables=_pairs(args.set, "--set"),
-                                  only=set(args.only.split(",")) if args.only else None)
+        variables = _pairs(args.set, "--set")
+        for name in ("driver", "route", "condition", "world_seed", "checkpoint"):
+            if getattr(args, name, None) is not None:
+                variables[name] = str(getattr(args, name))
+        driver = variables.get("driver")
+        specs = load_process_list(args.processes, devices=_pairs(args.device, "--device"), variables=variables,
+                                  only=set(args.only.split(",")) if args.only else None,
+                                  profile=driver if driver is not None else _default_profile(args.processes))
     except ProcessListError as e:
         print(f"error: {e}")
         return 2
@@ -131,6 +137,50 @@ def run(args: argparse.Namespace) -> int:
             watch.close()
         sup.stop_all()
     text = sup.summary(rates, statuses)
+    drive = _drive_summary(run_dir)
+    if drive is not None:
+        text += "\n\n" + format_drive(drive)
+        if args.summary_json:
+            write_json_atomic(Path(args.summary_json), drive)
+    elif args.summary_json:
+        print(f"warning: no drive summary was written (is the monitor in the process list?); "
+              f"{args.summary_json} not written")
     (run_dir / "summary.txt").write_text(text + "\n")
     print(text, flush=True)
     return 0
+
+
+def _default_profile(path) -> str | None:
+    """The list's ``[vars] driver`` when it has one (so --driver is optional)."""
+    import tomllib
+
+    try:
+        v = tomllib.loads(Path(path).read_text()).get("vars", {}).get("driver")
+    except (OSError, tomllib.TOMLDecodeError):
+        return None  # load_process_list reports the problem with the file
+    return str(v) if v else None
+
+
+def _drive_summary(run_dir: Path) -> dict | None:
+    import json
+
+    p = run_dir / "summary.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None
+
+
+def format_drive(d: dict) -> str:
+    dist = d.get("distance_m", 0.0)
+    lines = [f"drive: route {d.get('route')} ({d.get('condition') or '-'}), driver {d.get('driver')}",
+             f"  completed {'yes' if d.get('completed') else 'no'}, progress {100 * (d.get('progress') or 0):.0f} %, "
+             f"distance {dist:.0f} m in {d.get('duration_s', 0):.0f} s",
+             f"  interventions {d.get('interventions', 0)} ({d.get('intervention_s', 0):.1f} s), "
+             f"collisions {d.get('collisions', 0)}, off-road events {d.get('off_road_events', 0)}"]
+    files = [d[k] for k in ("strip", "video") if d.get(k)]
+    if files:
+        lines.append("  pictures: " + ", ".join(files) + " (in the run folder)")
+    return "\n".join(lines)

@@ -15,18 +15,16 @@ of ``deploy/run_all.sh`` it is a process that writes into the run folder when it
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from deepipc.bev import metres_to_bev_cell
 from deepipc.classes import PALETTE_RGB
 from nodes.core import Core, Inputs, Out
+from nodes.files import write_json_atomic
 
 NS = 1_000_000_000
 PANEL_H = 180  # height of each panel in the composed frame
@@ -60,6 +58,8 @@ def compose_frame(rgb_bgr: np.ndarray | None, seg: np.ndarray | None, bev: np.nd
         scale = PANEL_H / bh
         img = _fit(_colour(bev), PANEL_H)
         img[img.sum(axis=2) == 0] = (40, 40, 40)  # empty cells grey, so black classes do not vanish
+
+        from deepipc.bev import metres_to_bev_cell  # (imports torch: only when drawing)
 
         def draw(points, kind):
             if points is None:
@@ -194,15 +194,6 @@ class DriveMonitorCore(Core):
         w = max(f.shape[1] for f in frames)
         frames = [np.pad(f, ((0, 0), (0, w - f.shape[1]), (0, 0))) for f in frames]
         return np.concatenate(frames, axis=0)
-
-
-def write_json_atomic(path: Path, obj: dict) -> None:
-    """Writes via a temporary file and rename: a reader never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 class VideoSink:

@@ -53,9 +53,10 @@ class ProcessSpec:
 
 def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None,
                       variables: dict[str, str] | None = None, python: str | None = None,
-                      only: set[str] | None = None) -> list[ProcessSpec]:
+                      only: set[str] | None = None, profile: str | None = None) -> list[ProcessSpec]:
     """Reads and checks a process list. ``devices`` picks mock/real per device (default: the file's
-    ``default`` variant, mock); ``variables`` override ``[vars]`` used as ``{name}`` in commands."""
+    ``default`` variant, mock); ``variables`` override ``[vars]`` used as ``{name}`` in commands; a process
+    with ``profiles = [...]`` is started only when ``profile`` (who drives: deepipc, expert) is among them."""
     path = Path(path)
     if not path.is_file():
         raise ProcessListError(f"process list not found: {path}")
@@ -75,8 +76,14 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         raise ProcessListError(f"{path}: no [[process]] entries")
     seen_devices = set()
     out: list[ProcessSpec] = []
+    all_profiles = sorted({p for e in entries if isinstance(e, dict) for p in e.get("profiles", [])})
+    if profile is not None and profile not in all_profiles:
+        raise ProcessListError(f"unknown driver/profile {profile!r} (the process list has: "
+                               f"{', '.join(all_profiles) or 'none'})")
     for i, e in enumerate(entries):
         where = f"{path}: process #{i + 1}"
+        if profile is not None and "profiles" in e and profile not in e["profiles"]:
+            continue
         name = e.get("name")
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_\-]+", name):
             raise ProcessListError(f"{where}: 'name' missing or not a plain word")
