@@ -1,0 +1,150 @@
+"""The inference node: DeepIPC at 4 Hz (the paper's observation rate).
+
+Each cycle takes the latest camera frame, local route points and wheel speeds, runs the inference API
+(``deepipc.inference.Predictor``: crop, resize, network, BEV, PID+MLP policy) and publishes the prediction with
+its input stamps and compute time, plus small segmentation and BEV class maps for monitoring. A cycle whose
+inputs are not all fresh and valid is skipped and counted, never acted on; a cycle with no new camera frame is
+skipped too (the plan would repeat the last one). When the camera or the route source changes generation (a
+restart or a swap), the PID histories are reset.
+
+Model choice: ``--checkpoint PATH`` (the default is the project's shipped checkpoint when there is one), or
+``--untrained CONFIG`` for a clearly labelled random model (pipeline smoke runs). ``--backend`` picks the CPU
+runtime (``fast``: OpenVINO if installed, else ONNX Runtime; ``eager`` is the PyTorch reference).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from nodes.core import Core, Inputs, Out
+
+log = logging.getLogger(__name__)
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED_CHECKPOINT = REPO / "checkpoints" / "deepipc_lite.pt"
+MONITOR_MAX = (128, 256)  # largest seg/BEV image published for monitoring (rows, cols)
+
+
+def block_max(class_map: np.ndarray, max_hw: tuple[int, int] = MONITOR_MAX) -> np.ndarray:
+    """Shrinks a class map by an integer factor keeping the highest class of each block (sparse BEV points
+    survive, unlike nearest subsampling)."""
+    h, w = class_map.shape
+    f = max(1, int(np.ceil(max(h / max_hw[0], w / max_hw[1]))))
+    if f == 1:
+        return class_map
+    hh, ww = h // f * f, w // f * f
+    return class_map[:hh, :ww].reshape(hh // f, f, ww // f, f).max(axis=(1, 3))
+
+
+class InferenceCore(Core):
+    name = "inference"
+    inputs = {"camera": "camera.rgbd", "route": "route.local", "whill": "whill.state"}
+    outputs = ("plan.prediction",)
+    rate_hz = 4.0
+    grace_s = 10.0
+
+    def __init__(self, predictor, *, model_name: str, timer: Callable[[], float] = time.perf_counter,
+                 publish_images: bool = True):
+        super().__init__()
+        self.predictor = predictor
+        self.model_name = model_name
+        self.timer = timer  # measures compute time only; never changes behaviour
+        self.publish_images = publish_images
+        self.last_camera_seq: tuple[int, int] | None = None
+
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        bad = inp.failures("camera", "route", "whill")
+        if bad:
+            self.counters["skipped_stale"] += 1
+            self.note = "skipping: " + "; ".join(bad)
+            return []
+        cam, route, whill = inp.latest["camera"], inp.latest["route"], inp.latest["whill"]
+        if (cam.gen, cam.seq) == self.last_camera_seq:
+            self.counters["skipped_no_new_frame"] += 1
+            return []
+        self.last_camera_seq = (cam.gen, cam.seq)
+        from deepipc.geometry import CameraIntrinsics
+        from deepipc.observation import Observation
+
+        t0 = self.timer()
+        try:
+            obs = Observation(rgb=cam["rgb"], depth=cam["depth"],
+                              intrinsics=CameraIntrinsics(cam["fx"], cam["fy"], cam["cx"], cam["cy"]),
+                              color_order=cam["color_order"],
+                              route_points=np.array([route["rp1"], route["rp2"]], dtype=np.float32),
+                              wheel_speeds=np.array([whill["left_radps"], whill["right_radps"]], dtype=np.float32))
+            pred = self.predictor(obs)
+        except ValueError as e:  # an observation the model cannot take: say why, do not act
+            self.counters["skipped_bad_input"] += 1
+            self.note = f"skipping: bad observation: {e}"
+            log.warning("inference: %s", self.note)
+            return []
+        arrays = {}
+        if self.publish_images:
+            arrays["seg"] = block_max(pred.seg_class_map.astype(np.uint8))
+            arrays["bev"] = block_max(np.clip(pred.bev_class_map, 0, None).astype(np.uint8))
+        compute_ms = (self.timer() - t0) * 1e3
+        self.counters["plans"] += 1
+        self.note = f"{self.model_name}: {compute_ms:.0f} ms" + (" (UNTRAINED model)" if pred.untrained else "")
+        return [Out("plan.prediction", {
+            "waypoints": np.asarray(pred.waypoints, dtype=np.float64).tolist(),
+            "mlp_steering": float(pred.mlp_steering), "mlp_throttle": float(pred.mlp_throttle),
+            "pid_steering": float(pred.pid_steering), "pid_throttle": float(pred.pid_throttle),
+            "steering": float(pred.steering), "throttle": float(pred.throttle),
+            "camera_stamp_ns": cam.stamp_ns, "route_stamp_ns": route.stamp_ns, "whill_stamp_ns": whill.stamp_ns,
+            "compute_ms": compute_ms, "model": self.model_name,
+        }, arrays, valid=True)]
+
+    def on_generation_change(self, input_name: str, old_gen, new_gen) -> None:
+        if input_name in ("camera", "route"):
+            self.predictor.reset()
+            self.counters["pid_resets"] += 1
+            log.info("inference: %s source changed generation; PID histories reset", input_name)
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("inference")
+    g.add_argument("--checkpoint", default=None,
+                   help=f"model checkpoint (default: {SHIPPED_CHECKPOINT.relative_to(REPO)} when present)")
+    g.add_argument("--untrained", default=None, metavar="CONFIG",
+                   help="run a randomly initialised model of this config (paper, lite, tiny): smoke runs only")
+    g.add_argument("--backend", default="fast", help="eager | onnxruntime | openvino | fast (default)")
+    g.add_argument("--threads", type=int, default=None, help="threads for the backend")
+    g.add_argument("--no-images", action="store_true", help="do not publish the seg/BEV monitoring images")
+
+
+def build_predictor(args: argparse.Namespace):
+    from deepipc.inference import Predictor
+
+    if args.untrained and args.checkpoint:
+        raise ValueError("give --checkpoint or --untrained, not both")
+    if args.untrained:
+        return Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads), \
+            f"untrained-{args.untrained}"
+    path = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    if not path.is_file():
+        if args.checkpoint:
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+        log.warning("no shipped checkpoint at %s: running an UNTRAINED lite model (it will not drive well)", path)
+        return Predictor.untrained("lite", backend=args.backend, num_threads=args.threads), "untrained-lite"
+    return Predictor.load(path, backend=args.backend, num_threads=args.threads), path.stem
+
+
+def build(args: argparse.Namespace) -> InferenceCore:
+    predictor, name = build_predictor(args)
+    return InferenceCore(predictor, model_name=name, publish_images=not args.no_images)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.shell import node_main
+
+    return node_main("inference", build, argv, add_args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
