@@ -99,6 +99,9 @@ COMMANDS: dict[str, tuple[str, object, str]] = {
 PLUGINS: dict[str, tuple[str, str]] = {
     "world": ("write pictures of the simulated town and a rendered frame", "drivers_mock.world_cmd"),
     "swap": ("replace a running device driver, make-before-break", "nodes.swap"),
+    "record": ("record keys of a running pipeline to MCAP", "nodes.recorder"),
+    "replay": ("publish a recording back, under a prefix or standing in for devices", "nodes.replay"),
+    "export-foxglove": ("write an MCAP with Foxglove's well-known schemas", "nodes.foxglove"),
 }
 
 

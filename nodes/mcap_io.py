@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import struct
-import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -251,7 +250,8 @@ class McapWriter:
         self.end_time = max(self.end_time, log_time)
         self.message_count += 1
         self.channel_counts[channel_id] = self.channel_counts.get(channel_id, 0) + 1
-        if len(self._chunk) >= self.chunk_bytes or (self.chunk_ns and self._chunk_end - self._chunk_start >= self.chunk_ns):
+        if len(self._chunk) >= self.chunk_bytes or \
+                (self.chunk_ns and self._chunk_end - self._chunk_start >= self.chunk_ns):
             self.flush_chunk()
 
     def chunk_age_ns(self, now_log_ns: int) -> int:
@@ -644,7 +644,3 @@ def metadata_dict(records: list[tuple[str, dict[str, str]]], name: str) -> dict[
         except (ValueError, TypeError):
             out[k] = v
     return out
-
-
-def now_ns() -> int:
-    return time.time_ns()

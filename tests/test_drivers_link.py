@@ -1,0 +1,157 @@
+"""The serial link every bridge uses: device paths and pyserial URLs, clear errors for absent ports, re-opening
+after the device drops away or falls silent."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+pytest.importorskip("serial")  # pyserial: the test extras
+
+from drivers.link import PortError, SerialLink, Silence, open_serial
+from procs.drv_fakes import PtyDevice
+
+
+def _wait(pred, timeout=5.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_absent_ports_fail_with_a_message_naming_them():
+    with pytest.raises(PortError, match="serial port /dev/ttyUSB-nope not found"):
+        open_serial("/dev/ttyUSB-nope", 9600)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(PortError, match=f"cannot open serial port socket://127.0.0.1:{port}"):
+        SerialLink(f"socket://127.0.0.1:{port}", 9600).start()
+    assert issubclass(PortError, ValueError)  # node_main turns it into exit code 2
+
+
+def test_loop_url_reads_back_what_it_writes():
+    link = SerialLink("loop://", 115200, name="t").start()
+    try:
+        assert link.write(b"hello")
+        assert _wait(lambda: link.status().rx_bytes >= 5)
+        chunks = link.poll()
+        assert b"".join(c.data for c in chunks) == b"hello"
+        assert all(c.mono_ns > 0 and c.wall_ns > 1e18 for c in chunks)
+        st = link.status()
+        assert st.connected and st.generation == 1 and st.tx_bytes == 5
+    finally:
+        link.close()
+
+
+class _Server:
+    """A TCP 'device' for socket:// ports: streams a byte pattern to whoever connects; can drop the client."""
+
+    def __init__(self):
+        self.srv = socket.socket()
+        self.srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.srv.bind(("127.0.0.1", 0))
+        self.srv.listen(4)
+        self.port = self.srv.getsockname()[1]
+        self.client = None
+        self.accepts = 0
+        self.talk = threading.Event()
+        self.talk.set()
+        self.stop = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        self.srv.settimeout(0.1)
+        while not self.stop.is_set():
+            try:
+                c, _ = self.srv.accept()
+            except socket.timeout:
+                continue
+            except OSError:  # closed by close()
+                return
+            self.accepts += 1
+            self.client = c
+            try:
+                while not self.stop.is_set() and self.client is c:
+                    if self.talk.is_set():
+                        c.sendall(b"$abc\r\n")
+                    time.sleep(0.02)
+            except OSError:
+                pass
+
+    def drop(self):
+        c, self.client = self.client, None
+        if c is not None:
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            c.close()
+
+    def close(self):
+        self.stop.set()
+        self.drop()
+        self.srv.close()
+
+
+def test_socket_url_reconnects_after_the_device_drops():
+    srv = _Server()
+    link = SerialLink(f"socket://127.0.0.1:{srv.port}", 115200, reopen_after_s=None, name="t").start()
+    try:
+        assert _wait(lambda: link.status().rx_bytes > 20)
+        srv.drop()
+        assert _wait(lambda: link.status().generation >= 2, timeout=8), link.status()
+        st = link.status()
+        assert st.reopen_attempts >= 1 and st.connected
+        n = st.rx_bytes
+        assert _wait(lambda: link.status().rx_bytes > n)
+    finally:
+        link.close()
+        srv.close()
+
+
+def test_a_silent_port_is_reopened_and_reported():
+    srv = _Server()
+    link = SerialLink(f"socket://127.0.0.1:{srv.port}", 115200, reopen_after_s=0.3, name="t").start()
+    sil = Silence(0.2)
+    try:
+        assert _wait(lambda: link.status().rx_bytes > 0)
+        assert sil.check(link.status(), time.monotonic_ns()) == ""
+        srv.talk.clear()
+        assert _wait(lambda: "no bytes" in sil.check(link.status(), time.monotonic_ns()), timeout=3)
+        assert _wait(lambda: link.status().generation >= 3, timeout=5)  # re-opened because silent, repeatedly
+        assert "no bytes" in sil.check(link.status(), time.monotonic_ns())  # a re-open does not hide the silence
+        srv.talk.set()
+        assert _wait(lambda: sil.check(link.status(), time.monotonic_ns()) == "")
+    finally:
+        link.close()
+        srv.close()
+
+
+def test_a_pty_that_goes_away_is_reported_down_and_writes_are_refused():
+    dev = PtyDevice().start()
+    link = SerialLink(dev.path, 9600, reopen_after_s=None, name="t").start()
+    try:
+        assert link.write(b"x") and _wait(lambda: bytes(dev.received) == b"x")
+        dev.close()  # the device node disappears (like unplugging a USB adapter)
+        assert _wait(lambda: not link.status().connected, timeout=5), link.status()
+        assert "down" in Silence().check(link.status(), time.monotonic_ns())
+        assert not link.write(b"y") and link.status().tx_dropped >= 1
+    finally:
+        link.close()
+
+
+def test_a_device_path_is_opened_exclusively():
+    dev = PtyDevice().start()
+    a = SerialLink(dev.path, 9600, name="a").start()
+    try:
+        with pytest.raises(PortError, match=f"cannot open serial port {dev.path}"):
+            SerialLink(dev.path, 9600, name="b").start()
+    finally:
+        a.close()
+        dev.close()
