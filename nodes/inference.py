@@ -121,6 +121,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 def build_predictor(args: argparse.Namespace):
     from deepipc.inference import Predictor
 
+    args.checkpoint = args.checkpoint or None  # the process list passes "" for "the shipped one"
     if args.untrained and args.checkpoint:
         raise ValueError("give --checkpoint or --untrained, not both")
     if args.untrained:

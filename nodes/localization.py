@@ -127,9 +127,9 @@ def load_route(args: argparse.Namespace) -> Route:
         raise ValueError("give exactly one of --route-file and --sim-route")
     if args.route_file:
         return Route.from_file(args.route_file)
-    from drivers_mock.sim import route_latlon  # simulation only: the world's routes
+    from drivers_mock.world import resolve_world  # simulation only: the world's routes
 
-    return Route(args.sim_route, route_latlon(args.sim_route, world_seed=args.world_seed))
+    return Route(args.sim_route, resolve_world(None, args.world_seed).route(args.sim_route).latlon)
 
 
 def build(args: argparse.Namespace) -> LocalizationCore:

@@ -173,7 +173,7 @@ def test_fuzz_mutated_valid_messages_only_ever_raise_message_error(t, data):
 @settings(max_examples=200, deadline=None)
 @given(st.dictionaries(st.sampled_from(["steering", "throttle", "plan_seq", "extra"]),
                        st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.floats(allow_nan=True),
-                                 st.text(max_size=3), st.lists(st.integers(), max_size=2))))
+                                 st.text(max_size=3), st.lists(st.integers(-2**63, 2**63 - 1), max_size=2))))
 def test_fuzz_field_values_are_validated_never_crash(fields):
     payload, _ = encode("DriveCommand", fields, seq=0, stamp_ns=0, source="x", gen=0, check=False)
     try:

@@ -26,7 +26,11 @@ def test_the_shipped_process_list_loads_with_every_device_mock():
     assert specs[0].name == "router"
     devices = {s.device: s.variant for s in specs if s.device}
     assert devices == {"whill": "mock", "gnss": "mock", "imu": "mock", "camera": "mock"}
-    assert all(c and "{" not in c for s in specs for c in s.command)
+    assert all("{" not in c for s in specs for c in s.command)
+    deepipc = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc")}
+    expert = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="expert")}
+    assert {"inference", "actuator", "safety"} <= deepipc and "expert" not in deepipc
+    assert "expert" in expert and not {"inference", "actuator", "safety"} & expert
 
 
 @pytest.mark.parametrize("text, match", [

@@ -1,0 +1,185 @@
+"""The safety driver of the online test: watches the true state and takes over before a crash.
+
+Every 50 ms it rolls the vehicle forward along the arc of what autonomy is commanding now (``control.cmd``)
+for ``horizon_s`` and checks the predicted poses against the world: a collision, leaving the drivable area, or
+straying far from the route is *imminent* -> it takes over by publishing ``control.manual`` (which the WHILL obeys
+over ``control.cmd``): it brakes and then steers back onto the route's lane with the expert's planner, slowly.
+It hands back once the vehicle is on the lane, heading along it, and at least ``min_takeover_s`` has passed.
+Interventions are counted with their total time on ``sim.safety`` (10 Hz), as the paper's online test scores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers_mock.expert import ExpertOptions, PathFollower
+from drivers_mock.kinematics import DriveLimits, command_to_wheels
+from drivers_mock.scene import Scene
+from drivers_mock.world import Route
+from nodes.core import Core, Inputs, Out
+
+NS = 1_000_000_000
+
+
+@dataclass
+class SafetyOptions:
+    horizon_s: float = 1.2
+    dt_s: float = 0.1
+    max_cross_track_m: float = 2.5
+    min_takeover_s: float = 1.5
+    handback_cross_track_m: float = 0.5
+    handback_heading_rad: float = math.radians(20)
+    takeover_speed_scale: float = 0.6
+    clearance_m: float = 0.05
+
+
+class SafetyDriverCore(Core):
+    name = "safety"
+    inputs = {"pose": "sim.pose", "cmd": "control.cmd"}
+    outputs = ("control.manual", "sim.safety")
+    rate_hz = 20.0
+    grace_s = 10.0
+
+    def __init__(self, route: Route, scene: Scene, options: SafetyOptions = SafetyOptions(),
+                 limits: DriveLimits = DriveLimits()):
+        super().__init__()
+        self.route = route
+        self.scene = scene
+        self.opt = options
+        self.limits = limits
+        self.follower = PathFollower(route.path_xy, scene, ExpertOptions())
+        self.intervening = False
+        self.braking = False
+        self.since_ns: int | None = None
+        self.interventions = 0
+        self.total_ns = 0
+        self.last_ns: int | None = None
+        self.reason = ""
+        self.ticks = 0
+        self.events: list[dict] = []  # where and why each take-over happened (trajectory plots)
+
+    def imminent(self, x: float, y: float, yaw: float, steering: float, throttle: float, v_now: float) -> str:
+        """Why the commanded motion leads to trouble within the horizon ("" if it does not)."""
+        lt, rt = command_to_wheels(steering, throttle, self.limits)
+        v_cmd = (lt + rt) / 2
+        omega_cmd = (rt - lt) / self.limits.track_m
+        # The vehicle is at v_now and accelerates toward the command: use the larger speed (worst case).
+        v = max(v_cmd, v_now)
+        omega = omega_cmd * (v / v_cmd) if v_cmd > 1e-6 else 0.0
+        t = 0.0
+        px, py, pyaw = x, y, yaw
+        while t < self.opt.horizon_s - 1e-9 and v > 0.05:
+            t += self.opt.dt_s
+            if abs(omega) < 1e-6:
+                px += v * self.opt.dt_s * math.cos(pyaw)
+                py += v * self.opt.dt_s * math.sin(pyaw)
+            else:
+                r = v / omega
+                px += r * (math.sin(pyaw + omega * self.opt.dt_s) - math.sin(pyaw))
+                py -= r * (math.cos(pyaw + omega * self.opt.dt_s) - math.cos(pyaw))
+                pyaw += omega * self.opt.dt_s
+            if self.scene.collides(px, py, pyaw, margin=self.opt.clearance_m):
+                return f"collision in {t:.1f} s"
+            if self.scene.off_road(px, py, pyaw):
+                return f"leaving the drivable area in {t:.1f} s"
+        return ""
+
+    def takeover(self, x: float, y: float, yaw: float, v: float, plan, danger: bool) -> tuple[float, float]:
+        """What the safety driver does while in control: brake while the danger is ahead and the vehicle still
+        rolls; then drive back onto the lane slowly along the expert's arc if that arc is safe, else along the
+        safe arc that best points along the route, else stay stopped."""
+        if self.braking and v > 0.2:
+            return plan.steering, 0.0
+        self.braking = False
+        if plan.done:
+            return 0.0, 0.0
+        if not self.imminent(x, y, yaw, plan.steering, plan.throttle, v):
+            return plan.steering, plan.throttle
+        slow = 0.4 / self.limits.v_max
+        best, best_score = None, math.inf
+        for st in np.linspace(-1.0, 1.0, 9):
+            if self.imminent(x, y, yaw, float(st), slow, 0.0):
+                continue
+            # score: heading error after a short move along this arc, relative to the lane direction
+            kappa = -st * 0.5
+            yaw_after = yaw + kappa * 0.4 * self.opt.horizon_s
+            score = abs(math.remainder(yaw_after - (yaw - plan.heading_error_rad), math.tau))
+            if score < best_score:
+                best, best_score = float(st), score
+        if best is None:
+            self.counters["stuck_cycles"] += 1
+            return 0.0, 0.0
+        return best, slow
+
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        self.ticks += 1
+        if self.last_ns is not None and self.intervening:
+            self.total_ns += now_ns - self.last_ns
+        self.last_ns = now_ns
+        outs: list[Out] = []
+        pose = inp.fresh("pose")
+        if pose is not None:
+            x, y, yaw = pose["x_m"], pose["y_m"], pose["yaw_rad"]
+            plan = self.follower.command(x, y, yaw, self.opt.takeover_speed_scale)
+            cmd = inp.fresh("cmd")
+            st, th = (cmd["steering"], cmd["throttle"]) if cmd is not None else (0.0, 0.0)
+            danger = ""
+            if pose["collision"]:
+                danger = "collided"
+            elif abs(plan.cross_track_m) > self.opt.max_cross_track_m and not plan.done:
+                danger = f"{abs(plan.cross_track_m):.1f} m off the route"
+            else:
+                danger = self.imminent(x, y, yaw, st, th, pose["v_mps"])
+            if not self.intervening and danger:
+                self.intervening = True
+                self.braking = "off the route" not in danger  # a real danger ahead: stop first
+                self.since_ns = now_ns
+                self.interventions += 1
+                self.reason = danger
+                self.events.append({"t_s": now_ns / NS, "x_m": x, "y_m": y, "reason": danger})
+                self.counters["interventions"] = self.interventions
+            elif self.intervening:
+                held = (now_ns - self.since_ns) / NS
+                on_lane = (abs(plan.cross_track_m) < self.opt.handback_cross_track_m
+                           and abs(plan.heading_error_rad) < self.opt.handback_heading_rad)
+                if held >= self.opt.min_takeover_s and (on_lane or plan.done) and not danger:
+                    self.intervening = False
+                    self.reason = ""
+            if self.intervening:
+                steering, throttle = self.takeover(x, y, yaw, pose["v_mps"], plan, bool(danger))
+                outs.append(Out("control.manual", {"steering": steering, "throttle": throttle, "plan_seq": -1}))
+        elif self.intervening:
+            outs.append(Out("control.manual", {"steering": 0.0, "throttle": 0.0, "plan_seq": -1}))
+        if self.ticks % 2 == 1:
+            outs.append(Out("sim.safety", {"intervening": self.intervening, "interventions": self.interventions,
+                                           "intervention_s": self.total_ns / NS, "reason": self.reason}))
+        self.note = (f"{self.interventions} interventions, {self.total_ns / NS:.1f} s"
+                     + (f"; TAKING OVER: {self.reason}" if self.intervening else ""))
+        return outs
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    from drivers_mock.cli_args import add_world_args
+
+    add_world_args(p, condition=False)
+
+
+def build(args: argparse.Namespace) -> SafetyDriverCore:
+    from drivers_mock.cli_args import place_from_args
+
+    place = place_from_args(args)
+    return SafetyDriverCore(place.route, place.scene)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.shell import node_main
+
+    return node_main("safety", build, argv, add_args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

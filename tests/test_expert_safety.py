@@ -1,0 +1,124 @@
+"""The expert drives every route without collision; the safety driver takes over before a scripted crash."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers_mock.expert import ExpertCore
+from drivers_mock.safety import SafetyDriverCore
+from drivers_mock.sim import build_sim
+from drivers_mock.world import world_for_seed
+from nodes.core import Core, Out
+from nodes.lockstep import Lockstep, decoded
+
+S = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def world():
+    return world_for_seed()
+
+
+class PoseLog:
+    def __init__(self, ls):
+        self.collisions = 0
+        self.off_road = 0
+        self.poses = []
+        ls.tap(self)
+
+    def __call__(self, m, t):
+        if m.name == "sim.pose":
+            d = decoded(m)
+            self.collisions += d["collision"]
+            self.off_road += d["off_road"]
+            self.poses.append((d["x_m"], d["y_m"]))
+
+
+def test_expert_completes_every_route_without_collision(world):
+    for name in world.routes:
+        sim = build_sim(world, route=name, devices=("whill",), run_seed=0)
+        ls = Lockstep()
+        ls.add(sim.whill)
+        ex = ExpertCore(sim.route, sim.scene)
+        ls.add(ex)
+        log = PoseLog(ls)
+        end = ls.run_until(int(2.5 * sim.route.length_m / 1.25 * S), stop=lambda: ex.done)
+        assert ex.done, f"{name}: not done after {end / S:.0f} s ({ex.note})"
+        assert log.collisions == 0 and log.off_road == 0, name
+        x, y = log.poses[-1]
+        assert math.hypot(x - sim.route.path_xy[-1, 0], y - sim.route.path_xy[-1, 1]) < 3.0
+
+
+class Scripted(Core):
+    """A scripted autonomy at the paper's speed with a constant steering, whatever is in the way."""
+
+    name = "scripted"
+    outputs = ("control.cmd",)
+    rate_hz = 20.0
+
+    def __init__(self, steering: float):
+        super().__init__()
+        self.steering = steering
+
+    def step(self, inp, now_ns):
+        return [Out("control.cmd", {"steering": self.steering, "throttle": 0.74, "plan_seq": -1})]
+
+
+def _facing_an_obstacle(world):
+    """A start pose 6 m in front of a solid obstacle, facing it, with free drivable ground in between."""
+    for name in world.route_names("test"):
+        sim = build_sim(world, route=name, devices=("whill",), run_seed=0)
+        path = sim.route.path_xy
+        for i in range(10, len(path) - 10, 5):
+            d = path[i + 1] - path[i]
+            yaw = math.atan2(d[1], d[0])
+            left = np.array([-math.sin(yaw), math.cos(yaw)])
+            for side in (1, -1):
+                face = yaw + side * math.pi / 2  # toward the roadside: buildings, walls, fences, parked cars
+                for dist in np.arange(1.0, 12.0, 0.5):
+                    p = path[i] + side * left * dist
+                    if sim.scene.off_road(p[0], p[1], face):
+                        break
+                    if sim.scene.collides(p[0], p[1], face):
+                        start = path[i] + side * left * max(0.0, dist - 6.0)
+                        if dist > 6.5 and not sim.scene.collides(start[0], start[1], face, margin=0.3):
+                            return name, (float(start[0]), float(start[1]), face)
+                        break
+    raise AssertionError("no obstacle on drivable ground to drive at in the test region")
+
+
+def _drive(world, route, pose, steering, with_safety, seconds=15.0):
+    sim = build_sim(world, route=route, devices=("whill",), run_seed=0, start_pose=pose)
+    ls = Lockstep()
+    ls.add(sim.whill)
+    ls.add(Scripted(steering))
+    safety = SafetyDriverCore(sim.route, sim.scene) if with_safety else None
+    if safety:
+        ls.add(safety)
+    log = PoseLog(ls)
+    ls.run_for(seconds)
+    return log, safety
+
+
+def test_safety_driver_stops_before_a_scripted_collision(world):
+    route, pose = _facing_an_obstacle(world)
+    unsafe, _ = _drive(world, route, pose, 0.0, with_safety=False)
+    assert unsafe.collisions > 0  # without it, the script drives into the obstacle
+    safe, safety = _drive(world, route, pose, 0.0, with_safety=True)
+    assert safe.collisions == 0
+    assert safety.interventions >= 1 and safety.total_ns > 0
+    assert any(r in safety.events[0]["reason"] for r in ("collision in", "leaving the drivable", "off the route"))
+
+
+def test_safety_driver_keeps_a_drifting_vehicle_on_the_road_and_hands_back(world):
+    route = world.route_names("test")[0]
+    unsafe, _ = _drive(world, route, None, 0.25, with_safety=False, seconds=30.0)
+    assert unsafe.off_road > 0 or unsafe.collisions > 0  # a constant right drift leaves the road
+    safe, safety = _drive(world, route, None, 0.25, with_safety=True, seconds=30.0)
+    assert safe.collisions == 0 and safe.off_road == 0
+    assert safety.interventions >= 2  # it handed back, the drift came back, it took over again
+    travelled = np.linalg.norm(np.diff(np.array(safe.poses), axis=0), axis=1).sum()
+    assert travelled > 10.0  # not merely parked
