@@ -1,0 +1,12 @@
+"""The simulated world and the mock devices: camera, RTK-GNSS, 9-axis IMU and the WHILL base.
+
+Each mock publishes exactly the keys and messages of its real device bridge, so a real bridge swaps in for it.
+
+World:   world (file format, loading, routes) <- town (procedural generation) + routes (route planning);
+         raster (ground grids, cached), primitives (objects as solids), scene (a run's obstacles, collisions).
+Camera:  render (one frame) <- raycast (objects), materials (textures), lighting (noon / evening).
+Devices: whill (plant) <- kinematics; gnss; imu <- heading_filter; camera; each with ``main`` for
+         ``python -m drivers_mock.<device>`` and a pure core for lockstep.
+Runs:    sim.build_sim / build_mocks (all four cores around one scene); cli_args (shared options);
+         world_cmd (``deepipc world`` pictures) <- pictures; testing (worlds for tests).
+"""

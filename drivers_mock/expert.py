@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers_mock.kinematics import CURVATURE_MAX, V_MAX_MPS
+from drivers_mock.kinematics import CURVATURE_MAX, DriveLimits
 from drivers_mock.scene import WHILL_FOOTPRINT, Scene
 from drivers_mock.world import Route
 from nodes.core import Core, Inputs, Out
@@ -50,13 +50,15 @@ class Command:
 
 
 class PathFollower:
-    def __init__(self, path_xy: np.ndarray, scene: Scene | None, options: ExpertOptions = ExpertOptions()):
+    def __init__(self, path_xy: np.ndarray, scene: Scene | None, options: ExpertOptions = ExpertOptions(),
+                 limits: DriveLimits = DriveLimits()):
         path = np.asarray(path_xy, dtype=np.float64)
         if path.ndim != 2 or path.shape[1] != 2 or len(path) < 2:
             raise ValueError(f"path must be an (N >= 2, 2) array of world metres, got shape {path.shape}")
         self.path = path
         self.scene = scene
         self.opt = options
+        self.limits = limits  # the WHILL's: throttle = speed / its top-speed setting
         seg = np.diff(path, axis=0)
         self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
         self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])  # arc length at each path point
@@ -156,7 +158,8 @@ class PathFollower:
         v = min(v, max(0.3, (self.length_m - s0) * 0.8))  # ease in at the goal
         if blocked:
             v = 0.0
-        return Command(steering, max(0.0, min(1.0, v / V_MAX_MPS)), offset, blocked, False, cross, heading_err)
+        return Command(steering, max(0.0, min(1.0, v / self.limits.v_max)), offset, blocked, False, cross,
+                       heading_err)
 
 
 class ExpertCore(Core):

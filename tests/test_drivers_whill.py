@@ -183,7 +183,7 @@ def test_drive_mapping_gives_the_mock_whills_wheel_speeds():
     joystick's 1 % steps."""
     from drivers_mock import kinematics as KM
 
-    fwd = KM.V_MAX_MPS * 3.6
+    fwd = KM.SPEED_SETTING_MPS * 3.6
     m = W.DriveMapping(fwd_kmh=fwd, turn_kmh=2.0)
     assert (m.curvature_max, m.track_m) == (KM.CURVATURE_MAX, KM.TRACK_WIDTH_M)
     rng = random.Random(3)
@@ -193,9 +193,9 @@ def test_drive_mapping_gives_the_mock_whills_wheel_speeds():
         left = (front / 100 * fwd + side / 100 * m.turn_kmh) / 3.6
         right = (front / 100 * fwd - side / 100 * m.turn_kmh) / 3.6
         ml, mr = KM.command_to_wheels(s, t)
-        if max(abs(ml), abs(mr)) >= KM.V_MAX_MPS * 0.999:
+        if max(abs(ml), abs(mr)) >= KM.SPEED_SETTING_MPS * 0.999:
             continue  # the mock scales both wheels down at its top speed; the chair saturates by itself
-        assert left == pytest.approx(ml, abs=0.012 * KM.V_MAX_MPS) and right == pytest.approx(mr, abs=0.012 * KM.V_MAX_MPS)
+        assert left == pytest.approx(ml, abs=0.012 * KM.SPEED_SETTING_MPS) and right == pytest.approx(mr, abs=0.012 * KM.SPEED_SETTING_MPS)
 
 
 # -- the pure core on a scripted link -------------------------------------------------------------------------

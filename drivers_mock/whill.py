@@ -1,0 +1,203 @@
+"""Mock WHILL: the simulated plant. Drive commands in, wheel speeds and the true pose out.
+
+Like the real WHILL it applies the last drive command it received for 200 ms and then stops; a fresh
+``control.manual`` (a joystick: a person, the expert or the safety driver) overrides ``control.cmd``. The
+command becomes wheel speed targets (``drivers_mock.kinematics``: throttle sets the speed, steering the
+curvature), the wheels follow within their acceleration limits, and the pose is integrated at 100 Hz.
+
+Published:
+
+* ``whill.state`` (20 Hz): left/right wheel angular speeds as its encoders report them (rad/s, quantised to the
+  WHILL's 0.004 km/h unit), the command being applied and where it came from;
+* ``sim.pose`` (50 Hz, simulation only): the true pose and motion, whether the vehicle touches an object
+  (``collision``: the move into it was blocked, it stands still against it) and whether any part of it stands off
+  the drivable ground (``off_road``: road and sidewalk are drivable).
+
+Run it as a process with ``python -m drivers_mock.whill`` (options: ``--help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from drivers_mock.cli_args import add_world_args, place_from_args
+from drivers_mock.geo import wrap_pi
+from drivers_mock.kinematics import SPEED_SETTING_MPS, V_MAX_MPS, DiffDrive, DriveLimits, command_to_wheels
+from drivers_mock.scene import WHILL_FOOTPRINT, Footprint, Scene
+from nodes.core import Core, Inputs, Out
+
+COMMAND_HOLD_S = 0.2  # the WHILL drops a drive command this long after it arrived
+ENCODER_UNIT_MPS = 0.004 / 3.6  # WHILL dataset 1 reports motor speed in 0.004 km/h
+STATE_PERIOD_NS = 50_000_000  # whill.state at 20 Hz
+POSE_PERIOD_NS = 20_000_000  # sim.pose at 50 Hz
+MAX_STEP_S = 0.05  # a late tick integrates at most this much (a stalled process does not jump)
+
+
+class MockWhill(Core):
+    name = "mock_whill"
+    inputs = {"cmd": "control.cmd", "manual": "control.manual"}
+    outputs = ("whill.state", "sim.pose")
+    rate_hz = 100.0
+
+    def __init__(self, scene: Scene | None, start_pose: tuple[float, float, float], *,
+                 limits: DriveLimits = DriveLimits(), footprint: Footprint = WHILL_FOOTPRINT,
+                 hold_s: float = COMMAND_HOLD_S, seed: int = 0, battery_pct: float = 95.0):
+        super().__init__()
+        self.scene = scene
+        self.footprint = footprint
+        self.hold_s = hold_s
+        self.drive = DiffDrive(*start_pose, limits=limits)
+        self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0x3111]))
+        self.battery = battery_pct
+        self.last_ns: int | None = None
+        self.t0_ns: int | None = None
+        self.next_state_ns = 0
+        self.next_pose_ns = 0
+        self.collision = False
+        self.off_road = False
+        self.applied = (0.0, 0.0, "none")
+
+    # -- for a safety driver or an evaluation: put the vehicle somewhere and stop it -------------------------------
+    def reset(self, x: float, y: float, yaw: float) -> None:
+        self.drive = DiffDrive(x, y, yaw, limits=self.drive.limits)
+        self.collision = False
+
+    def _command(self, inp: Inputs) -> tuple[float, float, str]:
+        """(steering, throttle, source) to apply now: manual while it is live, else cmd while live, else stop.
+        A command is live for ``hold_s`` after it arrived, if it was valid."""
+        for name in ("manual", "cmd"):
+            msg = inp.latest.get(name)
+            st = inp.status[name]
+            if msg is None or not st.valid or st.age_s is None or st.age_s > self.hold_s:
+                continue
+            return float(msg["steering"]), float(msg["throttle"]), name
+        return 0.0, 0.0, "none"
+
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        if self.t0_ns is None:
+            self.t0_ns = now_ns
+            self.next_state_ns = self.next_pose_ns = now_ns
+            self.collision = self.scene is not None and self.scene.collides(self.drive.x, self.drive.y,
+                                                                              self.drive.yaw, self.footprint)
+            self.off_road = self.scene is not None and self.scene.off_road(self.drive.x, self.drive.y,
+                                                                            self.drive.yaw, self.footprint)
+        dt = 0.0 if self.last_ns is None else min(MAX_STEP_S, max(0.0, (now_ns - self.last_ns) / 1e9))
+        self.last_ns = now_ns
+        steering, throttle, source = self._command(inp)
+        self.applied = (steering, throttle, source)
+        if dt > 0:
+            self._integrate(steering, throttle, dt)
+        out = []
+        if now_ns >= self.next_pose_ns:
+            self.next_pose_ns = _next_due(self.next_pose_ns, now_ns, POSE_PERIOD_NS)
+            out.append(self._pose_msg(now_ns))
+        if now_ns >= self.next_state_ns:
+            self.next_state_ns = _next_due(self.next_state_ns, now_ns, STATE_PERIOD_NS)
+            out.append(self._state_msg())
+        self.note = (f"{source}: steer {steering:+.2f} throttle {throttle:.2f}; v {self.drive.v:.2f} m/s"
+                     + ("; COLLISION" if self.collision else "") + ("; off road" if self.off_road else ""))
+        return out
+
+    def _integrate(self, steering: float, throttle: float, dt: float) -> None:
+        d = self.drive
+        lt, rt = command_to_wheels(steering, throttle, d.limits)
+        left, right = d.wheels_toward(lt, rt, dt)
+        v, omega = (left + right) / 2, (right - left) / d.limits.track_m
+        x, y, yaw = DiffDrive.advance(d.x, d.y, d.yaw, v, omega, dt)
+        blocked = self.scene is not None and self.scene.collides(x, y, yaw, self.footprint)
+        if blocked:
+            # something is in the way: the move is blocked and the wheels stall
+            contact = True
+            d.left = d.right = 0.0
+        else:
+            # touching (within 2 cm) counts as a collision too: the vehicle stands against the object
+            contact = self.scene is not None and self.scene.collides(x, y, yaw, self.footprint, margin=0.02)
+            d.x, d.y, d.yaw = x, y, yaw
+            d.left, d.right = left, right
+        if contact and not self.collision:
+            self.counters["collisions"] += 1
+        self.collision = contact
+        if blocked:
+            return
+        was_off = self.off_road
+        self.off_road = self.scene is not None and self.scene.off_road(x, y, yaw, self.footprint)
+        if self.off_road and not was_off:
+            self.counters["off_road"] += 1
+        self.battery = max(0.0, self.battery - dt * abs(v) * 0.002)  # ~0.2 % per 100 m
+
+    def _pose_msg(self, now_ns: int) -> Out:
+        d = self.drive
+        return Out("sim.pose", {
+            "x_m": d.x, "y_m": d.y, "yaw_rad": wrap_pi(d.yaw), "v_mps": d.v, "omega_radps": d.omega,
+            "collision": bool(self.collision), "off_road": bool(self.off_road),
+            "sim_time_ns": int(now_ns - (now_ns if self.t0_ns is None else self.t0_ns)),
+        })
+
+    def _state_msg(self) -> Out:
+        r = self.drive.limits.wheel_radius_m
+        # the encoders report speed in whole WHILL units, with a little jitter from the motor controller
+        q = [round((w + self.rng.normal(0, 0.3 * ENCODER_UNIT_MPS)) / ENCODER_UNIT_MPS) * ENCODER_UNIT_MPS / r
+             if w != 0.0 else 0.0 for w in (self.drive.left, self.drive.right)]
+        steering, throttle, source = self.applied
+        return Out("whill.state", {
+            "left_radps": q[0], "right_radps": q[1],
+            "applied_steering": min(1.0, max(-1.0, steering)), "applied_throttle": min(1.0, max(0.0, throttle)),
+            "applied_source": source, "power_on": True, "error_code": 0,
+            "battery_pct": round(self.battery, 2), "speed_mode": 4,
+        })
+
+
+def _next_due(due_ns: int, now_ns: int, period_ns: int) -> int:
+    """The first time on the grid due + k * period that is after now (late ticks skip, they do not bunch)."""
+    return due_ns + period_ns * ((now_ns - due_ns) // period_ns + 1)
+
+
+# -- process ---------------------------------------------------------------------------------------------------------
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    add_world_args(p, condition=False)
+    g = p.add_argument_group("mock WHILL")
+    g.add_argument("--no-collisions", action="store_true",
+                   help="drive through objects (the world is still used for off_road)")
+    g.add_argument("--command-hold-s", type=float, default=COMMAND_HOLD_S,
+                   help=f"how long a drive command is applied after it arrived (default {COMMAND_HOLD_S})")
+    g.add_argument("--max-speed", type=float, default=SPEED_SETTING_MPS,
+                   help=f"top-speed setting (the WHILL's speed profile), m/s: throttle 1 drives this fast (default "
+                        f"{SPEED_SETTING_MPS}, the paper's speed; at most {V_MAX_MPS})")
+
+
+def build(args: argparse.Namespace) -> MockWhill:
+    place = place_from_args(args)
+    if not 0.1 <= args.max_speed <= V_MAX_MPS:
+        raise ValueError(f"--max-speed must be between 0.1 and {V_MAX_MPS} m/s, got {args.max_speed}")
+    core = MockWhill(place.scene, place.start_pose, limits=DriveLimits(v_max=args.max_speed),
+                     hold_s=args.command_hold_s, seed=args.run_seed)
+    if args.no_collisions:
+        core.scene = _OffRoadOnly(place.scene)
+    return core
+
+
+class _OffRoadOnly:
+    """A scene that reports off-road ground but never a collision."""
+
+    def __init__(self, scene: Scene):
+        self._scene = scene
+
+    def collides(self, *a, **k) -> bool:
+        return False
+
+    def off_road(self, *a, **k) -> bool:
+        return self._scene.off_road(*a, **k)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.shell import node_main
+
+    return node_main(MockWhill.name, build, argv, add_args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,84 @@
+"""``deepipc world``: pictures of a simulated world for a person to look at.
+
+    deepipc world --out DIR [--world-seed N | --world FILE] [--route NAME] [--at-m M] [--run-seed N]
+
+writes into DIR:
+
+* ``map.png``: the town from above with its routes (route points as dots, the start circled), the train-val and
+  test regions marked, and below it the ground classes and objects in the Cityscapes palette with a legend;
+* ``frame.png``: what the camera sees at ``--at-m`` metres along the route, colour | depth | classes, one row
+  for noon and one for the evening;
+* ``world.json``: the world file itself, to read or edit (``--world`` takes an edited one back).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers_mock.cli_args import place_from, world_from_args
+from drivers_mock.lighting import CONDITIONS, lighting
+from drivers_mock.pictures import frame_row, world_map
+from drivers_mock.render import Renderer
+from drivers_mock.world import DEFAULT_WORLD_SEED, WorldError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for map.png, frame.png and world.json")
+    p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED,
+                   help=f"procedural town (default {DEFAULT_WORLD_SEED})")
+    p.add_argument("--world", metavar="FILE", default=None, help="a world file instead of --world-seed")
+    p.add_argument("--world-cache", metavar="DIR", default=None, help="cache of worlds and their grids")
+    p.add_argument("--route", default=None, help="route of the frame (default: the first train-val route)")
+    p.add_argument("--at-m", type=float, default=30.0, help="where along the route the frame is taken (m)")
+    p.add_argument("--run-seed", type=int, default=0, help="which run's parked cars and people to show")
+
+
+def pose_along(path: np.ndarray, s_m: float) -> tuple[float, float, float]:
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0], np.cumsum(seg)])
+    t = min(max(s_m, 0.0), s[-1] - 0.5)
+    x, y = np.interp(t, s, path[:, 0]), np.interp(t, s, path[:, 1])
+    x2, y2 = np.interp(t + 0.5, s, path[:, 0]), np.interp(t + 0.5, s, path[:, 1])
+    return float(x), float(y), math.atan2(y2 - y, x2 - x)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        world = world_from_args(args)
+        place = place_from(world, args.route, args.run_seed, cache_dir=args.world_cache)
+    except WorldError as e:
+        print(f"deepipc world: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = place.scene
+    world.save(out / "world.json")
+    aerial = scene.grid.colour(lighting("noon"), args.world_cache)
+    cv2.imwrite(str(out / "map.png"), world_map(scene, aerial))
+    pose = pose_along(place.route.path_xy, args.at_m)
+    rows = []
+    for cond in CONDITIONS:
+        r = Renderer(scene, lighting(cond, args.run_seed), seed=args.run_seed)
+        rows.append(frame_row(r.render(*pose), f"{cond} - {place.route.name} at {args.at_m:g} m"))
+    img = np.concatenate(rows, axis=0)
+    cv2.imwrite(str(out / "frame.png"), cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2),
+                                                   interpolation=cv2.INTER_AREA))
+    for name in ("map.png", "frame.png", "world.json"):
+        print(out / name)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="deepipc world", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
