@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -49,16 +50,16 @@ class Primitives:
     def __len__(self) -> int:
         return len(self.kind)
 
-    @property
+    @cached_property
     def radius(self) -> np.ndarray:
-        """Bounding circle radius of the footprint."""
+        """Bounding circle radius of the footprint (computed once: collision queries run every step)."""
         return np.where(self.kind == BOX, np.hypot(self.hl, self.hw), self.hl)
 
     @property
     def floating(self) -> np.ndarray:
         return self.z0 > 1e-6
 
-    @property
+    @cached_property
     def solid(self) -> np.ndarray:
         return self.z0 < VEHICLE_HEIGHT_M
 
@@ -82,8 +83,14 @@ class Primitives:
         idx = np.nonzero(near & self.solid)[0]
         if not len(idx):
             return hit
-        p = self.take(idx)
         ca, sa = math.cos(yaw), math.sin(yaw)
+        if len(idx) <= 8:  # the usual case (a few things nearby): plain floats beat numpy's per-call overhead
+            for i in idx.tolist():
+                hit[i] = _overlap_one(float(self.x[i]) - cx, float(self.y[i]) - cy, ca, sa, hl_r, hw_r,
+                                      int(self.kind[i]) == BOX, float(self.cos[i]), float(self.sin[i]),
+                                      float(self.hl[i]), float(self.hw[i]))
+            return hit
+        p = self.take(idx)
         box = p.kind == BOX
         # round ones: distance from the circle centre to the rectangle
         lx = (p.x - cx) * ca + (p.y - cy) * sa
@@ -97,11 +104,27 @@ class Primitives:
         return hit
 
 
+def _overlap_one(dx: float, dy: float, ca: float, sa: float, hl: float, hw: float, box: bool,
+                 pc: float, ps: float, phl: float, phw: float) -> bool:
+    """One primitive against the rectangle (same tests as the vectorised path): ``dx, dy`` = its centre minus
+    the rectangle's."""
+    if not box:
+        lx = dx * ca + dy * sa
+        ly = -dx * sa + dy * ca
+        return math.hypot(max(abs(lx) - hl, 0.0), max(abs(ly) - hw, 0.0)) <= phl
+    for ax, ay in ((ca, sa), (-sa, ca), (pc, ps), (-ps, pc)):
+        dist = abs(dx * ax + dy * ay)
+        ra = hl * abs(ca * ax + sa * ay) + hw * abs(-sa * ax + ca * ay)
+        rb = phl * abs(pc * ax + ps * ay) + phw * abs(-ps * ax + pc * ay)
+        if dist > ra + rb:
+            return False
+    return True
+
+
 def _sat(cx, cy, ca, sa, hl, hw, p: Primitives) -> np.ndarray:
     dxc, dyc = p.x - cx, p.y - cy
     ok = np.ones(len(p), bool)
-    axes = [(np.full(len(p), ca), np.full(len(p), sa)), (np.full(len(p), -sa), np.full(len(p), ca)),
-            (p.cos, p.sin), (-p.sin, p.cos)]
+    axes = [(ca, sa), (-sa, ca), (p.cos, p.sin), (-p.sin, p.cos)]  # scalars broadcast: no per-call arrays
     for ax, ay in axes:
         dist = np.abs(dxc * ax + dyc * ay)
         ra = hl * np.abs(ca * ax + sa * ay) + hw * np.abs(-sa * ax + ca * ay)

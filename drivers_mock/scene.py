@@ -127,10 +127,20 @@ class Scene:
         self.prims = Primitives.concat([self.static, compile_objects(self.placed)])
 
     # -- the vehicle in the world ------------------------------------------------------------------------------------
+    # Collision queries come every step from the plant, the expert and the safety driver, all near one place:
+    # they test a cached neighbourhood (the solid primitives within NEAR_RADIUS_M of a centre) instead of the
+    # whole town. The cache is refreshed when a query would reach outside it, so answers are exact.
+    NEAR_RADIUS_M = 12.0
+
     def collides(self, x: float, y: float, yaw: float, footprint: Footprint = WHILL_FOOTPRINT,
                  margin: float = 0.0) -> bool:
         cx, cy, a, hl, hw = footprint.rect(x, y, yaw)
-        return bool(self.prims.overlaps_rect(cx, cy, a, hl, hw, margin).any())
+        reach = math.hypot(hl + margin, hw + margin)
+        c = getattr(self, "_near_centre", None)
+        if c is None or math.hypot(cx - c[0], cy - c[1]) + reach > self.NEAR_RADIUS_M:
+            self._near_centre = (cx, cy)
+            self._near_prims = self.obstacles_near(cx, cy, self.NEAR_RADIUS_M)
+        return bool(self._near_prims.overlaps_rect(cx, cy, a, hl, hw, margin).any())
 
     def off_road(self, x: float, y: float, yaw: float, footprint: Footprint = WHILL_FOOTPRINT) -> bool:
         """True when any part of the outline stands on ground that is not road or sidewalk."""

@@ -85,8 +85,11 @@ class InputMonitor:
         """Messages per second over the window ending now; None until a full window has been observed."""
         if self.first_ns is None or now_ns - self.first_ns < self.window_ns:
             return None
-        n = sum(1 for t in self._times if now_ns - t <= self.window_ns)
-        return n / (self.window_ns / NS)
+        # arrival times are in order: skip the old ones at the left instead of scanning all (runs every step)
+        times, k = self._times, 0
+        while k < len(times) and now_ns - times[k] > self.window_ns:
+            k += 1
+        return (len(times) - k) / (self.window_ns / NS)
 
     def status(self, now_ns: int) -> InputStatus:
         s = self.spec
