@@ -45,8 +45,13 @@ class InferenceCore(Core):
     name = "inference"
     inputs = {"camera": "camera.rgbd", "route": "route.local", "whill": "whill.state"}
     outputs = ("plan.prediction",)
+    # Plans at 4 Hz on average, each made the moment a camera frame arrives (not on a free-running tick, which
+    # would add up to a camera period of waiting): a frame is used when it arrives no earlier than half a frame
+    # period before the next plan is due. The 4 Hz tick remains as a watchdog that counts stale cycles.
     rate_hz = 4.0
+    wake_on = ("camera",)
     grace_s = 10.0
+    EARLY_NS = 50_000_000
 
     def __init__(self, predictor, *, model_name: str, timer: Callable[[], float] = time.perf_counter,
                  publish_images: bool = True):
@@ -56,17 +61,26 @@ class InferenceCore(Core):
         self.timer = timer  # measures compute time only; never changes behaviour
         self.publish_images = publish_images
         self.last_camera_seq: tuple[int, int] | None = None
+        self.next_due_ns: int | None = None
+        self.last_skip_ns: int | None = None
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        period = int(1e9 / self.rate_hz)
         bad = inp.failures("camera", "route", "whill")
         if bad:
-            self.counters["skipped_stale"] += 1
+            if self.last_skip_ns is None or now_ns - self.last_skip_ns >= period - self.EARLY_NS:
+                self.counters["skipped_stale"] += 1  # counted once per cycle, not per frame
+                self.last_skip_ns = now_ns
             self.note = "skipping: " + "; ".join(bad)
             return []
         cam, route, whill = inp.latest["camera"], inp.latest["route"], inp.latest["whill"]
         if (cam.gen, cam.seq) == self.last_camera_seq:
             self.counters["skipped_no_new_frame"] += 1
             return []
+        if self.next_due_ns is not None and now_ns < self.next_due_ns - self.EARLY_NS:
+            return []  # too early for the next plan: wait for a later frame
+        self.next_due_ns = self.next_due_ns + period if (
+            self.next_due_ns is not None and now_ns - self.next_due_ns < period) else now_ns + period
         self.last_camera_seq = (cam.gen, cam.seq)
         from deepipc.geometry import CameraIntrinsics
         from deepipc.observation import Observation

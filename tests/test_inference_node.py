@@ -110,3 +110,25 @@ def test_block_max_keeps_sparse_points():
     bev[255, 300] = 14
     small = block_max(bev)
     assert small.shape == (128, 256) and small.max() == 14
+
+
+def test_plans_at_4_hz_on_average_each_on_a_fresh_frame(predictor):
+    core = InferenceCore(predictor, model_name="untrained-tiny")
+    r = CoreRunner(core, start_ns=0)
+    plans, frames = [], []
+    ms = 1_000_000
+    for t in range(S, 5 * S + 1, 50 * ms):  # 50 ms steps: whill at 20 Hz, camera and route at 10 Hz
+        r.receive("whill", *encode("WhillState", example("WhillState")[0], seq=t, stamp_ns=t, source="w", gen=1), t)
+        woke = False
+        if (t // ms) % 100 == 0:
+            _feed(r, t, whill=False, seq=t // (100 * ms))
+            frames.append(t)
+            woke = True
+        tick = (t // ms) % 250 == 0
+        if woke or tick:
+            if r.step(t):
+                plans.append(t)
+    gaps = np.diff(plans) / ms
+    assert 15 <= len(plans) <= 17  # ~4 Hz over 4 s
+    assert set(plans) <= set(frames)  # every plan was made as a frame arrived
+    assert set(np.round(gaps).astype(int)) <= {200, 300}  # 200/300 ms apart: 4 Hz on average
