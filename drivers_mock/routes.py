@@ -20,7 +20,10 @@ import numpy as np
 ROUTE_POINT_SPACING_M = 12.0
 LEFT_TURN_RADIUS_M = 3.0
 RIGHT_TURN_RADIUS_M = 5.0
-LENGTH_RANGE_M = (200.0, 380.0)
+LENGTH_RANGE_M = (200.0, 380.0)  # train-val routes (the paper's train-val drives average ~200 s at 1.25 m/s)
+# Test routes are shorter: the paper's test drives average ~130 s; ours are ~80-110 s at 1.25 m/s, so that
+# `deploy/run_all.sh --duration 120` drives one to the end and the online test (36 drives) stays affordable.
+TEST_LENGTH_RANGE_M = (100.0, 140.0)
 PATH_STEP_M = 1.0
 
 
@@ -143,13 +146,17 @@ def _walk(net, rng, target_len):
         length += L
 
 
-def plan_routes(net, count: int, rng: np.random.Generator, max_tries: int = 5000) -> list[PlannedRoute]:
+def plan_routes(net, count: int, rng: np.random.Generator, max_tries: int = 5000,
+                length_range_m: tuple[float, float] = LENGTH_RANGE_M) -> list[PlannedRoute]:
     routes: list[PlannedRoute] = []
     edge_sets: list[set] = []
     for _ in range(max_tries):
         if len(routes) == count:
             break
-        w = _walk(net, rng, float(rng.uniform(LENGTH_RANGE_M[0] + 10, LENGTH_RANGE_M[1] - 30)))
+        lo, hi = length_range_m
+        # the length aimed at (the walk ends within a street of it); train-val keeps its original draw
+        aim = (lo + 10, hi - 30) if length_range_m == LENGTH_RANGE_M else (lo + 5, hi - 10)
+        w = _walk(net, rng, float(rng.uniform(*aim)))
         if w is None:
             continue
         nodes, f0, f_end = w
@@ -159,7 +166,7 @@ def plan_routes(net, count: int, rng: np.random.Generator, max_tries: int = 5000
             continue
         path = round_corners(corners, real_turns)
         length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
-        if not LENGTH_RANGE_M[0] <= length <= LENGTH_RANGE_M[1]:
+        if not lo <= length <= hi:
             continue
         es = {(a, b) if a <= b else (b, a) for a, b in zip(nodes[:-1], nodes[1:])}
         if any(len(es & o) / len(es | o) > 0.5 for o in edge_sets):

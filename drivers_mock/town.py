@@ -24,10 +24,10 @@ import numpy as np
 from drivers_mock import materials as MAT
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.primitives import compile_objects
-from drivers_mock.routes import plan_routes
+from drivers_mock.routes import LENGTH_RANGE_M, TEST_LENGTH_RANGE_M, plan_routes
 from drivers_mock.world import FORMAT, VERSION
 
-GENERATOR_VERSION = "t2"
+GENERATOR_VERSION = "t3"  # t3: shorter test routes
 
 # World (0, 0) lies just south-west of Toyohashi University of Technology, where the paper's data were recorded.
 ORIGIN = {"lat_deg": 34.6995, "lon_deg": 137.4050, "alt_m": 32.0}
@@ -170,7 +170,8 @@ class TownBuilder:
         routes = []
         origin = GeoOrigin(**ORIGIN)
         for net in self.networks:
-            for r in plan_routes(net, ROUTES_PER_REGION[net.name], self.rng):
+            lengths = TEST_LENGTH_RANGE_M if net.name == "test" else LENGTH_RANGE_M
+            for r in plan_routes(net, ROUTES_PER_REGION[net.name], self.rng, length_range_m=lengths):
                 latlon = origin.to_latlon(r.points)
                 routes.append({
                     "name": r.name, "region": net.name,

@@ -46,7 +46,8 @@ def test_route_points_are_about_12_m_apart_and_routes_a_few_hundred_metres(world
         assert np.all(gaps <= 12.6), name
         assert np.median(gaps) > 11.4, name  # chords across corners are a little shorter than 12 m of path
         assert np.all(gaps > 8.0), name
-        assert 200 <= r.length_m <= 380, (name, r.length_m)
+        lo, hi = (100, 140) if r.region == "test" else (200, 380)
+        assert lo <= r.length_m <= hi, (name, r.length_m)
 
 
 def _turns(path: np.ndarray) -> list[str]:
