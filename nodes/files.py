@@ -16,6 +16,7 @@ def write_json_atomic(path: Path, obj) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(obj, f, indent=1)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a summary is for everyone to read
         os.replace(tmp, path)
     except BaseException:
         try:

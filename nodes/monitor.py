@@ -81,8 +81,11 @@ def compose_frame(rgb_bgr: np.ndarray | None, seg: np.ndarray | None, bev: np.nd
         panels.append(np.zeros((PANEL_H, PANEL_H * 2, 3), np.uint8))
     frame = np.concatenate(panels, axis=1)
     if text:
-        cv2.putText(frame, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(frame, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        # A dark band behind the caption (an outline drawn with a thicker stroke would not line up: OpenCV's glyph
+        # advance grows with the thickness).
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        frame[: th + 8, : min(frame.shape[1], tw + 10)] //= 3
+        cv2.putText(frame, text, (5, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
     return frame
 
 
@@ -103,6 +106,7 @@ class DriveMonitorCore(Core):
         self.frames_for_video: list[np.ndarray] = []
         self.strip_pool: list[tuple[int, np.ndarray]] = []  # (tick, frame), thinned as it grows
         self.strip_stride = 1
+        self.frames_seen = 0
         self.ticks = 0
         self.first_ns: int | None = None
         self.last_ns: int | None = None
@@ -160,9 +164,14 @@ class DriveMonitorCore(Core):
         frame = compose_frame(rgb, seg, bev, wps, rps, text)
         if self.writer is not None:
             self.writer(frame)
-        self.strip_pool.append((self.ticks, frame))
-        if len(self.strip_pool) > 8 * STRIP_FRAMES:  # keep memory bounded on long runs: drop every other frame
-            self.strip_pool = self.strip_pool[::2]
+        # Keep every ``strip_stride``-th frame; when the pool is full, drop every other one and double the stride,
+        # so the kept frames stay evenly spread over the whole drive in bounded memory.
+        self.frames_seen += 1
+        if (self.frames_seen - 1) % self.strip_stride == 0:
+            self.strip_pool.append((self.ticks, frame))
+            if len(self.strip_pool) > 8 * STRIP_FRAMES:
+                self.strip_pool = self.strip_pool[::2]
+                self.strip_stride *= 2
 
     def progress_line(self) -> str:
         r = self.route or {}

@@ -64,3 +64,16 @@ def test_summary_counts_distance_and_collision_events_and_writes_files(tmp_path)
     assert strip is not None and strip.shape[0] == 6 * 180
     cap = cv2.VideoCapture(str(tmp_path / "drive.mp4"))
     assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 13
+
+
+def test_strip_frames_spread_over_the_whole_drive():
+    core = DriveMonitorCore(video=False)
+    r = CoreRunner(core, start_ns=0)
+    cam, arrays = example("RGBD", height=36, width=64)
+    for i in range(500):
+        t = i * S // 4
+        r.receive("camera", *encode("RGBD", cam, arrays, seq=i, stamp_ns=t, source="t", gen=1), t)
+        r.step(t)
+    ticks = [tick for tick, _ in core.strip_pool]
+    assert len(ticks) <= 48 and ticks[0] == 1 and ticks[-1] > 400  # the first frame and late ones are kept
+    assert max(np.diff(ticks)) <= 2 * min(np.diff(ticks))  # evenly spread
