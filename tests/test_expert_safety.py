@@ -122,3 +122,29 @@ def test_safety_driver_keeps_a_drifting_vehicle_on_the_road_and_hands_back(world
     assert safety.interventions >= 2  # it handed back, the drift came back, it took over again
     travelled = np.linalg.norm(np.diff(np.array(safe.poses), axis=0), axis=1).sum()
     assert travelled > 10.0  # not merely parked
+
+
+def test_the_expert_drive_in_lockstep_completes_a_test_route_faster_than_real_time(world):
+    """The cores of `deploy/run_all.sh --driver expert` (all four mocks, localization, expert, monitor) in one
+    process on the simulated clock."""
+    import time
+
+    from nodes.localization import LocalizationCore, Route as LocalRoute
+    from nodes.monitor import DriveMonitorCore
+
+    name = world.route_names("test")[0]
+    sim = build_sim(world, route=name, run_seed=0)
+    ls = Lockstep()
+    for core in sim.cores:
+        ls.add(core)
+    ls.add(LocalizationCore(LocalRoute(name, sim.route.latlon)))
+    ex = ExpertCore(sim.route, sim.scene)
+    ls.add(ex)
+    mon = DriveMonitorCore(driver="expert", video=False)
+    ls.add(mon)
+    t0 = time.perf_counter()
+    end = ls.run_until(int(300 * S), stop=lambda: bool(mon.route and mon.route["arrived"]))
+    wall = time.perf_counter() - t0
+    s = mon.summary()
+    assert s["completed"] and s["collisions"] == 0 and s["off_road_events"] == 0, s
+    assert wall < end / S, f"{wall:.1f} s of wall time for {end / S:.1f} s of driving"
