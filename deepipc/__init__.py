@@ -1,0 +1,12 @@
+"""DeepIPC model library: the network and all its math. Never imports Zenoh.
+
+Modules (import what you need; this package imports nothing itself, so numpy-only users such as the localization
+node do not pay for torch):
+
+- numpy only: ``config`` (presets ``paper``/``lite``/``tiny``), ``classes`` (20 classes, palette), ``geometry``
+  (crop/resize, depth -> point cloud, invalid-depth codes), ``geodesy`` (eqs. 2-4), ``route`` (route-point
+  switching), ``control`` (PID agents, Algorithm 1, Algorithm 2), ``observation`` (raw observation, preprocessing)
+- torch: ``efficientnet`` (torchvision-compatible EfficientNet), ``unet`` (decoder), ``bev`` (BEV projection),
+  ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``, ``synthetic``
+- inference: ``inference`` (``Predictor``, ``Prediction``), ``backends`` (eager, ONNX Runtime, OpenVINO)
+"""

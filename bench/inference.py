@@ -1,0 +1,176 @@
+"""Latency of the DeepIPC inference API, eager PyTorch vs the fast backend, in one run.
+
+    .venv/bin/python bench/inference.py                       # paper and lite, 30 timed calls each
+    .venv/bin/python bench/inference.py --configs paper --repeats 50 --json
+    .venv/bin/python bench/inference.py --checkpoint runs/best.pt   # a trained model instead of random weights
+
+What is timed: ``Predictor.__call__`` on a raw synthetic 720x1280 observation (centre crop + nearest resize, depth
+back-projection, the network including argmax and BEV projection, and Algorithm 1), wall clock, batch 1. Eager and
+fast calls alternate, so both see the same machine load; medians are reported because this 2-core machine is
+shared and noisy.
+
+Without a checkpoint the model is randomly initialised (seeded). Deviation = max over the observations of
+|fast - eager| for waypoints (m) and the MLP commands, and the fraction of pixels whose predicted class differs.
+Read the deviations of a random model with care: a fresh model's BatchNorm layers are identities, its GRU
+saturates and its waypoints hardly depend on the image, so bf16 errors in perception barely reach them (a lower
+bound); ``--calibrate-bn`` sets BN statistics from synthetic frames, which makes the random model sensitive, indeed
+chaotic (its segmentation logits have no margins), so its deviations are an upper bound. Only ``--checkpoint`` with
+a trained model measures what a vehicle would see.
+
+FLOPs are counted from the conv/linear/GRU layers (``deepipc.flops``); "achieved GFLOP/s" divides them by the
+median end-to-end latency, so it includes preprocessing and control. With ``--json`` the last line is one JSON
+object: {"paper": {"params", "eager_ms", "fast_ms", "fast_backend", "wp_dev_m", "gflops", ...}, "lite": {...}}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deepipc.backends import resolve_backend_name  # noqa: E402
+from deepipc.checkpoint import load_checkpoint  # noqa: E402
+from deepipc.config import get_config  # noqa: E402
+from deepipc.flops import count_flops  # noqa: E402
+from deepipc.inference import Predictor  # noqa: E402
+from deepipc.model import DeepIPC, count_parameters  # noqa: E402
+from deepipc.synthetic import calibrate_batchnorm, synthetic_observation  # noqa: E402
+
+
+def timed_call(predictor, obs) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    pred = predictor(obs)
+    return (time.perf_counter() - t0) * 1e3, pred
+
+
+def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, threads: int | None,
+                 cache_dir: str | None, precision: str | None) -> dict:
+    cfg = model.config
+    observations = [synthetic_observation(seed=100 + i) for i in range(num_obs)]
+    common = dict(num_threads=threads, cache_dir=cache_dir)
+    t0 = time.perf_counter()
+    eager = Predictor(model, "eager", **common)
+    t1 = time.perf_counter()
+    fast = Predictor(model, fast_backend, precision=precision, **common)
+    t2 = time.perf_counter()
+
+    # Deviation: same observation sequence, fresh PID state on both.
+    eager.reset()
+    fast.reset()
+    wp_dev = st_dev = th_dev = final_st_dev = final_th_dev = seg_diff = wp_scale = 0.0
+    for obs in observations:
+        e, f = eager(obs), fast(obs)
+        wp_dev = max(wp_dev, float(np.abs(e.waypoints - f.waypoints).max()))
+        wp_scale = max(wp_scale, float(np.abs(e.waypoints).max()))
+        st_dev = max(st_dev, abs(e.mlp_steering - f.mlp_steering))
+        th_dev = max(th_dev, abs(e.mlp_throttle - f.mlp_throttle))
+        final_st_dev = max(final_st_dev, abs(e.steering - f.steering))
+        final_th_dev = max(final_th_dev, abs(e.throttle - f.throttle))
+        seg_diff = max(seg_diff, float(np.mean(e.seg_class_map != f.seg_class_map)))
+
+    # Latency: alternate eager and fast on the same observations.
+    eager_ms, fast_ms, fast_parts = [], [], []
+    for i in range(repeats):
+        obs = observations[i % num_obs]
+        ms, _ = timed_call(eager, obs)
+        eager_ms.append(ms)
+        ms, pred = timed_call(fast, obs)
+        fast_ms.append(ms)
+        fast_parts.append(pred.timing)
+
+    flops = count_flops(model)["total"]
+    e_med, f_med = statistics.median(eager_ms), statistics.median(fast_ms)
+    return {
+        "params": count_parameters(model),
+        "input": f"{cfg.input_height}x{cfg.input_width}",
+        "eager_ms": round(e_med, 2),
+        "fast_ms": round(f_med, 2),
+        "fast_backend": f"{fast.backend.name}-{fast.backend.precision}",
+        "speedup": round(e_med / f_med, 2),
+        "wp_dev_m": float(f"{wp_dev:.3g}"),
+        "wp_max_abs_m": float(f"{wp_scale:.3g}"),
+        "mlp_steering_dev": float(f"{st_dev:.3g}"),
+        "mlp_throttle_dev": float(f"{th_dev:.3g}"),
+        "final_steering_dev": float(f"{final_st_dev:.3g}"),
+        "final_throttle_dev": float(f"{final_th_dev:.3g}"),
+        "seg_pixels_differing": float(f"{seg_diff:.3g}"),
+        "gflops": round(flops / 1e9, 3),
+        "eager_gflops_per_s": round(flops / 1e9 / (e_med / 1e3), 1),
+        "fast_gflops_per_s": round(flops / 1e9 / (f_med / 1e3), 1),
+        "eager_p90_ms": round(float(np.percentile(eager_ms, 90)), 2),
+        "fast_p90_ms": round(float(np.percentile(fast_ms, 90)), 2),
+        "eager_min_ms": round(min(eager_ms), 2),
+        "fast_min_ms": round(min(fast_ms), 2),
+        "fast_preprocess_ms": round(statistics.median(t.preprocess_ms for t in fast_parts), 2),
+        "fast_network_ms": round(statistics.median(t.network_ms for t in fast_parts), 2),
+        "fast_control_ms": round(statistics.median(t.control_ms for t in fast_parts), 3),
+        "setup_s": {"eager": round(t1 - t0, 1), "fast": round(t2 - t1, 1)},
+        "repeats": repeats,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--configs", default="paper,lite", help="comma-separated presets (default paper,lite)")
+    parser.add_argument("--repeats", type=int, default=30, help="timed calls per backend and config (default 30)")
+    parser.add_argument("--observations", type=int, default=4, help="distinct synthetic observations (default 4)")
+    parser.add_argument("--fast-backend", default="fast",
+                        help="openvino, onnxruntime or fast (= openvino if installed) (default fast)")
+    parser.add_argument("--precision", default=None, help="fast backend precision: bf16 or fp32 (default: best)")
+    parser.add_argument("--threads", type=int, default=None, help="backend threads (default: all cores)")
+    parser.add_argument("--checkpoint", default=None, help="bench this checkpoint instead of random weights")
+    parser.add_argument("--calibrate-bn", action="store_true",
+                        help="set a random model's BN statistics from synthetic frames (see above)")
+    parser.add_argument("--cache-dir", default=None, help="ONNX cache (default $DEEPIPC_CACHE_DIR or ~/.cache/deepipc)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    args = parser.parse_args(argv)
+
+    fast_backend = resolve_backend_name(args.fast_backend)
+    if fast_backend == "eager":
+        parser.error("--fast-backend must not be eager")
+    results = {}
+    if args.checkpoint:
+        models = {"checkpoint": load_checkpoint(args.checkpoint).model}
+    else:
+        models = {}
+        for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
+            torch.manual_seed(args.seed)
+            model = DeepIPC(get_config(name))
+            if args.calibrate_bn:
+                calibrate_batchnorm(model, seed=args.seed)
+            models[name] = model.eval()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; fast backend {fast_backend}; "
+          f"{args.repeats} timed calls per backend, alternating")
+    for name, model in models.items():
+        r = bench_config(model, fast_backend, args.repeats, args.observations, args.threads, args.cache_dir,
+                         args.precision)
+        results[model.config.name if name == "checkpoint" else name] = r
+        print(f"\n[{name}] {r['params']:,} params, input {r['input']}, {r['gflops']} GFLOP/frame")
+        print(f"  eager          median {r['eager_ms']:8.2f} ms  p90 {r['eager_p90_ms']:8.2f}  "
+              f"min {r['eager_min_ms']:8.2f}  {r['eager_gflops_per_s']:6.1f} GFLOP/s")
+        print(f"  {r['fast_backend']:<14} median {r['fast_ms']:8.2f} ms  p90 {r['fast_p90_ms']:8.2f}  "
+              f"min {r['fast_min_ms']:8.2f}  "
+              f"{r['fast_gflops_per_s']:6.1f} GFLOP/s  (preprocess {r['fast_preprocess_ms']} ms, "
+              f"network {r['fast_network_ms']} ms, control {r['fast_control_ms']} ms)")
+        print(f"  speedup {r['speedup']}x; deviation vs eager: waypoints {r['wp_dev_m']:.2e} m "
+              f"(largest waypoint coordinate {r['wp_max_abs_m']:.3g} m), "
+              f"MLP steering {r['mlp_steering_dev']:.2e}, throttle {r['mlp_throttle_dev']:.2e}, final steering "
+              f"{r['final_steering_dev']:.2e}, throttle {r['final_throttle_dev']:.2e}, "
+              f"seg pixels differing {100 * r['seg_pixels_differing']:.3f} %")
+        print(f"  setup: eager {r['setup_s']['eager']} s, fast {r['setup_s']['fast']} s (export/compile, warm-up)")
+    if args.json:
+        print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

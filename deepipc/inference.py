@@ -1,0 +1,234 @@
+"""One call from a raw observation to driving commands: the API the inference node uses.
+
+    from deepipc.inference import Predictor
+    from deepipc.observation import Observation
+
+    predictor = Predictor.load("runs/best.pt", backend="fast")   # or "eager", "onnxruntime", "openvino"
+    prediction = predictor(Observation(rgb=frame, depth=depth, intrinsics=K, route_points=rp, wheel_speeds=ws))
+    prediction.steering, prediction.throttle, prediction.waypoints
+
+A :class:`Predictor` holds the network (behind a backend), the preprocessing for its config, and the stateful
+controller of Algorithm 1 (the PID histories persist across calls; :meth:`Predictor.reset` clears them, e.g. when
+the camera generation changes). It is not thread-safe: use one per inference loop.
+
+Threads: on a computer shared with other busy processes (a vehicle runs drivers and nodes beside inference), give
+the eager backend fewer threads than cores (``num_threads``): torch's OpenMP threads spin-wait for each other, and
+with both cores of this machine busy, lite took ~430 ms per frame with 2 threads against ~59 ms with 1. OpenVINO
+did not show the effect (~22 ms on the same loaded machine).
+
+``Predictor.untrained(config)`` builds a randomly initialised predictor for pipeline smoke runs; every
+:class:`Prediction` it returns has ``untrained=True`` and a ``warning`` string, so nothing downstream can mistake
+it for a real model.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .backends import EagerBackend, InferenceBackend, RawOutputs, create_backend
+from .bev import BEVProjection
+from .checkpoint import TrainingMetadata, load_checkpoint
+from .config import DeepIPCConfig, get_config
+from .control import ControlConfig, ControlDecision, DeepIPCController, PolicyWeights
+from .model import DeepIPC
+from .observation import FramePreprocessor, NetworkInputs, Observation
+
+log = logging.getLogger(__name__)
+
+UNTRAINED_WARNING = "UNTRAINED MODEL: randomly initialised weights, outputs are meaningless; never drive with them"
+
+
+@dataclass(frozen=True)
+class Timing:
+    preprocess_ms: float
+    network_ms: float
+    control_ms: float
+    total_ms: float
+
+
+@dataclass
+class Prediction:
+    """Everything one step produced. Arrays are owned copies.
+
+    ``waypoints``: (N, 2) metres, local frame (x right, y forward), positions +1/+2/+3 s ahead.
+    ``steering`` (positive = left) and ``throttle``: the final commands of Algorithm 1; ``control`` has the
+    intermediate values (both agents, branch taken, aim point, speeds)."""
+
+    seg_class_map: np.ndarray  # (H, W) uint8 class per pixel of the network input
+    waypoints: np.ndarray
+    mlp_steering: float
+    mlp_throttle: float
+    pid_steering: float
+    pid_throttle: float
+    steering: float
+    throttle: float
+    control: ControlDecision
+    timing: Timing
+    backend: str
+    precision: str
+    config_name: str
+    untrained: bool
+    warning: str | None = None
+    # For the lazily computed BEV map.
+    _point_cloud: np.ndarray | None = field(default=None, repr=False)
+    _bev_projection: BEVProjection | None = field(default=None, repr=False)
+
+    @cached_property
+    def bev_occupancy(self) -> np.ndarray:
+        """(C, Hb, Wb) bool: class c seen in cell (row, col). Recomputed from the class map and point cloud with
+        the network's own projection (the same code as inside the graph), on first access only."""
+        if self._point_cloud is None or self._bev_projection is None:
+            raise ValueError("this prediction carries no point cloud to build the BEV map from")
+        with torch.inference_mode():
+            bev = self._bev_projection(torch.from_numpy(self.seg_class_map.astype(np.int64))[None],
+                                       torch.from_numpy(self._point_cloud).permute(0, 3, 1, 2))
+        return bev[0].numpy() > 0.5
+
+    @cached_property
+    def bev_class_map(self) -> np.ndarray:
+        """(Hb, Wb) int16 for display: the highest class index seen in each cell, -1 where no point fell.
+        (A cell can hold several classes; :attr:`bev_occupancy` has them all.)"""
+        occ = self.bev_occupancy
+        num_classes = occ.shape[0]
+        # argmax over the reversed class axis finds the highest class present.
+        highest = num_classes - 1 - np.argmax(occ[::-1], axis=0)
+        return np.where(occ.any(axis=0), highest, -1).astype(np.int16)
+
+
+@dataclass(frozen=True)
+class BackendDeviation:
+    """Largest |backend - eager| over a set of observations (network outputs only, no PID state)."""
+
+    backend: str
+    precision: str
+    frames: int
+    waypoints_m: float
+    mlp_steering: float
+    mlp_throttle: float
+    seg_pixel_fraction: float  # fraction of pixels whose class differs (worst frame)
+
+    def within(self, waypoints_m: float, controls: float, seg_pixel_fraction: float = 1.0) -> bool:
+        return (self.waypoints_m <= waypoints_m and max(self.mlp_steering, self.mlp_throttle) <= controls
+                and self.seg_pixel_fraction <= seg_pixel_fraction)
+
+
+class Predictor:
+    def __init__(self, model: DeepIPC, backend: str = "eager", *, control_config: ControlConfig | None = None,
+                 policy_weights: PolicyWeights | None = None, untrained: bool = False,
+                 cache_dir: str | os.PathLike | None = None, num_threads: int | None = None,
+                 precision: str | None = None, warmup_runs: int = 3, source: str | None = None,
+                 metadata: TrainingMetadata | None = None, policy_weights_origin: str | None = None) -> None:
+        """Prefer :meth:`load` or :meth:`untrained`. ``backend``: 'eager' (reference), 'onnxruntime',
+        'openvino' or 'fast' (OpenVINO if installed, else ONNX Runtime). ``num_threads`` limits the backend's
+        threads (for 'eager' it sets torch's global thread count). ``precision``: 'bf16' or 'fp32' for OpenVINO
+        (default bf16 where the CPU supports it)."""
+        if num_threads and backend == "eager":
+            torch.set_num_threads(int(num_threads))
+        self.model = model.eval()
+        self.config: DeepIPCConfig = model.config
+        self.untrained_weights = untrained
+        self.source = source
+        self.metadata = metadata or TrainingMetadata()
+        self.policy_weights_origin = policy_weights_origin or ("caller" if policy_weights else "default 0.5")
+        self.preprocessor = FramePreprocessor(self.config)
+        self.controller = DeepIPCController(control_config, policy_weights)
+        self.backend: InferenceBackend = create_backend(backend, self.model, cache_dir=cache_dir,
+                                                        num_threads=num_threads, precision=precision,
+                                                        warmup_runs=warmup_runs)
+        self._bev_projection = BEVProjection(self.config.num_classes, self.config.bev_height, self.config.bev_width,
+                                             self.config.bev_lateral_range_m, self.config.bev_forward_range_m)
+        if untrained:
+            log.warning("%s (config %r, backend %s)", UNTRAINED_WARNING, self.config.name, self.backend.name)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, backend: str = "eager", *, expected_config: DeepIPCConfig | None = None,
+             control_config: ControlConfig | None = None, policy_weights: PolicyWeights | None = None,
+             **kwargs) -> "Predictor":
+        """Load a checkpoint (see :mod:`deepipc.checkpoint`; errors name what is wrong). The policy betas come from
+        ``policy_weights`` if given, else from the checkpoint's metadata (stored betas or MGN loss weights), else
+        0.5."""
+        ckpt = load_checkpoint(path, expected_config=expected_config)
+        weights, origin = (policy_weights, "caller") if policy_weights is not None else \
+            ckpt.metadata.resolved_policy_weights()
+        log.info("loaded %s (config %r, epoch %s); policy betas from %s: %s", path, ckpt.config.name,
+                 ckpt.metadata.epoch, origin, weights)
+        return cls(ckpt.model, backend, control_config=control_config, policy_weights=weights,
+                   source=str(Path(path)), metadata=ckpt.metadata, policy_weights_origin=origin, **kwargs)
+
+    @classmethod
+    def untrained(cls, config: str | DeepIPCConfig = "tiny", backend: str = "eager", *, seed: int = 0,
+                  **kwargs) -> "Predictor":
+        """A randomly initialised predictor (seeded) for smoke runs; its predictions are flagged untrained."""
+        config = get_config(config) if isinstance(config, str) else config
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            model = DeepIPC(config)
+        return cls(model, backend, untrained=True, source=f"untrained(seed={seed})", **kwargs)
+
+    @property
+    def policy_weights(self) -> PolicyWeights:
+        return self.controller.weights
+
+    def reset(self) -> None:
+        """Clear the PID histories (new route, source swap, or after the vehicle was driven by someone else)."""
+        self.controller.reset()
+
+    def run_network(self, inputs: NetworkInputs) -> RawOutputs:
+        return self.backend.run(inputs)
+
+    def compare_with_eager(self, observations) -> BackendDeviation:
+        """Run this predictor's backend and the eager reference on ``observations`` and report the worst
+        deviation. Use it at startup (e.g. on a few recorded frames) to check a fast backend on *your* weights:
+        bf16 error depends on the weights, so no fixed tolerance holds for every model."""
+        reference = self.backend if isinstance(self.backend, EagerBackend) else EagerBackend(self.model)
+        wp = st = th = seg = 0.0
+        frames = 0
+        for obs in observations:
+            inputs = self.preprocessor(obs)
+            mine, ref = self.backend.run(inputs), reference.run(inputs)
+            wp = max(wp, float(np.abs(mine.waypoints - ref.waypoints).max()))
+            st = max(st, abs(mine.mlp_steering - ref.mlp_steering))
+            th = max(th, abs(mine.mlp_throttle - ref.mlp_throttle))
+            seg = max(seg, float(np.mean(mine.seg_class != ref.seg_class)))
+            frames += 1
+        if not frames:
+            raise ValueError("compare_with_eager needs at least one observation")
+        return BackendDeviation(self.backend.name, self.backend.precision, frames, wp, st, th, seg)
+
+    def __call__(self, obs: Observation) -> Prediction:
+        t0 = time.perf_counter()
+        inputs = self.preprocessor(obs)
+        t1 = time.perf_counter()
+        raw = self.backend.run(inputs)
+        t2 = time.perf_counter()
+        decision = self.controller.step(raw.waypoints, raw.mlp_steering, raw.mlp_throttle,
+                                        inputs.wheel_speeds[0])
+        t3 = time.perf_counter()
+        return Prediction(
+            seg_class_map=raw.seg_class,
+            waypoints=raw.waypoints.astype(np.float64),
+            mlp_steering=decision.mlp_steering,
+            mlp_throttle=decision.mlp_throttle,
+            pid_steering=decision.pid_steering,
+            pid_throttle=decision.pid_throttle,
+            steering=decision.steering,
+            throttle=decision.throttle,
+            control=decision,
+            timing=Timing(preprocess_ms=(t1 - t0) * 1e3, network_ms=(t2 - t1) * 1e3, control_ms=(t3 - t2) * 1e3,
+                          total_ms=(t3 - t0) * 1e3),
+            backend=self.backend.name,
+            precision=self.backend.precision,
+            config_name=self.config.name,
+            untrained=self.untrained_weights,
+            warning=UNTRAINED_WARNING if self.untrained_weights else None,
+            _point_cloud=inputs.point_cloud,
+            _bev_projection=self._bev_projection,
+        )
