@@ -131,6 +131,17 @@ class PathFollower:
                 return off, False
         return self.offset, True
 
+    def lane_pose_near(self, x: float, y: float, ahead_m: float = 1.0) -> tuple[float, float, float]:
+        """A pose on the lane centre near (x, y), a little ahead, facing along the route, free of obstacles when
+        one can be found within 10 m (where a person would put the vehicle back)."""
+        i = int(np.argmin(np.hypot(self.path[:, 0] - x, self.path[:, 1] - y)))
+        for extra in np.arange(0.0, 10.0, 0.5):
+            p, yaw = self._point_at(float(self.s[i]) + ahead_m + extra, 0.0)
+            if self.scene is None or not self.scene.collides(p[0], p[1], yaw, margin=0.2):
+                return float(p[0]), float(p[1]), yaw
+        p, yaw = self._point_at(float(self.s[i]) + ahead_m, 0.0)
+        return float(p[0]), float(p[1]), yaw
+
     def command(self, x: float, y: float, yaw: float, speed_scale: float = 1.0) -> Command:
         i = self._nearest(x, y)
         # arc length of the projection onto the segment at i

@@ -35,12 +35,13 @@ class SafetyOptions:
     handback_heading_rad: float = math.radians(20)
     takeover_speed_scale: float = 0.6
     clearance_m: float = 0.05
+    stuck_s: float = 2.0  # boxed in this long: the vehicle is put back onto the lane
 
 
 class SafetyDriverCore(Core):
     name = "safety"
     inputs = {"pose": "sim.pose", "cmd": "control.cmd"}
-    outputs = ("control.manual", "sim.safety")
+    outputs = ("control.manual", "sim.safety", "sim.reset")
     rate_hz = 20.0
     grace_s = 10.0
 
@@ -54,6 +55,7 @@ class SafetyDriverCore(Core):
         self.follower = PathFollower(route.path_xy, scene, ExpertOptions())
         self.intervening = False
         self.braking = False
+        self.stuck_ticks = 0  # cycles in a row with no safe way forward (the WHILL cannot reverse on our commands)
         self.since_ns: int | None = None
         self.interventions = 0
         self.total_ns = 0
@@ -112,7 +114,9 @@ class SafetyDriverCore(Core):
                 best, best_score = float(st), score
         if best is None:
             self.counters["stuck_cycles"] += 1
+            self.stuck_ticks += 1
             return 0.0, 0.0
+        self.stuck_ticks = 0
         return best, slow
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
@@ -152,6 +156,14 @@ class SafetyDriverCore(Core):
             if self.intervening:
                 steering, throttle = self.takeover(x, y, yaw, pose["v_mps"], plan, bool(danger))
                 outs.append(Out("control.manual", {"steering": steering, "throttle": throttle, "plan_seq": -1}))
+                if self.stuck_ticks >= self.opt.stuck_s * self.rate_hz:
+                    # Boxed in (no arc forward is safe): like a person would, push the chair back onto the lane.
+                    rx, ry, ryaw = self.follower.lane_pose_near(x, y)
+                    outs.append(Out("sim.reset", {"x_m": rx, "y_m": ry, "yaw_rad": ryaw,
+                                                  "reason": "safety driver: boxed in, pushed back onto the lane"}))
+                    self.counters["repositions"] += 1
+                    self.events.append({"t_s": now_ns / NS, "x_m": x, "y_m": y, "reason": "repositioned"})
+                    self.stuck_ticks = 0
         elif self.intervening:
             outs.append(Out("control.manual", {"steering": 0.0, "throttle": 0.0, "plan_seq": -1}))
         if self.ticks % 2 == 1:

@@ -37,7 +37,7 @@ MAX_STEP_S = 0.05  # a late tick integrates at most this much (a stalled process
 
 class MockWhill(Core):
     name = "mock_whill"
-    inputs = {"cmd": "control.cmd", "manual": "control.manual"}
+    inputs = {"cmd": "control.cmd", "manual": "control.manual", "reset": "sim.reset"}
     outputs = ("whill.state", "sim.pose")
     rate_hz = 100.0
 
@@ -83,6 +83,9 @@ class MockWhill(Core):
                                                                               self.drive.yaw, self.footprint)
             self.off_road = self.scene is not None and self.scene.off_road(self.drive.x, self.drive.y,
                                                                             self.drive.yaw, self.footprint)
+        for r in inp.new["reset"]:  # a human put the vehicle somewhere (sim only): there it stands, stopped
+            self.reset(r["x_m"], r["y_m"], r["yaw_rad"])
+            self.counters["resets"] += 1
         dt = 0.0 if self.last_ns is None else min(MAX_STEP_S, max(0.0, (now_ns - self.last_ns) / 1e9))
         self.last_ns = now_ns
         steering, throttle, source = self._command(inp)

@@ -128,6 +128,8 @@ TABLE: tuple[KeySpec, ...] = (
             doc="ground-truth segmentation of the mock camera frame with the same stamp"),
     KeySpec("sim.safety", "sim/safety/state", "SafetyState", 1, 10.0, 0.5, True, _SENSOR, sim_only=True,
             doc="safety driver: intervening now, interventions so far and their time"),
+    KeySpec("sim.reset", "sim/truth/reset", "SimReset", 1, 0.0, None, True, _CONTROL, sim_only=True,
+            doc="put the simulated vehicle at a pose, stopped (the safety driver pushing it back onto the path)"),
     # -- system --------------------------------------------------------------------------------------------------
     KeySpec("node.status", "node/{node}/status", "NodeStatus", 1, 1.0, 3.0, True, _INFO,
             doc="heartbeat of every process: generation, state, input freshness, counters"),

@@ -178,6 +178,9 @@ SCHEMAS: tuple[Schema, ...] = (
         "collision": f("bool"), "off_road": f("bool"),
         "sim_time_ns": f("int", lo=0),
     }),
+    Schema("SimReset", 1, {
+        "x_m": f(), "y_m": f(), "yaw_rad": f(), "reason": f("str"),
+    }, doc="world frame pose to put the simulated vehicle at"),
     Schema("SafetyState", 1, {
         "intervening": f("bool"), "interventions": f("int", lo=0), "intervention_s": f(lo=0.0),
         "reason": f("str"),

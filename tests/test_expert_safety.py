@@ -67,8 +67,8 @@ class Scripted(Core):
         return [Out("control.cmd", {"steering": self.steering, "throttle": 0.74, "plan_seq": -1})]
 
 
-def _facing_an_obstacle(world):
-    """A start pose 6 m in front of a solid obstacle, facing it, with free drivable ground in between."""
+def _facing_an_obstacle(world, gap_m: float = 6.0):
+    """A start pose ``gap_m`` in front of a solid obstacle, facing it, with free drivable ground in between."""
     for name in world.route_names("test"):
         sim = build_sim(world, route=name, devices=("whill",), run_seed=0)
         path = sim.route.path_xy
@@ -83,8 +83,8 @@ def _facing_an_obstacle(world):
                     if sim.scene.off_road(p[0], p[1], face):
                         break
                     if sim.scene.collides(p[0], p[1], face):
-                        start = path[i] + side * left * max(0.0, dist - 6.0)
-                        if dist > 6.5 and not sim.scene.collides(start[0], start[1], face, margin=0.3):
+                        start = path[i] + side * left * max(0.0, dist - gap_m)
+                        if dist > gap_m + 0.5 and not sim.scene.collides(start[0], start[1], face, margin=0.3):
                             return name, (float(start[0]), float(start[1]), face)
                         break
     raise AssertionError("no obstacle on drivable ground to drive at in the test region")
@@ -111,6 +111,11 @@ def test_safety_driver_stops_before_a_scripted_collision(world):
     assert safe.collisions == 0
     assert safety.interventions >= 1 and safety.total_ns > 0
     assert any(r in safety.events[0]["reason"] for r in ("collision in", "leaving the drivable", "off the route"))
+    if safety.counters.get("stuck_cycles"):
+        # boxed in facing the obstacle: it put the vehicle back onto the lane, from where the script drives on
+        assert safety.counters["repositions"] >= 1
+        travelled = np.linalg.norm(np.diff(np.array(safe.poses), axis=0), axis=1)
+        assert travelled[travelled < 1.0].sum() > 3.0  # drove on afterwards (the jump itself excluded)
 
 
 def test_safety_driver_keeps_a_drifting_vehicle_on_the_road_and_hands_back(world):
@@ -148,3 +153,11 @@ def test_the_expert_drive_in_lockstep_completes_a_test_route_faster_than_real_ti
     s = mon.summary()
     assert s["completed"] and s["collisions"] == 0 and s["off_road_events"] == 0, s
     assert wall < end / S, f"{wall:.1f} s of wall time for {end / S:.1f} s of driving"
+
+
+def test_boxed_in_the_safety_driver_puts_the_vehicle_back_onto_the_lane(world):
+    route, pose = _facing_an_obstacle(world, gap_m=1.4)  # the nose ~0.6 m from the obstacle: no arc is free
+    safe, safety = _drive(world, route, pose, 0.0, with_safety=True, seconds=20.0)
+    assert safe.collisions == 0
+    assert safety.counters["repositions"] >= 1
+    assert any(e["reason"] == "repositioned" for e in safety.events)
