@@ -10,7 +10,7 @@ import pytest
 from drivers_mock.geo import bearing_from_yaw, wrap_pi
 from drivers_mock.heading_filter import HeadingFilter
 from drivers_mock.imu import G, ImuOptions, MagneticField, MockImu
-from drivers_mock.kinematics import DiffDrive
+from drivers_mock.kinematics import DiffDrive, DriveLimits
 from drivers_mock.whill import MockWhill
 from nodes.core import Core, Out
 from nodes.lockstep import NS, Lockstep, decoded
@@ -63,7 +63,7 @@ def true_bearing_at(poses, stamp_ns):
 @pytest.mark.parametrize("steering", [0.8, -0.8])
 def test_kalman_heading_tracks_a_turning_vehicle_through_the_wrap(steering):
     # a 2.5 m circle at 1.0 m/s: a turn every 16 s, through +-180 deg each time; start facing south (bearing pi)
-    poses, raw, heading = run(40.0, steering, 1.0 / 1.7, start_yaw=-math.pi / 2)
+    poses, raw, heading = run(40.0, steering, 1.0 / DriveLimits().v_max, start_yaw=-math.pi / 2)
     est = np.array([h["bearing_rad"] for h in heading])
     truth = np.array([true_bearing_at(poses, h.stamp_ns) for h in heading])
     err = np.degrees(wrap_pi(est - truth))
@@ -84,7 +84,7 @@ def test_kalman_heading_tracks_a_turning_vehicle_through_the_wrap(steering):
 def test_raw_measurements_follow_the_motion():
     poses, raw, heading = run(8.0, 0.5, 0.6, start_yaw=0.3)
     late = [m for m in raw if m.stamp_ns > 3 * NS]  # after the wheels have spun up
-    v = 0.6 * 1.7
+    v = 0.6 * DriveLimits().v_max
     omega = -0.5 * 0.5 * v
     gyro = np.array([m["gyro_radps"] for m in late])
     acc = np.array([m["accel_mps2"] for m in late])
