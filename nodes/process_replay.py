@@ -86,6 +86,18 @@ register(ProcessConfig("toytracker", core="tests/procs/rec_cores.py:ToyTracker",
                        doc="a two-input core (gnss.fix + imu.heading -> route.local, woken by gnss)"))
 
 
+def _localization():
+    from nodes.localization import LocalizationCore, Route
+
+    return LocalizationCore(Route.from_file(REPO / "tests/data/process_replay/route.json"))
+
+
+register(ProcessConfig("localization", core=_localization,
+                       log="tests/data/process_replay/drive.mcap",
+                       ref="tests/data/process_replay/localization.ref.json",
+                       doc="the localization node: gnss.fix + imu.heading -> route.local (switching rule, eq. 2-4)"))
+
+
 # -- running -----------------------------------------------------------------------------------------------------------
 def _path(p: str) -> Path:
     q = Path(p)
