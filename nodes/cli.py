@@ -47,6 +47,8 @@ def _echo(p):
     p.add_argument("-n", "--count", type=int, default=0, help="exit after N messages")
     p.add_argument("--duration", type=float, default=None, help="exit after S seconds")
     p.add_argument("--fields", default=None, help="comma-separated fields to show (default all)")
+    p.add_argument("--json", action="store_true",
+                   help="one decoded message per line as JSON (the output format; kept for scripts that ask)")
 
 
 def _keys(p):
@@ -102,6 +104,11 @@ PLUGINS: dict[str, tuple[str, str]] = {
     "record": ("record keys of a running pipeline to MCAP", "nodes.recorder"),
     "replay": ("publish a recording back, under a prefix or standing in for devices", "nodes.replay"),
     "export-foxglove": ("write an MCAP with Foxglove's well-known schemas", "nodes.foxglove"),
+    "collect": ("the expert drives the simulated routes in lockstep, recorded as MCAP", "nodes.collect"),
+    "train": ("train DeepIPC from recordings (AdamW, MGN, plateau, early stop; resumable)", "nodes.train_cmd"),
+    "eval-offline": ("the paper's offline test (Table 3) on test recordings", "nodes.eval_offline"),
+    "eval-online": ("the paper's online test (Table 4): closed-loop drives with the safety driver",
+                    "nodes.eval_online"),
 }
 
 
