@@ -61,6 +61,8 @@ def _launch(p):
     p.add_argument("--processes", default=str(DEFAULT_PROCESSES), help="the process list (TOML)")
     p.add_argument("--duration", type=float, default=None, help="run headless for S seconds, then stop all")
     p.add_argument("--device", action="append", metavar="DEVICE=mock|real", help="pick a device variant")
+    p.add_argument("--real", default=None, metavar="DEVICES",
+                   help="comma-separated devices to start with their real bridge, e.g. camera,gnss")
     p.add_argument("--set", action="append", metavar="VAR=VALUE", help="override a [vars] entry of the list")
     p.add_argument("--only", default=None, help="comma-separated process names to start (router always)")
     p.add_argument("--run-dir", default="runs", help="where run folders go (default runs/)")

@@ -92,7 +92,10 @@ def run(args: argparse.Namespace) -> int:
             if getattr(args, name, None) is not None:
                 variables[name] = str(getattr(args, name))
         driver = variables.get("driver")
-        specs = load_process_list(args.processes, devices=_pairs(args.device, "--device"), variables=variables,
+        devices = _pairs(args.device, "--device")
+        for d in (args.real.split(",") if getattr(args, "real", None) else []):
+            devices[d.strip()] = "real"
+        specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
                                   profile=driver if driver is not None else _default_profile(args.processes))
     except ProcessListError as e:

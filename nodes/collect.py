@@ -1,0 +1,270 @@
+"""``deepipc collect``: the expert drives the simulated routes in lockstep and every run is recorded as MCAP.
+
+The run is the live pipeline minus the model: the four mock devices, the localization node (it computes
+``route.local``, the paper's two local route points, exactly as on the vehicle) and the expert on
+``control.manual``. Every published message goes through the real codec and is written with the recorder's own
+writer (``nodes.mcap_io.RecordingWriter``), one channel per key, so a simulated recording is read by the dataset
+exactly as a recording of a live run.
+
+Two choices keep collection fast and the data set small (both are written into each file's ``deepipc.collect``
+metadata record):
+
+* the camera renders at the data set's 4 Hz (``--camera-hz``) instead of 10 Hz: a rendered frame costs ~25 ms;
+* ``--store`` (default ``128x256``) records the camera frame already cropped to the model's centre 512x1024 region
+  and nearest-subsampled by an integer stride, as a normal ``camera.rgbd`` message whose intrinsics are those of the
+  subsampled grid (fx/s, cx - left)/s, ...), so back-projecting its depth gives the same points as back-projecting
+  the full frame at the kept pixels; ``sim.labels`` is cropped alike. ``--store full`` records the 720x1280 frame
+  exactly as a live run does (~5 MB per frame after zstd: hundreds of GB for the full protocol).
+  ``128x256`` (the ``lite`` and, by a further /2, the ``tiny`` input) costs ~0.2 MB per frame; ``256x512``
+  (the ``paper`` input) ~0.8 MB.
+
+Protocol (paper Table 1): every train-val route once per condition (run seed 0) and every test route three times
+per condition (run seeds 1, 2, 3). ``--split``, ``--routes``, ``--conditions`` and ``--runs`` select a part of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nodes.core import Core, Inputs, Out
+
+log = logging.getLogger(__name__)
+NS = 1_000_000_000
+CONDITIONS = ("noon", "evening")
+CROP_HW = (512, 1024)  # the model's centre crop of the 720x1280 frame (all presets)
+METADATA_NAME = "deepipc.collect"
+
+
+def parse_store(text: str) -> tuple[int, int] | None:
+    """'full' -> None, 'HxW' -> (H, W) (must divide the 512x1024 crop by one integer stride)."""
+    if text == "full":
+        return None
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--store expects 'full' or HxW (e.g. 128x256), got {text!r}") from None
+    if CROP_HW[0] % h or CROP_HW[1] % w or CROP_HW[0] // h != CROP_HW[1] // w:
+        raise argparse.ArgumentTypeError(f"--store {text}: must be 512x1024 divided by one integer stride "
+                                         "(512x1024, 256x512, 128x256, 64x128)")
+    return h, w
+
+
+class CroppedCamera(Core):
+    """Wraps a camera core: its ``camera.rgbd`` and ``sim.labels`` messages are cut to the model's centre crop
+    and strided by ``stride`` before publishing; intrinsics follow the kept pixel grid."""
+
+    def __init__(self, inner: Core, stride: int, rate_hz: float | None = None, crop_hw=CROP_HW):
+        super().__init__()
+        self.inner = inner
+        self.name = inner.name
+        self.inputs = dict(inner.inputs)
+        self.outputs = tuple(inner.outputs)
+        self.rate_hz = float(rate_hz if rate_hz is not None else inner.rate_hz)
+        self.grace_s = getattr(inner, "grace_s", 0.0)
+        self.stride = int(stride)
+        self.crop_hw = crop_hw
+
+    def _window(self, h: int, w: int):
+        ch, cw = self.crop_hw
+        top, left = (h - ch) // 2, (w - cw) // 2
+        s = self.stride
+        return top, left, (slice(top, top + ch, s), slice(left, left + cw, s))
+
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        outs = self.inner.step(inp, now_ns)
+        self.note = getattr(self.inner, "note", "")
+        res = []
+        for o in outs:
+            if o.key == "camera.rgbd" and o.arrays:
+                h, w = o.arrays["rgb"].shape[:2]
+                top, left, win = self._window(h, w)
+                s = self.stride
+                rgb = np.ascontiguousarray(o.arrays["rgb"][win])
+                depth = np.ascontiguousarray(o.arrays["depth"][win])
+                f = dict(o.fields)
+                f.update(width=int(rgb.shape[1]), height=int(rgb.shape[0]),
+                         fx=float(f["fx"]) / s, fy=float(f["fy"]) / s,
+                         cx=(float(f["cx"]) - left) / s, cy=(float(f["cy"]) - top) / s)
+                o = Out(o.key, f, {"rgb": rgb, "depth": depth}, o.valid, o.stamp_ns, o.params)
+            elif o.key == "sim.labels" and o.arrays:
+                h, w = o.arrays["labels"].shape[:2]
+                _, _, win = self._window(h, w)
+                o = Out(o.key, o.fields, {"labels": np.ascontiguousarray(o.arrays["labels"][win])}, o.valid,
+                        o.stamp_ns, o.params)
+            res.append(o)
+        return res
+
+
+@dataclass
+class RunSpec:
+    route: str
+    split: str  # "trainval" or "test"
+    condition: str
+    run_seed: int
+
+    @property
+    def stem(self) -> str:
+        return f"{self.route}_{self.condition}_r{self.run_seed}"
+
+
+def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITIONS, runs=None) -> list[RunSpec]:
+    """The paper's protocol: train-val routes once per condition (seed 0), test routes 3x (seeds 1, 2, 3).
+    ``routes``: names or 0-based indices within each split; ``runs``: limit the runs per route."""
+    out = []
+    for split in splits:
+        names = world.route_names(split)
+        chosen = select_routes(names, routes) if routes else names
+        seeds = [0] if split == "trainval" else [1, 2, 3]
+        if runs is not None:
+            seeds = seeds[:runs] if split == "test" else seeds
+        for name in chosen:
+            for cond in conditions:
+                for seed in seeds:
+                    out.append(RunSpec(name, split, cond, seed))
+    return out
+
+
+def select_routes(names: list[str], spec) -> list[str]:
+    """``spec``: comma-separated names or 0-based indices (or a list of them); unknown names are skipped."""
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    out = []
+    for it in items:
+        it = str(it).strip()
+        if not it:
+            continue
+        if it.isdigit():
+            i = int(it)
+            if i >= len(names):
+                raise ValueError(f"route index {i} out of range (there are {len(names)}: {', '.join(names)})")
+            out.append(names[i])
+        elif it in names:
+            out.append(it)
+    return out
+
+
+def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | None = (128, 256),
+                camera_hz: float = 4.0, max_s: float = 600.0, tail_s: float = 3.5, cache_dir=None,
+                compression_level: int = 3) -> dict:
+    """Drive one run with the expert and record it to ``path``. Returns a summary dict."""
+    from drivers_mock.expert import ExpertCore
+    from drivers_mock.sim import build_sim
+    from nodes.localization import LocalizationCore, Route as LocRoute
+    from nodes.lockstep import Lockstep
+    from nodes.mcap_io import McapWriter, RecordingWriter
+
+    t0 = time.perf_counter()
+    sim = build_sim(world, route=spec.route, condition=spec.condition, run_seed=spec.run_seed,
+                    cache_dir=cache_dir)
+    ls = Lockstep()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".mcap.part")
+    w = McapWriter(tmp, level=compression_level)
+    rw = RecordingWriter(w)
+    counts: dict[str, int] = {}
+
+    def tap(m, t_ns):
+        rw.write(m.key, m.payload, m.attachment, t_ns)
+        counts[m.name] = counts.get(m.name, 0) + 1
+
+    ls.tap(tap)
+    for core in sim.cores:
+        if core is sim.camera:
+            stride = CROP_HW[0] // store[0] if store else None
+            core = CroppedCamera(core, stride, camera_hz) if store else _rate(core, camera_hz)
+        ls.add(core)
+    loc = LocalizationCore(LocRoute(spec.route, sim.route.latlon))
+    ls.add(loc)
+    expert = ExpertCore(sim.route, sim.scene)
+    ls.add(expert)
+    end_ns = int(max_s * NS)
+    ls.run_until(end_ns, stop=lambda: expert.done)
+    done = expert.done
+    if done:  # a few more seconds standing at the goal: the last frames get their +3 s targets
+        ls.run_for(tail_s)
+    meta = {"route": spec.route, "split": spec.split, "condition": spec.condition, "run_seed": spec.run_seed,
+            "world_seed": getattr(world, "seed", None), "world_hash": world.content_hash,
+            "store": "full" if store is None else f"{store[0]}x{store[1]}",
+            "crop": f"{CROP_HW[0]}x{CROP_HW[1]}", "camera_hz": camera_hz, "completed": done,
+            "sim_s": ls.now_ns / NS, "driver": "expert",
+            "route_length_m": sim.route.length_m}
+    w.add_metadata(METADATA_NAME, meta)
+    w.close()
+    os.replace(tmp, path)
+    meta.update(wall_s=time.perf_counter() - t0, bytes=path.stat().st_size, frames=counts.get("camera.rgbd", 0),
+                path=str(path))
+    return meta
+
+
+def _rate(core: Core, hz: float) -> Core:
+    core.rate_hz = float(hz)
+    return core
+
+
+# -- CLI -------------------------------------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from drivers_mock.world import DEFAULT_WORLD_SEED
+
+    p.add_argument("--out", default="data/recordings", help="folder for the MCAP files (default data/recordings)")
+    p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
+    p.add_argument("--world-cache", default=None, help="world cache folder (default ~/.cache/deepipc)")
+    p.add_argument("--split", choices=("trainval", "test", "all"), default="all")
+    p.add_argument("--routes", default=None, help="route names or 0-based indices within each split, comma-separated")
+    p.add_argument("--conditions", default="noon,evening")
+    p.add_argument("--runs", type=int, default=None, help="test runs per route and condition (default 3)")
+    p.add_argument("--store", type=parse_store, default=(128, 256),
+                   help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
+    p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")
+    p.add_argument("--max-s", type=float, default=600.0, help="simulated seconds per run at most (default 600)")
+    p.add_argument("--overwrite", action="store_true", help="re-record runs whose file exists")
+    p.add_argument("--json", action="store_true", help="print one JSON summary line at the end")
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers_mock.world import resolve_world
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    world = resolve_world(None, args.world_seed, args.world_cache)
+    splits = ("trainval", "test") if args.split == "all" else (args.split,)
+    conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    specs = protocol(world, splits, args.routes, conds, args.runs)
+    out = Path(args.out)
+    summaries = []
+    t0 = time.perf_counter()
+    for i, spec in enumerate(specs):
+        path = out / spec.split / f"{spec.stem}.mcap"
+        if path.exists() and not args.overwrite:
+            print(f"[{i + 1}/{len(specs)}] {path} exists, skipped", flush=True)
+            continue
+        s = collect_run(world, spec, path, store=args.store, camera_hz=args.camera_hz, max_s=args.max_s,
+                        cache_dir=args.world_cache)
+        summaries.append(s)
+        print(f"[{i + 1}/{len(specs)}] {spec.stem}: {'completed' if s['completed'] else 'NOT completed'} in "
+              f"{s['sim_s']:.0f} s simulated, {s['wall_s']:.0f} s wall, {s['frames']} frames, "
+              f"{s['bytes'] / 1e6:.1f} MB -> {path}", flush=True)
+    total = {"runs": len(summaries), "frames": sum(s["frames"] for s in summaries),
+             "bytes": sum(s["bytes"] for s in summaries), "wall_s": time.perf_counter() - t0,
+             "completed": sum(bool(s["completed"]) for s in summaries)}
+    print(f"collected {total['runs']} runs, {total['frames']} frames, {total['bytes'] / 1e9:.2f} GB in "
+          f"{total['wall_s']:.0f} s", flush=True)
+    if args.json:
+        print(json.dumps(total))
+    return 0 if total["completed"] == total["runs"] else 1
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="deepipc collect", description=__doc__.split("\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

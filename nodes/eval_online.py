@@ -1,0 +1,263 @@
+"""``deepipc eval-online``: the paper's online test (Table 4), closed loop in the simulated town.
+
+    deepipc eval-online --checkpoint checkpoints/deepipc_lite.pt            # 6 test routes x 2 conditions x 3 runs
+
+Each run is the live pipeline in lockstep (``nodes.lockstep``, the real codec on every message): the four mock
+devices (camera at its real 10 Hz), localization, the inference node with the model, the actuator (engaged at
+start) and the safety driver (``drivers_mock.safety``), which takes over before a collision or leaving the route
+and counts its interventions and their time. A run ends when localization reports the goal reached (completed),
+after ``--max-s`` simulated seconds, or when the vehicle has made no progress for ``--stall-s`` seconds.
+
+Per run: interventions (count, seconds), collisions (rising edges of the true pose's collision flag), route
+completion and progress, a trajectory plot (``OUT/online/<route>_<condition>_r<seed>.png``: lane centre line,
+route points, driven path, intervention points). Per condition: mean +- std over the runs in a markdown table,
+JSON and CSV (``OUT/online.*``); ``--json`` prints one line with, per condition, ``interventions_mean``,
+``intervention_s_mean``, ``completed_fraction``, ``collisions``.
+
+Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the WHILL
+(mock and real) takes positive = right (``drivers_mock.kinematics``). The pipeline's nodes pass the plan's steering
+through unchanged, so this tool puts the sign change between the predictor and the inference node
+(``--model-steering-sign``, default -1). See the report of issue 7: the inference node should own it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nodes.eval_offline import add_common, command_line, test_routes
+
+NS = 1_000_000_000
+
+
+class SteeringSign:
+    """Wraps a ``deepipc.inference.Predictor``: multiplies every steering of its predictions by ``sign``."""
+
+    def __init__(self, predictor, sign: float = -1.0):
+        self.predictor = predictor
+        self.sign = float(sign)
+
+    def __call__(self, obs):
+        p = self.predictor(obs)
+        if self.sign == 1.0:
+            return p
+        s = self.sign
+        return dataclasses.replace(p, steering=s * p.steering, mlp_steering=s * p.mlp_steering,
+                                   pid_steering=s * p.pid_steering)
+
+    def reset(self) -> None:
+        self.predictor.reset()
+
+    def __getattr__(self, name):
+        return getattr(self.predictor, name)
+
+
+def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, model_name: str = "deepipc",
+              max_s: float | None = None, stall_s: float = 60.0, camera_hz: float | None = None,
+              cache_dir=None, log=None) -> dict:
+    """One closed-loop drive with the safety driver. Returns the run's record (with the driven path)."""
+    from drivers_mock.safety import SafetyDriverCore
+    from drivers_mock.sim import build_sim
+    from nodes.actuator import ActuatorConfig, ActuatorCore
+    from nodes.inference import InferenceCore
+    from nodes.localization import LocalizationCore, Route as LocRoute
+    from nodes.lockstep import Lockstep, decoded
+
+    t0 = time.perf_counter()
+    sim = build_sim(world, route=route, condition=condition, run_seed=run_seed, cache_dir=cache_dir)
+    if camera_hz:
+        sim.camera.rate_hz = float(camera_hz)
+    ls = Lockstep()
+    for core in sim.cores:
+        ls.add(core)
+    ls.add(LocalizationCore(LocRoute(route, sim.route.latlon)))
+    predictor.reset()
+    inf = InferenceCore(predictor, model_name=model_name, publish_images=False)
+    ls.add(inf)
+    ls.add(ActuatorCore(ActuatorConfig(engage_at_start=True)))
+    safety = SafetyDriverCore(sim.route, sim.scene)
+    ls.add(safety)
+    st = {"arrived": False, "progress": 0.0, "collisions": 0, "in_collision": False, "path": [], "safety": None,
+          "best_progress": 0.0, "best_t": 0.0, "t": 0.0, "plans": 0, "autonomy_s": 0.0, "off_road": 0,
+          "was_off": False, "compute_ms": []}
+
+    def tap(m, t_ns):
+        n = m.name
+        if n == "sim.pose":
+            d = decoded(m)
+            st["t"] = t_ns / NS
+            if int(t_ns // (NS // 50)) % 10 == 0:
+                st["path"].append((round(d["x_m"], 3), round(d["y_m"], 3)))
+            if d["collision"] and not st["in_collision"]:
+                st["collisions"] += 1
+            st["in_collision"] = bool(d["collision"])
+            if d["off_road"] and not st["was_off"]:
+                st["off_road"] += 1
+            st["was_off"] = bool(d["off_road"])
+        elif n == "route.local":
+            d = decoded(m)
+            st["arrived"] = st["arrived"] or bool(d["arrived"])
+            st["progress"] = float(d["progress"])
+            if st["progress"] > st["best_progress"] + 0.002:
+                st["best_progress"], st["best_t"] = st["progress"], t_ns / NS
+        elif n == "sim.safety":
+            d = decoded(m)
+            st["safety"] = (int(d["interventions"]), float(d["intervention_s"]))
+        elif n == "plan.prediction":
+            st["plans"] += 1
+            st["compute_ms"].append(float(decoded(m)["compute_ms"]))
+
+    ls.tap(tap)
+    length = sim.route.length_m
+    limit = max_s if max_s is not None else max(120.0, 3.0 * length / 1.25)
+
+    def stop():
+        return st["arrived"] or (st["t"] - st["best_t"] > stall_s and st["t"] > 30.0)
+
+    ls.run_until(int(limit * NS), stop=stop)
+    if st["arrived"]:
+        ls.run_for(0.2)  # let the safety driver publish its final counts
+    interventions, inter_s = st["safety"] if st["safety"] else (0, 0.0)
+    interventions, inter_s = max(interventions, safety.interventions), max(inter_s, safety.total_ns / NS)
+    rec = {"route": route, "condition": condition, "run_seed": run_seed, "completed": bool(st["arrived"]),
+           "progress": 1.0 if st["arrived"] else st["progress"], "interventions": interventions,
+           "intervention_s": inter_s, "collisions": st["collisions"], "off_road_events": st["off_road"],
+           "drive_s": st["t"], "plans": st["plans"], "route_length_m": length,
+           "end": "arrived" if st["arrived"] else ("stalled" if st["t"] < limit - 1 else "time limit"),
+           "compute_ms_mean": float(np.mean(st["compute_ms"])) if st["compute_ms"] else math.nan,
+           "safety_stuck_cycles": int(safety.counters.get("stuck_cycles", 0)),
+           "wall_s": time.perf_counter() - t0, "events": list(safety.events), "path": st["path"]}
+    return rec, sim
+
+
+def plot_run(rec: dict, sim, path: Path) -> Path | None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 7))
+    lane = np.asarray(sim.route.path_xy)
+    ax.plot(lane[:, 0], lane[:, 1], "-", color="0.6", lw=3, label="route (lane centre)")
+    pts = np.asarray(sim.route.xy)
+    ax.plot(pts[:, 0], pts[:, 1], "o", mfc="none", color="tab:blue", label="route points")
+    if rec["path"]:
+        p = np.asarray(rec["path"])
+        ax.plot(p[:, 0], p[:, 1], "-", color="tab:green", lw=1.5, label="driven")
+    if rec["events"]:
+        e = np.asarray([(ev["x_m"], ev["y_m"]) for ev in rec["events"]])
+        ax.plot(e[:, 0], e[:, 1], "x", color="tab:red", ms=12, mew=3, label="interventions")
+    ax.set_aspect("equal")
+    ax.set_title(f"{rec['route']} {rec['condition']} run {rec['run_seed']}: "
+                 f"{'completed' if rec['completed'] else 'NOT completed'}, {rec['interventions']} interventions "
+                 f"({rec['intervention_s']:.1f} s), {rec['collisions']} collisions", fontsize=9)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.legend(fontsize=8, loc="best")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common(p)
+    p.add_argument("--backend", default="eager", help="inference backend: eager | onnxruntime | openvino | fast")
+    p.add_argument("--untrained", default=None, metavar="CONFIG", help="drive an untrained model (smoke tests)")
+    p.add_argument("--max-s", type=float, default=None, help="simulated seconds per run at most "
+                                                             "(default 3x the route's length at 1.25 m/s)")
+    p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
+    p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
+    p.add_argument("--model-steering-sign", type=float, default=-1.0,
+                   help="multiply the model's steering by this before the pipeline (model + = left, WHILL + = right)")
+    p.add_argument("--no-plots", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from deepipc.evaluate import ONLINE_COLUMNS, markdown_table, summarize, write_results
+    from deepipc.inference import Predictor
+    from drivers_mock.world import resolve_world
+
+    world = resolve_world(None, args.world_seed, args.world_cache)
+    routes = test_routes(args)
+    conds = [c for c in args.conditions.split(",") if c]
+    if args.untrained:
+        predictor, name = Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads), \
+            f"untrained-{args.untrained}"
+    else:
+        predictor, name = Predictor.load(args.checkpoint, backend=args.backend, num_threads=args.threads), \
+            Path(args.checkpoint).stem
+    predictor = SteeringSign(predictor, args.model_steering_sign)
+    out = Path(args.out)
+    records = []
+    for cond in conds:
+        for route in routes:
+            for seed in range(1, args.runs + 1):
+                rec, sim = drive_run(world, route, cond, seed, predictor, model_name=name, max_s=args.max_s,
+                                     stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache)
+                if not args.no_plots:
+                    png = plot_run(rec, sim, out / "online" / f"{route}_{cond}_r{seed}.png")
+                    rec["plot"] = str(png) if png else None
+                records.append(rec)
+                print(f"{route} {cond} r{seed}: {rec['end']}, progress {rec['progress']:.2f}, "
+                      f"{rec['interventions']} interventions ({rec['intervention_s']:.1f} s), "
+                      f"{rec['collisions']} collisions, {rec['drive_s']:.0f} s simulated in {rec['wall_s']:.0f} s",
+                      file=sys.stderr, flush=True)
+    # Table 4 is per run: a run = the drive of every selected route with one run seed.
+    by_run: dict = {}
+    for r in records:
+        by_run.setdefault((r["condition"], r["run_seed"]), []).append(r)
+    run_rows = []
+    for (cond, seed), rs in by_run.items():
+        run_rows.append({"condition": cond, "run_seed": seed, "routes": len(rs),
+                         "interventions": sum(x["interventions"] for x in rs),
+                         "intervention_s": sum(x["intervention_s"] for x in rs),
+                         "collisions": sum(x["collisions"] for x in rs),
+                         "completed": sum(x["completed"] for x in rs) / len(rs),
+                         "progress": float(np.mean([x["progress"] for x in rs])),
+                         "drive_s": sum(x["drive_s"] for x in rs)})
+    summary = summarize(run_rows, [c for c, _ in ONLINE_COLUMNS])
+    for cond, d in summary.items():
+        rs = [r for r in records if r["condition"] == cond]
+        d["route_drives"] = len(rs)
+        d["completed_fraction"] = sum(r["completed"] for r in rs) / len(rs)
+        d["interventions_per_route_drive"] = sum(r["interventions"] for r in rs) / len(rs)
+        d["collisions_total"] = sum(r["collisions"] for r in rs)
+    md = markdown_table(summary, ONLINE_COLUMNS, "Online test (paper Table 4)", name)
+    note = (f"A run = one drive of each selected route ({', '.join(routes)}) with one run seed; interventions and "
+            f"their time are summed over the run's routes (the paper's per-run score), then mean +- std over the "
+            f"runs. Per route drive: " + "; ".join(
+                f"{c}: {d['interventions_per_route_drive']:.2f} interventions, "
+                f"{100 * d['completed_fraction']:.0f} % completed, {d['collisions_total']} collisions"
+                for c, d in summary.items()) + f".\n\nCommand: `{command_line()}`")
+    print(md)
+    slim = [{k: v for k, v in r.items() if k != "path"} for r in records]
+    paths = write_results(out, "online", slim, summary, md, {"note": note, "per_run": run_rows, "model": name,
+                                                            "command": command_line()})
+    print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({c: {"interventions_mean": d["interventions_mean"],
+                              "intervention_s_mean": d["intervention_s_mean"],
+                              "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"],
+                              "runs": d["runs"], "interventions_per_route_drive": d["interventions_per_route_drive"]}
+                          for c, d in summary.items()}))
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="deepipc eval-online", description=__doc__.split("\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
