@@ -99,8 +99,8 @@ def swap(session, device: str, to: str, *, vehicle: str | None = None, prefix: s
         if to == "replay":
             if not replay_file:
                 raise SwapError("--to replay needs --file RECORDING.mcap")
-            req["command"] = ["{python}", "-m", "nodes", "replay", replay_file, "--stand-in", device,
-                              "--new-generation"]
+            # a stand-in replay gets a new generation and capture stamps shifted to now (replay's defaults)
+            req["command"] = ["{python}", "-m", "nodes", "replay", replay_file, "--stand-in", device]
             req["variant"] = "replay"
         t_start = time.monotonic()
         name = launcher_request(session, req, vehicle, prefix)["name"]
