@@ -345,7 +345,9 @@ class Supervisor:
         while f"{device}-{variant}-{n}" in self.procs:
             n += 1
         name = f"{device}-{variant}-{n}"
-        spec = ProcessSpec(name, cmd + ["--name", name] + [str(a) for a in req.get("args") or []], device,
+        # A driver from the process list is a node: it takes --name (its liveliness and status show the new name).
+        named = [] if req.get("command") else ["--name", name]
+        spec = ProcessSpec(name, cmd + named + [str(a) for a in req.get("args") or []], device,
                            variant, base.restart, False, base.ready_timeout_s, dict(base.env), base.keys,
                            base.variants)
         p = Proc(spec)

@@ -151,7 +151,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the new driver (default 30)")
     p.add_argument("--vehicle", default=None)
     p.add_argument("--prefix", default=K.PREFIX)
-    p.add_argument("args", nargs="*", help="extra arguments for the new driver (after --)")
+    p.add_argument("--driver-args", default="", metavar="ARGS",
+                   help="extra arguments for the new driver, one string: --driver-args '--port /dev/zed --fps 15'")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -161,7 +162,9 @@ def run(args: argparse.Namespace) -> int:
     except BusError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    extra = [a for a in (args.args or []) if a != "--"]
+    import shlex
+
+    extra = shlex.split(args.driver_args)
     try:
         rep = swap(session, args.device, args.to, vehicle=args.vehicle, prefix=args.prefix, extra_args=extra,
                    replay_file=args.file, timeout_s=args.timeout)
