@@ -15,9 +15,9 @@ JSON and CSV (``OUT/online.*``); ``--json`` prints one line with, per condition,
 ``intervention_s_mean``, ``completed_fraction``, ``collisions``.
 
 Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the WHILL
-(mock and real) takes positive = right (``drivers_mock.kinematics``). The pipeline's nodes pass the plan's steering
-through unchanged, so this tool puts the sign change between the predictor and the inference node
-(``--model-steering-sign``, default -1). See the report of issue 7: the inference node should own it.
+(mock and real) takes positive = right (``drivers_mock.kinematics``). The inference node converts
+(``nodes.inference.MODEL_TO_BUS_STEERING``); ``--model-steering-sign`` (default 1: no extra change) is an extra factor
+for experiments with models trained in another convention.
 """
 
 from __future__ import annotations
@@ -177,8 +177,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                              "(default 3x the route's length at 1.25 m/s)")
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
-    p.add_argument("--model-steering-sign", type=float, default=-1.0,
-                   help="multiply the model's steering by this before the pipeline (model + = left, WHILL + = right)")
+    p.add_argument("--model-steering-sign", type=float, default=1.0,
+                   help="an extra factor on the model's steering before the inference node (which itself converts "
+                        "the model's + = left to the bus's + = right); default 1")
     p.add_argument("--no-plots", action="store_true")
 
 

@@ -28,6 +28,10 @@ log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED_CHECKPOINT = REPO / "checkpoints" / "deepipc_lite.pt"
 MONITOR_MAX = (128, 256)  # largest seg/BEV image published for monitoring (rows, cols)
+# Steering sign from the model to the bus: `deepipc` steers positive = left (the paper's code: lateral error =
+# (angle - 90) * 0.075); the bus and the WHILL joystick take positive = right. The data set negates the recorded
+# steering the other way (`deepipc.dataset.STEERING_SIGN`), so the MLP and PID agents agree inside the model.
+MODEL_TO_BUS_STEERING = -1.0
 
 
 def block_max(class_map: np.ndarray, max_hw: tuple[int, int] = MONITOR_MAX) -> np.ndarray:
@@ -107,9 +111,9 @@ class InferenceCore(Core):
         self.note = f"{self.model_name}: {compute_ms:.0f} ms" + (" (UNTRAINED model)" if pred.untrained else "")
         return [Out("plan.prediction", {
             "waypoints": np.asarray(pred.waypoints, dtype=np.float64).tolist(),
-            "mlp_steering": float(pred.mlp_steering), "mlp_throttle": float(pred.mlp_throttle),
-            "pid_steering": float(pred.pid_steering), "pid_throttle": float(pred.pid_throttle),
-            "steering": float(pred.steering), "throttle": float(pred.throttle),
+            "mlp_steering": MODEL_TO_BUS_STEERING * float(pred.mlp_steering), "mlp_throttle": float(pred.mlp_throttle),
+            "pid_steering": MODEL_TO_BUS_STEERING * float(pred.pid_steering), "pid_throttle": float(pred.pid_throttle),
+            "steering": MODEL_TO_BUS_STEERING * float(pred.steering), "throttle": float(pred.throttle),
             "camera_stamp_ns": cam.stamp_ns, "route_stamp_ns": route.stamp_ns, "whill_stamp_ns": whill.stamp_ns,
             "compute_ms": compute_ms, "model": self.model_name,
         }, arrays, valid=True)]

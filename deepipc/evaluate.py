@@ -1,0 +1,114 @@
+"""The paper's evaluations as math: the offline test of one recorded run (Table 3) and the tables of both tests.
+
+Offline (per test run, in time order, batch 1, as the vehicle would see it): the network's segmentation (IoU),
+waypoints (MAE, metres) and the **final policy** steering and throttle (Algorithm 1: the PID agents on the
+predicted waypoints mixed with the MLP; the PID histories persist along the run and are reset at its start);
+latency = network forward + control per sample. Total metric (paper eq. 9) = (1 - IoU) + MAE_st + MAE_th; the
+authors' code's variant adds MAE_wp (``tm_with_wp``). Runs are then summarised per condition as mean +- std
+(population std over the runs, ``ddof=0``; with one run the std is 0).
+
+Online: per run, interventions, their total time, collisions and route completion come from the closed-loop drive
+(``nodes.eval_online``); :func:`summarize` and :func:`markdown_table` make the same kind of table.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .control import ControlConfig, DeepIPCController, PolicyWeights
+from .metrics import OfflineMetrics
+from .model import DeepIPC
+
+OFFLINE_COLUMNS = (("tm", "total metric"), ("iou", "IoU"), ("mae_wp", "MAE wp (m)"), ("mae_st", "MAE steering"),
+                   ("mae_th", "MAE throttle"), ("latency_ms", "latency (ms)"), ("tm_with_wp", "TM + MAE wp"))
+ONLINE_COLUMNS = (("interventions", "interventions"), ("intervention_s", "intervention time (s)"),
+                  ("collisions", "collisions"), ("completed", "route completed"), ("progress", "route progress"),
+                  ("drive_s", "drive time (s)"))
+
+
+@torch.no_grad()
+def evaluate_offline_run(model: DeepIPC, dataset, *, policy_weights: PolicyWeights | None = None,
+                         control_config: ControlConfig | None = None, limit: int | None = None) -> dict:
+    """Table 3's numbers for one run (``dataset``: a ``DrivingDataset`` over that run's samples, in time order)."""
+    model.eval()
+    ctrl = DeepIPCController(control_config, policy_weights)
+    metrics = OfflineMetrics(model.config.num_classes)
+    n = len(dataset) if limit is None else min(limit, len(dataset))
+    for i in range(n):
+        s = dataset[i]
+        t0 = time.perf_counter()
+        out = model(s["rgb"][None], s["point_cloud"][None], s["route_points"][None], s["wheel_speeds"][None])
+        wp = out.waypoints[0].numpy()
+        dec = ctrl.step(wp, float(out.mlp_steering[0]), float(out.mlp_throttle[0]), s["wheel_speeds"].numpy())
+        metrics.latency.add((time.perf_counter() - t0) * 1e3)
+        metrics.update(out.seg_probs, s["seg"][None], out.waypoints, s["waypoints"][None],
+                       [dec.steering], [float(s["steering"])], [dec.throttle], [float(s["throttle"])])
+    r = metrics.result()
+    return {"tm": r.total_metric, "iou": r.iou, "mae_wp": r.mae_waypoints, "mae_st": r.mae_steering,
+            "mae_th": r.mae_throttle, "latency_ms": float(np.mean(metrics.latency.samples_ms)),
+            "latency_ms_median": r.latency_ms_median, "tm_with_wp": r.total_metric_with_wp, "samples": n}
+
+
+def summarize(runs: Sequence[dict], columns: Sequence[str], group: str = "condition") -> dict[str, dict]:
+    """{condition: {col_mean, col_std, ..., runs}} over the runs (dicts with ``group`` and the columns)."""
+    out: dict[str, dict] = {}
+    for g in dict.fromkeys(r[group] for r in runs):
+        rs = [r for r in runs if r[group] == g]
+        d: dict = {"runs": len(rs)}
+        for c in columns:
+            v = np.array([float(r[c]) for r in rs if r.get(c) is not None], dtype=np.float64)
+            d[f"{c}_mean"] = float(v.mean()) if len(v) else math.nan
+            d[f"{c}_std"] = float(v.std()) if len(v) else math.nan
+            d[f"{c}_sum"] = float(v.sum()) if len(v) else math.nan
+        out[g] = d
+    return out
+
+
+def _fmt(v: float) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    a = abs(v)
+    return f"{v:.2f}" if a >= 10 else f"{v:.4f}" if a < 1 else f"{v:.3f}"
+
+
+def markdown_table(summary: dict[str, dict], columns: Sequence[tuple[str, str]], title: str = "",
+                   model: str = "") -> str:
+    head = ["model", "condition", "runs", *[label for _, label in columns]]
+    lines = [f"### {title}" if title else "", "", "| " + " | ".join(head) + " |",
+             "|" + "|".join("---" for _ in head) + "|"]
+    for cond, d in summary.items():
+        cells = [model, cond, str(d["runs"])]
+        for c, _ in columns:
+            cells.append(f"{_fmt(d[f'{c}_mean'])} +- {_fmt(d[f'{c}_std'])}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines).strip() + "\n"
+
+
+def write_results(out_dir: str | Path, stem: str, runs: list[dict], summary: dict, table_md: str,
+                  extra: dict | None = None) -> dict[str, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"md": out / f"{stem}.md", "json": out / f"{stem}.json", "csv": out / f"{stem}.csv",
+             "runs_csv": out / f"{stem}_runs.csv"}
+    paths["md"].write_text(table_md + ("\n" + extra["note"] + "\n" if extra and extra.get("note") else ""))
+    paths["json"].write_text(json.dumps({"summary": summary, "runs": runs, **(extra or {})}, indent=1, default=str))
+    with open(paths["csv"], "w", newline="") as f:
+        cols = sorted({k for d in summary.values() for k in d})
+        w = csv.writer(f)
+        w.writerow(["condition", *cols])
+        for cond, d in summary.items():
+            w.writerow([cond, *[d.get(c) for c in cols]])
+    with open(paths["runs_csv"], "w", newline="") as f:
+        keys = list(dict.fromkeys(k for r in runs for k in r if not isinstance(r[k], (list, dict))))
+        w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(runs)
+    return paths

@@ -1,0 +1,495 @@
+"""Training DeepIPC (paper section "Training"): AdamW, MGN loss weights, plateau lr halving, early stop.
+
+    trainer = Trainer(TrainOptions(config="lite", out="runs/train_lite"), train_set, val_set)
+    trainer.fit()
+
+- loss = sum_i w_i L_i over seg (BCE + Dice), waypoints, steering, throttle (L1); the weights w_i by MGN
+  (``deepipc.mgn``), updated every ``mgn_every`` steps, renormalised to sum to 4;
+- AdamW lr 1e-4, weight decay 1e-3, batch 8 (the last incomplete batch of an epoch is dropped: no batch of 1
+  reaches BatchNorm);
+- after each epoch the validation loss (the same weighted sum, with the current weights) drives
+  ``ReduceLROnPlateau`` (factor 0.5, patience 5 epochs as in the paper, min lr 1e-6) and early stopping (30 epochs
+  without improvement); the best epoch is saved as ``best.pt`` (a ``deepipc.checkpoint`` file with the MGN weights
+  and the policy betas derived from them, which is what the predictor drives with);
+- resumable: ``state.pt`` holds everything (model, optimiser, scheduler, MGN, RNG, epoch and batch position, the
+  history) and is written every ``save_every_s`` seconds, at each epoch end and on SIGINT/SIGTERM; ``resume=True``
+  continues from it, mid-epoch, with the same sample order (the order of an epoch depends only on seed and epoch);
+- ``log.csv`` (one row per epoch), ``steps.csv`` (every ``log_every`` steps), ``loss_curve.png`` (matplotlib, when
+  installed), a one-line progress bar on stderr with the losses and weights;
+- ``epoch_samples``: an "epoch" of that many samples (a seeded random subset of the training set, new each epoch)
+  instead of the whole set, for short CPU runs that still validate, adjust lr and checkpoint regularly;
+- torch's distributed data parallel when started with ``torchrun`` (``WORLD_SIZE`` > 1): each rank takes every
+  world-th sample of the epoch's order, gradients are averaged by DDP, the MGN weights are averaged across ranks
+  after each update, and rank 0 alone logs and saves.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from .checkpoint import TrainingMetadata, save_checkpoint
+from .config import DeepIPCConfig, get_config
+from .losses import TASKS, DrivingTargets, task_losses
+from .mgn import MGN
+from .model import DeepIPC, count_parameters
+
+STATE_FORMAT = "deepipc-train-state"
+
+
+@dataclass
+class TrainOptions:
+    config: str = "lite"
+    out: str = "runs/train"
+    epochs: int = 200
+    batch_size: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 1e-3
+    plateau_patience: int = 5
+    lr_factor: float = 0.5
+    min_lr: float = 1e-6
+    early_stop: int = 30
+    seed: int = 0
+    mgn_every: int = 1
+    mgn_lr: float = 1e-4
+    mgn_alpha: float = 1.5
+    epoch_samples: int | None = None
+    val_every: int = 1  # use every k-th validation sample
+    max_minutes: float | None = None  # stop (saving state) after this much training time
+    stop_after_steps: int | None = None  # stop (saving state) after this many steps in this process (tests)
+    save_every_s: float = 300.0
+    log_every: int = 10
+    num_workers: int = 0
+    threads: int | None = None
+    imagenet: str | None = None  # torchvision EfficientNet weights file for the RGB encoder
+    device: str = "auto"
+    resume: bool = False
+    command: str = ""
+    data_note: dict = field(default_factory=dict)
+
+    def model_config(self) -> DeepIPCConfig:
+        return get_config(self.config)
+
+
+def _collate(items: list[dict]) -> dict:
+    out = {}
+    for k in items[0]:
+        v = [it[k] for it in items]
+        out[k] = torch.stack(v) if isinstance(v[0], torch.Tensor) else torch.tensor(v)
+    return out
+
+
+class _Progress:
+    def __init__(self, total: int, prefix: str, enabled: bool):
+        self.total, self.prefix, self.enabled = total, prefix, enabled
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.last_print = 0.0
+
+    def update(self, done: int, text: str, samples: int) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not self.tty and now - self.last_print < 30 and done < self.total:
+            return
+        self.last_print = now
+        el = now - self.t0
+        rate = samples / el if el > 0 else 0.0
+        eta = (self.total - done) * (el / max(done, 1))
+        n = 20
+        fill = int(n * done / max(self.total, 1))
+        line = (f"{self.prefix} [{'#' * fill}{'.' * (n - fill)}] {done}/{self.total} {text} "
+                f"{rate:.1f} samples/s eta {eta / 60:.1f} min")
+        sys.stderr.write(("\r" + line + "\033[K") if self.tty else line + "\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+
+
+class Trainer:
+    def __init__(self, opt: TrainOptions, train_set, val_set):
+        self.opt = opt
+        self.train_set, self.val_set = train_set, val_set
+        self.out = Path(opt.out)
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.distributed = self.world > 1
+        if opt.threads:
+            torch.set_num_threads(int(opt.threads))
+        if opt.device == "auto":
+            dev = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu"
+        else:
+            dev = opt.device
+        self.device = torch.device(dev)
+        if self.distributed and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        if len(train_set) < opt.batch_size * self.world:
+            raise ValueError(f"training set has {len(train_set)} samples, fewer than one batch of "
+                             f"{opt.batch_size} per rank")
+        torch.manual_seed(opt.seed)
+        self.config = opt.model_config()
+        self.model = DeepIPC(self.config)
+        if opt.imagenet:
+            self.model.load_imagenet_rgb_encoder(opt.imagenet)
+        self.model.to(self.device)
+        self.net = self.model
+        if self.distributed:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.optim = torch.optim.AdamW(self.model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
+        self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(self.optim, mode="min", factor=opt.lr_factor,
+                                                                patience=opt.plateau_patience, min_lr=opt.min_lr)
+        self.mgn = MGN(TASKS, alpha=opt.mgn_alpha, lr=opt.mgn_lr)
+        self.epoch = 0
+        self.batch_pos = 0  # batches done in the current epoch
+        self.step = 0
+        self.best_val = math.inf
+        self.best_epoch = None
+        self.bad_epochs = 0
+        self.history: list[dict] = []
+        self.train_time_s = 0.0
+        self.stop_reason = ""
+        self._interrupted = False
+        self.main = self.rank == 0
+        # Called at each epoch end; may return (train_set, val_set) to train on from then on (a data set that grows
+        # while it is being collected). A new validation set restarts the best-loss bookkeeping.
+        self.refresh = None
+        self._head_checked = False
+
+    # -- persistence -----------------------------------------------------------------------------------------
+    @property
+    def state_path(self) -> Path:
+        return self.out / "state.pt"
+
+    def save_state(self) -> None:
+        if not self.main:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = {
+            "format": STATE_FORMAT, "options": asdict(self.opt), "config": self.config.to_dict(),
+            "model": self.model.state_dict(), "optim": self.optim.state_dict(), "sched": self.sched.state_dict(),
+            "mgn": self.mgn.state_dict(), "epoch": self.epoch, "batch_pos": self.batch_pos, "step": self.step,
+            "best_val": self.best_val, "best_epoch": self.best_epoch, "bad_epochs": self.bad_epochs,
+            "history": self.history, "train_time_s": self.train_time_s,
+            "torch_rng": torch.get_rng_state(),
+        }
+        tmp = self.state_path.with_suffix(".pt.tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.state_path)
+
+    def load_state(self) -> bool:
+        if not self.state_path.is_file():
+            return False
+        s = torch.load(self.state_path, map_location="cpu", weights_only=False)
+        if s.get("format") != STATE_FORMAT:
+            raise ValueError(f"{self.state_path} is not a training state file")
+        if s["config"] != self.config.to_dict():
+            raise ValueError(f"{self.state_path} was written for config {s['config'].get('name')!r}, "
+                             f"not {self.config.name!r}")
+        self.model.load_state_dict(s["model"])
+        self.optim.load_state_dict(s["optim"])
+        self.sched.load_state_dict(s["sched"])
+        self.mgn.load_state_dict(s["mgn"])
+        self.epoch, self.batch_pos, self.step = s["epoch"], s["batch_pos"], s["step"]
+        self.best_val, self.best_epoch, self.bad_epochs = s["best_val"], s["best_epoch"], s["bad_epochs"]
+        self.history, self.train_time_s = s["history"], s["train_time_s"]
+        torch.set_rng_state(s["torch_rng"])
+        return True
+
+    def metadata(self, epoch: int, val_loss: float) -> TrainingMetadata:
+        return TrainingMetadata(
+            epoch=epoch, best_val_loss=float(val_loss), loss_weights=self.mgn.loss_weights,
+            policy_weights=self.mgn.policy_weights().to_dict(),
+            extra={"step": self.step, "train_time_s": round(self.train_time_s, 1),
+                   "train_samples": len(self.train_set), "val_samples": len(self.val_set),
+                   "seed": self.opt.seed, "command": self.opt.command, "data": self.opt.data_note,
+                   "options": {k: v for k, v in asdict(self.opt).items() if k not in ("data_note",)},
+                   "parameters": count_parameters(self.model)})
+
+    # -- loops -----------------------------------------------------------------------------------------------
+    def epoch_order(self, epoch: int) -> list[int]:
+        g = torch.Generator().manual_seed(self.opt.seed * 100003 + epoch)
+        order = torch.randperm(len(self.train_set), generator=g).tolist()
+        if self.opt.epoch_samples:
+            order = order[: self.opt.epoch_samples]
+        per = self.opt.batch_size * self.world
+        order = order[: len(order) // per * per]
+        return order[self.rank::self.world]
+
+    def _batch(self, b: dict) -> tuple:
+        d = self.device
+        return (b["rgb"].to(d), b["point_cloud"].to(d), b["route_points"].to(d), b["wheel_speeds"].to(d)), \
+            DrivingTargets(b["seg"].to(d), b["waypoints"].to(d), b["steering"].to(d), b["throttle"].to(d))
+
+    @torch.no_grad()
+    def revive_control_head(self, inputs, targets: DrivingTargets) -> list[str]:
+        """The paper's control head ends in a ReLU (steering = 2*out0 - 1, throttle = out1). A unit whose
+        pre-activation is <= 0 for every sample gets no gradient ever again (a dead ReLU): steering would stay at
+        -1 (full lock) for good. Where a unit is dead on this batch, shift its bias so that its mean
+        pre-activation equals the batch's mean target (out0 = (steering + 1) / 2, out1 = throttle). Returns the
+        revived units (none for a healthy head; a no-op then)."""
+        fc2 = self.model.control_head.fc2
+        captured = {}
+        hook = fc2.register_forward_hook(lambda m, i, o: captured.__setitem__("z", o.detach()))
+        try:
+            was = self.model.training
+            self.model.eval()
+            self.model(*inputs)
+            self.model.train(was)
+        finally:
+            hook.remove()
+        z = captured["z"]
+        goal = torch.stack([((targets.steering + 1) / 2).mean(), targets.throttle.mean()]).to(z.dtype)
+        revived = []
+        for j, name in enumerate(("steering", "throttle")):
+            if float(z[:, j].max()) <= 0:
+                fc2.bias[j] += goal[j] - z[:, j].mean()
+                revived.append(name)
+        return revived
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        self.net.train()
+        inputs, targets = self._batch(batch)
+        if not self._head_checked:
+            self._head_checked = True
+            revived = self.revive_control_head(inputs, targets)
+            if revived and self.distributed:
+                torch.distributed.all_reduce(self.model.control_head.fc2.bias.data)
+                self.model.control_head.fc2.bias.data /= self.world
+            if revived and self.main:
+                print(f"control head: revived dead ReLU unit(s) {revived} (bias set to the batch's mean target)",
+                      file=sys.stderr)
+        out = self.net(*inputs)
+        losses = task_losses(out, targets)
+        if self.step % max(1, self.opt.mgn_every) == 0:
+            self.mgn.update(losses, self.model.mgn_shared_parameters())
+            if self.distributed:
+                with torch.no_grad():
+                    w = self.mgn.weights.detach().to(self.device, torch.float64)
+                    torch.distributed.all_reduce(w)
+                    self.mgn.weights.copy_((w / self.world).cpu())
+        loss = self.mgn.weighted_loss(losses)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        self.step += 1
+        vals = {k: float(v.detach()) for k, v in losses.items()}
+        vals["total"] = float(loss.detach())
+        return vals
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        self.model.eval()
+        idx = list(range(0, len(self.val_set), max(1, self.opt.val_every)))[self.rank::self.world]
+        sums = {t: 0.0 for t in TASKS}
+        n = 0
+        bs = self.opt.batch_size
+        for i in range(0, len(idx), bs):
+            b = _collate([self.val_set[j] for j in idx[i:i + bs]])
+            inputs, targets = self._batch(b)
+            losses = task_losses(self.model(*inputs), targets)
+            k = len(b["steering"])
+            for t in TASKS:
+                sums[t] += float(losses[t]) * k
+            n += k
+        if self.distributed:
+            v = torch.tensor([sums[t] for t in TASKS] + [n], dtype=torch.float64, device=self.device)
+            torch.distributed.all_reduce(v)
+            sums = {t: float(v[i]) for i, t in enumerate(TASKS)}
+            n = int(v[-1])
+        means = {t: sums[t] / max(n, 1) for t in TASKS}
+        w = self.mgn.loss_weights
+        means["total"] = sum(w[t] * means[t] for t in TASKS)
+        means["samples"] = n
+        return means
+
+    def _on_signal(self, signum, frame) -> None:
+        self._interrupted = True
+
+    def fit(self) -> dict:
+        opt = self.opt
+        if opt.resume and self.load_state() and self.main:
+            print(f"resumed from {self.state_path}: epoch {self.epoch}, batch {self.batch_pos}, step {self.step}",
+                  file=sys.stderr)
+        self.out.mkdir(parents=True, exist_ok=True)
+        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            for s in old:
+                signal.signal(s, self._on_signal)
+        except ValueError:  # not the main thread
+            old = {}
+        if self.main:
+            print(f"training {self.config.name} ({count_parameters(self.model):,} parameters) on {self.device}: "
+                  f"{len(self.train_set)} train / {len(self.val_set)} val samples, batch {opt.batch_size}"
+                  f"{f' x {self.world} ranks' if self.distributed else ''}", file=sys.stderr)
+        steps_started = self.step
+        last_save = time.perf_counter()
+        try:
+            while self.epoch < opt.epochs and not self.stop_reason:
+                order = self.epoch_order(self.epoch)
+                nb = len(order) // opt.batch_size
+                sampler = order[self.batch_pos * opt.batch_size: nb * opt.batch_size]
+                loader = torch.utils.data.DataLoader(self.train_set, batch_size=opt.batch_size, sampler=sampler,
+                                                     collate_fn=_collate, num_workers=opt.num_workers,
+                                                     drop_last=True)
+                bar = _Progress(nb, f"epoch {self.epoch + 1}", self.main)
+                sums = {t: 0.0 for t in (*TASKS, "total")}
+                count = 0
+                t_epoch = time.perf_counter()
+                for batch in loader:
+                    t0 = time.perf_counter()
+                    vals = self.train_step(batch)
+                    self.train_time_s += time.perf_counter() - t0
+                    self.batch_pos += 1
+                    for k in sums:
+                        sums[k] += vals[k]
+                    count += 1
+                    w = self.mgn.loss_weights
+                    bar.update(self.batch_pos, f"loss {vals['total']:.3f} (seg {vals['seg']:.3f} wp {vals['wp']:.3f} "
+                               f"st {vals['st']:.3f} th {vals['th']:.3f}) w " + "/".join(f"{w[t]:.2f}" for t in TASKS),
+                               count * opt.batch_size * self.world)
+                    if self.main and self.step % max(1, opt.log_every) == 0:
+                        self._append_csv(self.out / "steps.csv", {
+                            "step": self.step, "epoch": self.epoch + 1, "lr": self.optim.param_groups[0]["lr"],
+                            **{f"loss_{k}": round(v, 6) for k, v in vals.items()},
+                            **{f"w_{t}": round(w[t], 5) for t in TASKS},
+                            "train_time_s": round(self.train_time_s, 1)})
+                    if time.perf_counter() - last_save > opt.save_every_s:
+                        self.save_state()
+                        last_save = time.perf_counter()
+                    if self._interrupted:
+                        self.stop_reason = "interrupted"
+                    elif opt.stop_after_steps is not None and self.step - steps_started >= opt.stop_after_steps:
+                        self.stop_reason = "stop_after_steps"
+                    elif opt.max_minutes is not None and self.train_time_s > opt.max_minutes * 60:
+                        self.stop_reason = "max_minutes"
+                    if self.stop_reason:
+                        break
+                bar.close()
+                if self.stop_reason and self.batch_pos < nb:
+                    if self.stop_reason == "max_minutes":  # validate the partial epoch so its best is kept
+                        self._end_epoch(sums, count, t_epoch, partial=True)
+                    self.save_state()
+                    break
+                self._end_epoch(sums, count, t_epoch)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+        self.save_state()
+        if self.main:
+            self.plot()
+        return {"epochs": self.epoch, "step": self.step, "best_val": self.best_val, "best_epoch": self.best_epoch,
+                "stop_reason": self.stop_reason or "done", "train_time_s": self.train_time_s,
+                "weights": self.mgn.loss_weights, "history": self.history}
+
+    def _end_epoch(self, sums: dict, count: int, t_epoch: float, partial: bool = False) -> None:
+        opt = self.opt
+        val = self.validate()
+        epoch_no = self.epoch + 1
+        lr = self.optim.param_groups[0]["lr"]
+        self.sched.step(val["total"])
+        improved = val["total"] < self.best_val
+        if improved:
+            self.best_val, self.best_epoch, self.bad_epochs = val["total"], epoch_no, 0
+            if self.main:
+                save_checkpoint(self.out / "best.pt", self.model, self.metadata(epoch_no, val["total"]))
+        else:
+            self.bad_epochs += 1
+        if self.main:
+            save_checkpoint(self.out / "last.pt", self.model, self.metadata(epoch_no, val["total"]))
+        wall = time.perf_counter() - t_epoch
+        w = self.mgn.loss_weights
+        row = {"epoch": epoch_no, "partial": partial, "step": self.step, "lr": lr,
+               **{f"train_{k}": round(v / max(count, 1), 6) for k, v in sums.items()},
+               **{f"val_{t}": round(val[t], 6) for t in (*TASKS, "total")},
+               **{f"w_{t}": round(w[t], 5) for t in TASKS},
+               "best": improved, "samples_per_s": round(count * opt.batch_size * self.world / max(wall, 1e-9), 2),
+               "train_time_s": round(self.train_time_s, 1)}
+        self.history.append(row)
+        if self.main:
+            self._append_csv(self.out / "log.csv", row)
+            self.plot()
+            print(f"epoch {epoch_no}{' (partial)' if partial else ''}: train {row['train_total']:.4f} val "
+                  f"{val['total']:.4f} (seg {val['seg']:.3f} wp {val['wp']:.3f} st {val['st']:.3f} "
+                  f"th {val['th']:.3f}) lr {lr:.2e} weights " + "/".join(f"{w[t]:.2f}" for t in TASKS)
+                  + (" best" if improved else f" (no improvement for {self.bad_epochs})"), file=sys.stderr)
+        self.epoch += 1
+        self.batch_pos = 0
+        if self.refresh is not None:
+            new = self.refresh()
+            if new is not None:
+                self.train_set, val_set = new
+                if len(val_set) != len(self.val_set):
+                    self.best_val, self.bad_epochs = math.inf, 0
+                self.val_set = val_set
+        if self.bad_epochs >= opt.early_stop:
+            self.stop_reason = f"early stop: {self.bad_epochs} epochs without improvement"
+
+    @staticmethod
+    def _append_csv(path: Path, row: dict) -> None:
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def plot(self) -> Path | None:
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            return None
+        steps = _read_csv(self.out / "steps.csv")
+        if not steps and not self.history:
+            return None
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+        if steps:
+            x = [int(r["step"]) for r in steps]
+            for t in (*TASKS, "total"):
+                axes[0].plot(x, [float(r[f"loss_{t}"]) for r in steps], label=t, lw=0.8)
+            axes[0].set_yscale("log")
+            axes[0].set_title("training losses (per step)")
+            axes[0].set_xlabel("step")
+            axes[0].legend()
+            for t in TASKS:
+                axes[2].plot(x, [float(r[f"w_{t}"]) for r in steps], label=t)
+            axes[2].set_title("MGN loss weights")
+            axes[2].set_xlabel("step")
+            axes[2].legend()
+        if self.history:
+            e = [r["epoch"] for r in self.history]
+            axes[1].plot(e, [r["train_total"] for r in self.history], "o-", label="train")
+            axes[1].plot(e, [r["val_total"] for r in self.history], "o-", label="val")
+            axes[1].set_title("weighted loss per epoch")
+            axes[1].set_xlabel("epoch")
+            axes[1].legend()
+        fig.tight_layout()
+        path = self.out / "loss_curve.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        return path
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def options_json(opt: TrainOptions) -> str:
+    return json.dumps(asdict(opt), indent=1, default=str)

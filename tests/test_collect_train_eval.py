@@ -1,0 +1,221 @@
+"""collect -> dataset -> train -> eval-offline -> eval-online, end to end on a few seconds of driving and the tiny
+config; plus the data set's errors and training resume after an interruption."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from drivers_mock import testing
+from nodes.collect import RunSpec, collect_run
+
+SIM_S = 7.0  # the expert drives ~8 m; frames whose +3 s is beyond the end are dropped
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("collect")
+    world = testing.default_world()
+    path = d / "test" / "test_01_noon_r1.mcap"
+    summary = collect_run(world, RunSpec("test_01", "test", "noon", 1), path, store=(64, 128), max_s=SIM_S,
+                          cache_dir=testing.cache_dir())
+    return path, summary
+
+
+@pytest.fixture(scope="module")
+def cached(recording, tmp_path_factory):
+    from nodes.dataset_build import build_cache
+
+    runs = build_cache([recording[0]], tmp_path_factory.mktemp("cache"), log=lambda s: None)
+    return runs
+
+
+def test_collect_records_the_live_keys_and_a_4hz_camera(recording):
+    from nodes.mcap_io import ReadResult, iter_file, metadata_dict
+
+    path, summary = recording
+    res = ReadResult()
+    counts: dict[str, int] = {}
+    for rec in iter_file(path, res):
+        counts[rec.channel.metadata["name"]] = counts.get(rec.channel.metadata["name"], 0) + 1
+    assert res.complete
+    for key in ("camera.rgbd", "sim.labels", "route.local", "whill.state", "control.manual", "sim.pose", "gnss.fix",
+                "imu.raw", "imu.heading"):
+        assert counts.get(key, 0) > 0, key
+    assert counts["camera.rgbd"] == pytest.approx(4 * SIM_S, abs=2)
+    meta = metadata_dict(res.metadata, "deepipc.collect")
+    assert meta["route"] == "test_01" and meta["condition"] == "noon" and meta["store"] == "64x128"
+
+
+def test_dataset_samples(cached):
+    from deepipc.config import get_config
+    from deepipc.dataset import DrivingDataset
+
+    (run,) = cached
+    n = run.samples
+    assert n == pytest.approx(4 * (SIM_S - 3.0), abs=2)  # the last 3 s have no +3 s target
+    ds = DrivingDataset(cached, get_config("tiny"))
+    s = ds[n // 2]
+    assert s["rgb"].shape == (3, 64, 128) and s["point_cloud"].shape == (3, 64, 128) and s["seg"].shape == (64, 128)
+    assert s["rgb"].dtype == torch.float32 and 0 <= float(s["rgb"].min()) and float(s["rgb"].max()) <= 255
+    assert int(s["seg"].max()) < 20
+    # driving forward: waypoints ahead, increasing, wheel speeds positive; route point ahead
+    wp = s["waypoints"].numpy()
+    assert np.all(np.diff(wp[:, 1]) > 0) and wp[0, 1] > 0.3
+    assert float(s["wheel_speeds"].min()) > 0
+    assert float(s["route_points"][0, 1]) > 0
+    # the point cloud matches the full-frame preprocessing: Z is the depth, X grows to the right
+    pc = s["point_cloud"].numpy()
+    z = pc[2]
+    ok = (z > 1) & (z < 30)
+    assert ok.mean() > 0.3
+    xs = pc[0][ok] / z[ok]
+    cols = np.nonzero(ok)[1]
+    assert np.corrcoef(xs, cols)[0, 1] > 0.99
+    # a second read is served from the memory-mapped cache
+    assert isinstance(run.arrays["rgb"], np.memmap)
+
+
+def test_recording_without_labels_is_refused(recording, tmp_path):
+    from deepipc.dataset import DatasetError
+    from nodes.dataset_build import extract
+    from nodes.mcap_io import McapWriter, RecordingWriter, iter_file
+
+    src, _ = recording
+    dst = tmp_path / "nolabels.mcap"
+    w = McapWriter(dst)
+    rw = RecordingWriter(w)
+    for rec in iter_file(src):
+        if rec.channel.metadata.get("name") == "sim.labels":
+            continue
+        rw.write(rec.channel.topic, *rec.sample(), rec.log_time)
+    w.close()
+    with pytest.raises(DatasetError, match="sim.labels"):
+        extract(dst)
+
+
+def _trainer(cached, out, **kw):
+    from deepipc.config import get_config
+    from deepipc.dataset import DrivingDataset
+    from deepipc.train import TrainOptions, Trainer
+
+    ds = DrivingDataset(cached, get_config("tiny"))
+    opt = TrainOptions(config="tiny", out=str(out), epochs=kw.pop("epochs", 1), seed=3, save_every_s=1e9,
+                       log_every=1, threads=1, **kw)
+    return Trainer(opt, ds, ds)
+
+
+def test_train_resume_after_interruption_matches_an_uninterrupted_run(cached, tmp_path):
+    full = _trainer(cached, tmp_path / "full")
+    r_full = full.fit()
+    assert r_full["stop_reason"] == "done" and r_full["epochs"] == 1
+    steps = r_full["step"]
+    assert steps >= 2
+    for f in ("best.pt", "last.pt", "state.pt", "log.csv", "steps.csv"):
+        assert (tmp_path / "full" / f).is_file(), f
+
+    part = _trainer(cached, tmp_path / "part", stop_after_steps=1)
+    r_part = part.fit()
+    assert r_part["stop_reason"] == "stop_after_steps" and r_part["step"] == 1
+    assert not (tmp_path / "part" / "best.pt").exists()
+    resumed = _trainer(cached, tmp_path / "part", resume=True)
+    r_res = resumed.fit()
+    assert r_res["step"] == steps and r_res["epochs"] == 1
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert full.mgn.loss_weights == resumed.mgn.loss_weights
+    assert r_res["best_val"] == pytest.approx(r_full["best_val"])
+
+
+def test_checkpoint_carries_mgn_weights_and_loads_in_the_predictor(cached, tmp_path):
+    from deepipc.inference import Predictor
+
+    tr = _trainer(cached, tmp_path / "t")
+    tr.fit()
+    p = Predictor.load(tmp_path / "t" / "best.pt")
+    assert p.policy_weights_origin == "checkpoint policy_weights"
+    assert p.metadata.loss_weights is not None and sum(p.metadata.loss_weights.values()) == pytest.approx(4.0)
+    assert p.metadata.extra["train_samples"] == len(tr.train_set)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(cached, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    _trainer(cached, out).fit()
+    return out / "best.pt"
+
+
+def test_eval_offline_end_to_end(recording, checkpoint, tmp_path, capsys):
+    from nodes import eval_offline
+
+    p = argparse.ArgumentParser()
+    eval_offline.add_arguments(p)
+    args = p.parse_args(["--checkpoint", str(checkpoint), "--recordings", str(recording[0]), "--cache",
+                         str(tmp_path / "cache"), "--routes", "0", "--conditions", "noon", "--runs", "1",
+                         "--out", str(tmp_path / "res"), "--json", "--threads", "1"])
+    args.world_cache = str(testing.cache_dir())
+    assert eval_offline.run(args) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    d = json.loads(last)["noon"]
+    for k in ("tm_mean", "iou_mean", "mae_wp", "mae_st", "mae_th", "latency_ms"):
+        assert np.isfinite(d[k]), k
+    assert 0 <= d["iou_mean"] <= 1
+    assert d["tm_mean"] == pytest.approx(1 - d["iou_mean"] + d["mae_st"] + d["mae_th"])
+    assert "| best | noon | 1 |" in (tmp_path / "res" / "offline.md").read_text()
+    assert json.loads((tmp_path / "res" / "offline.json").read_text())["summary"]["noon"]["runs"] == 1
+
+
+def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
+    from nodes import eval_online
+
+    p = argparse.ArgumentParser()
+    eval_online.add_arguments(p)
+    args = p.parse_args(["--checkpoint", str(checkpoint), "--routes", "test_02", "--conditions", "evening",
+                         "--runs", "1", "--max-s", "3", "--out", str(tmp_path / "res"), "--json", "--threads", "1"])
+    args.world_cache = str(testing.cache_dir())
+    assert eval_online.run(args) == 0
+    d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["evening"]
+    assert set(d) >= {"interventions_mean", "intervention_s_mean", "completed_fraction", "collisions"}
+    assert d["completed_fraction"] == 0.0  # 3 s is not enough to finish a route
+    rec = json.loads((tmp_path / "res" / "online.json").read_text())["runs"][0]
+    assert rec["plans"] >= 4  # the model drove (4 Hz) after its startup grace
+    assert (tmp_path / "res" / "online" / "test_02_evening_r1.png").is_file()
+
+
+def test_steering_sign_adapter():
+    from deepipc.inference import Predictor
+    from deepipc.observation import Observation
+    from nodes.eval_online import SteeringSign
+
+    base = Predictor.untrained("tiny", seed=1)
+    wrapped = SteeringSign(Predictor.untrained("tiny", seed=1), -1.0)
+    rng = np.random.default_rng(0)
+    obs = Observation(rgb=rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8),
+                      point_cloud=rng.uniform(1, 20, (720, 1280, 3)).astype(np.float32),
+                      route_points=np.array([[3.0, 10.0], [6.0, 20.0]]), wheel_speeds=np.array([5.0, 5.0]))
+    a, b = base(obs), wrapped(obs)
+    assert b.steering == pytest.approx(-a.steering) and b.pid_steering == pytest.approx(-a.pid_steering)
+    assert b.throttle == pytest.approx(a.throttle)
+
+
+def test_dead_steering_unit_is_revived(cached, tmp_path):
+    tr = _trainer(cached, tmp_path / "r")
+    from deepipc.train import _collate
+
+    batch = _collate([tr.train_set[i] for i in range(8)])
+    inputs, targets = tr._batch(batch)
+    with torch.no_grad():
+        tr.model.control_head.fc2.bias[0] = -100.0  # steering unit dead for every input
+    assert "steering" in tr.revive_control_head(inputs, targets)
+    tr.model.eval()
+    with torch.no_grad():
+        out = tr.model(*inputs)
+    st = out.mlp_steering
+    assert float((st > -1).float().mean()) > 0.5  # alive again: steering no longer pinned at -1
+    assert tr.revive_control_head(inputs, targets) == []  # healthy: no-op
