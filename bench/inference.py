@@ -26,13 +26,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+# torch's OpenMP threads busy-wait by default, which collapses eager latency (10-40x measured here) as soon as
+# anything else uses a core. Passive waiting keeps the eager baseline meaningful on a shared machine; export
+# OMP_WAIT_POLICY=ACTIVE to measure torch's default. Must be set before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -148,8 +154,9 @@ def main(argv=None) -> int:
             if args.calibrate_bn:
                 calibrate_batchnorm(model, seed=args.seed)
             models[name] = model.eval()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; fast backend {fast_backend}; "
-          f"{args.repeats} timed calls per backend, alternating")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY="
+          f"{os.environ.get('OMP_WAIT_POLICY')}; fast backend {fast_backend}; {args.repeats} timed calls per backend, "
+          f"alternating")
     for name, model in models.items():
         r = bench_config(model, fast_backend, args.repeats, args.observations, args.threads, args.cache_dir,
                          args.precision)

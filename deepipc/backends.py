@@ -242,6 +242,10 @@ class OnnxRuntimeBackend(InferenceBackend):
         self.graphs = export_onnx(model, cache_dir)
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # No busy-waiting between ops: on a machine with other busy processes (a vehicle computer) spinning
+        # threads fight them for the cores; measured here with one core taken, lite's perception graph ran in
+        # 31 ms without spinning and 77 ms with it.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if num_threads:
             options.intra_op_num_threads = int(num_threads)
         providers = ["CPUExecutionProvider"]
@@ -280,7 +284,14 @@ def _import_openvino():
 
 class OpenVinoBackend(InferenceBackend):
     """OpenVINO CPU. Perception in bf16 where the CPU has native bf16 (AMX / AVX-512 BF16), else fp32; the driving
-    graph always fp32. ``precision='fp32'`` forces fp32 everywhere."""
+    graph always fp32. ``precision='fp32'`` forces fp32 everywhere.
+
+    Accuracy (max |openvino - eager| over 6 synthetic frames): fp32 ~1e-6 m on waypoints. bf16 on trained weights
+    (the shipped early ``lite`` checkpoint, and a tiny model fitted to synthetic scenes): waypoints 2.6-2.9 cm,
+    MLP steering/throttle 3-4e-3, 0.4-0.7 % of pixels change class. Most of it comes from the segmentation argmax
+    flipping at class boundaries, which moves a few BEV cells (measured by swapping graph parts between precisions):
+    bf16 rounding of the features themselves moved the waypoints only ~0.1-0.3 mm. Check your own checkpoint with
+    ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``."""
 
     name = "openvino"
 

@@ -11,10 +11,12 @@ A :class:`Predictor` holds the network (behind a backend), the preprocessing for
 controller of Algorithm 1 (the PID histories persist across calls; :meth:`Predictor.reset` clears them, e.g. when
 the camera generation changes). It is not thread-safe: use one per inference loop.
 
-Threads: on a computer shared with other busy processes (a vehicle runs drivers and nodes beside inference), give
-the eager backend fewer threads than cores (``num_threads``): torch's OpenMP threads spin-wait for each other, and
-with both cores of this machine busy, lite took ~430 ms per frame with 2 threads against ~59 ms with 1. OpenVINO
-did not show the effect (~22 ms on the same loaded machine).
+Threads: on a computer shared with other busy processes (a vehicle runs drivers and nodes beside inference), torch's
+OpenMP threads busy-wait for each other and collapse. Measured on this 2-core machine with other work running, lite
+eager took ~2000 ms per frame with 2 threads, ~94 ms with 2 threads and ``OMP_WAIT_POLICY=PASSIVE`` in the
+environment (it must be set before torch is imported, i.e. by the launcher), and ~57 ms with 1 thread
+(``num_threads=1``). OpenVINO did not show the effect (~18-22 ms on the same loaded machine), and the ONNX Runtime
+backend disables its spinning.
 
 ``Predictor.untrained(config)`` builds a randomly initialised predictor for pipeline smoke runs; every
 :class:`Prediction` it returns has ``untrained=True`` and a ``warning`` string, so nothing downstream can mistake

@@ -11,6 +11,16 @@ import torch
 from deepipc.metrics import LatencyMeter, MeanAbsoluteError, OfflineMetrics, SegmentationIoU, time_call, total_metric
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _single_torch_thread():
+    """One torch thread for these small models: with two, torch's busy-waiting OpenMP threads made this file
+    several times slower whenever another process used a core (the whole model test set: 116 s against 19 s)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
 def _probs(class_map: torch.Tensor, num_classes: int) -> torch.Tensor:
     """Confident sigmoid outputs for a (B, H, W) class map."""
     return torch.nn.functional.one_hot(class_map, num_classes).permute(0, 3, 1, 2).float() * 0.9 + 0.05

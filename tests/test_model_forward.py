@@ -11,6 +11,16 @@ from deepipc.config import LITE, PAPER, TINY, DeepIPCConfig, EfficientNetSpec, g
 from deepipc.model import DeepIPC, RGBNormalization, count_parameters
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _single_torch_thread():
+    """One torch thread for these small models: with two, torch's busy-waiting OpenMP threads made this file
+    several times slower whenever another process used a core (the whole model test set: 116 s against 19 s)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
 def _inputs(cfg: DeepIPCConfig, batch: int = 2, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     h, w = cfg.input_height, cfg.input_width
