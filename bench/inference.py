@@ -6,8 +6,8 @@
 
 What is timed: ``Predictor.__call__`` on a raw synthetic 720x1280 observation (centre crop + nearest resize, depth
 back-projection, the network including argmax and BEV projection, and Algorithm 1), wall clock, batch 1. Eager and
-fast calls alternate, so both see the same machine load; medians are reported because this 2-core machine is
-shared and noisy.
+fast calls alternate in blocks (``--block``), so both see the same machine load; medians are reported because this
+2-core machine is shared and noisy.
 
 Without a checkpoint the model is randomly initialised (seeded). Deviation = max over the observations of
 |fast - eager| for waypoints (m) and the MLP commands, and the fraction of pixels whose predicted class differs.
@@ -32,9 +32,11 @@ import sys
 import time
 from pathlib import Path
 
-# torch's OpenMP threads busy-wait by default, which collapses eager latency (10-40x measured here) as soon as
-# anything else uses a core. Passive waiting keeps the eager baseline meaningful on a shared machine; export
-# OMP_WAIT_POLICY=ACTIVE to measure torch's default. Must be set before torch is imported.
+# torch's OpenMP threads busy-wait by default. On an idle machine that makes eager ~25 % faster (paper 240 vs
+# 323 ms measured here), but the spinning threads then take the cores from whatever runs next in the process (the
+# fast backend measured 111 instead of 59 ms) and eager itself collapses 10-40x as soon as another process uses a
+# core. Passive waiting keeps both figures meaningful on this shared machine; export OMP_WAIT_POLICY=ACTIVE to
+# measure torch's default. Must be set before torch is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
@@ -58,7 +60,7 @@ def timed_call(predictor, obs) -> tuple[float, object]:
 
 
 def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, threads: int | None,
-                 cache_dir: str | None, precision: str | None) -> dict:
+                 cache_dir: str | None, precision: str | None, block: int = 10) -> dict:
     cfg = model.config
     observations = [synthetic_observation(seed=100 + i) for i in range(num_obs)]
     common = dict(num_threads=threads, cache_dir=cache_dir)
@@ -82,15 +84,20 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
         final_th_dev = max(final_th_dev, abs(e.throttle - f.throttle))
         seg_diff = max(seg_diff, float(np.mean(e.seg_class_map != f.seg_class_map)))
 
-    # Latency: alternate eager and fast on the same observations.
+    # Latency: alternate blocks of eager and fast calls on the same observations. Blocks, not single calls:
+    # right after an eager call the fast backend measured ~8 ms slower (paper; caches and the other runtime's
+    # threads), which a node running only the fast backend never sees; alternating still exposes both to the same
+    # machine load.
     eager_ms, fast_ms, fast_parts = [], [], []
-    for i in range(repeats):
-        obs = observations[i % num_obs]
-        ms, _ = timed_call(eager, obs)
-        eager_ms.append(ms)
-        ms, pred = timed_call(fast, obs)
-        fast_ms.append(ms)
-        fast_parts.append(pred.timing)
+    for start in range(0, repeats, block):
+        n = min(block, repeats - start)
+        for i in range(start, start + n):
+            eager_ms.append(timed_call(eager, observations[i % num_obs])[0])
+        timed_call(fast, observations[0])  # one untimed call after the switch
+        for i in range(start, start + n):
+            ms, pred = timed_call(fast, observations[i % num_obs])
+            fast_ms.append(ms)
+            fast_parts.append(pred.timing)
 
     flops = count_flops(model)["total"]
     e_med, f_med = statistics.median(eager_ms), statistics.median(fast_ms)
@@ -128,6 +135,7 @@ def main(argv=None) -> int:
     parser.add_argument("--configs", default="paper,lite", help="comma-separated presets (default paper,lite)")
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per backend and config (default 30)")
     parser.add_argument("--observations", type=int, default=4, help="distinct synthetic observations (default 4)")
+    parser.add_argument("--block", type=int, default=10, help="calls per backend before switching (default 10)")
     parser.add_argument("--fast-backend", default="fast",
                         help="openvino, onnxruntime or fast (= openvino if installed) (default fast)")
     parser.add_argument("--precision", default=None, help="fast backend precision: bf16 or fp32 (default: best)")
@@ -159,7 +167,7 @@ def main(argv=None) -> int:
           f"alternating")
     for name, model in models.items():
         r = bench_config(model, fast_backend, args.repeats, args.observations, args.threads, args.cache_dir,
-                         args.precision)
+                         args.precision, args.block)
         results[model.config.name if name == "checkpoint" else name] = r
         print(f"\n[{name}] {r['params']:,} params, input {r['input']}, {r['gflops']} GFLOP/frame")
         print(f"  eager          median {r['eager_ms']:8.2f} ms  p90 {r['eager_p90_ms']:8.2f}  "
@@ -173,7 +181,8 @@ def main(argv=None) -> int:
               f"MLP steering {r['mlp_steering_dev']:.2e}, throttle {r['mlp_throttle_dev']:.2e}, final steering "
               f"{r['final_steering_dev']:.2e}, throttle {r['final_throttle_dev']:.2e}, "
               f"seg pixels differing {100 * r['seg_pixels_differing']:.3f} %")
-        print(f"  setup: eager {r['setup_s']['eager']} s, fast {r['setup_s']['fast']} s (export/compile, warm-up)")
+        print(f"  setup: eager {r['setup_s']['eager']} s, fast {r['setup_s']['fast']} s (export/compile or cache, "
+              f"warm-up)")
     if args.json:
         print(json.dumps(results))
     return 0

@@ -106,7 +106,13 @@ def run(args: argparse.Namespace) -> int:
     while run_dir.exists():  # two launches in the same second get their own folders
         run_dir = run_dir.with_name(f"{run_dir.name.split('.')[0]}.{n}")
         n += 1
-    sup = Supervisor(specs, run_dir, env={ENDPOINT_ENV: endpoint, "DEEPIPC_RUN_DIR": str(run_dir)})
+    # Torch's spinning OpenMP threads collapse under contention on a small CPU (measured: lite inference 57 ms ->
+    # 2 s with another busy process); passive waiting costs little when idle. A user's own setting wins.
+    env = {ENDPOINT_ENV: endpoint, "DEEPIPC_RUN_DIR": str(run_dir)}
+    import os
+
+    env.setdefault("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
+    sup = Supervisor(specs, run_dir, env=env)
 
     def on_signal(signum, _frame):
         sup.log(f"{signal.Signals(signum).name}: stopping everything")
