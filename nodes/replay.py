@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import statistics
 import sys
 import threading
@@ -39,6 +38,7 @@ from typing import Callable
 import msgpack
 
 from nodes import keys as K
+from nodes.shell import install_stop_handlers
 from nodes.mcap_io import MESSAGE_ENCODING, Channel, ReadResult, iter_file, list_channels, match_key
 
 log = logging.getLogger(__name__)
@@ -326,12 +326,7 @@ def run(args: argparse.Namespace) -> int:
         print("error: nothing to play (no deepipc channel selected)", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    install_stop_handlers(stop)
     try:
         session = open_session(BusArgs.from_namespace(args))
     except BusError as e:

@@ -124,3 +124,16 @@ def session(router):
     s = open_session(BusArgs(connect=[router.endpoint], connect_timeout_s=5))
     yield s
     s.close()
+
+
+@pytest.fixture(scope="module")
+def single_torch_thread():
+    """One torch thread for small models: with two, torch's busy-waiting OpenMP threads made the model tests
+    several times slower whenever another process used a core (116 s against 19 s). Modules opt in with
+    ``pytestmark = pytest.mark.usefixtures("single_torch_thread")``."""
+    import torch
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)

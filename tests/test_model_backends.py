@@ -18,14 +18,7 @@ from deepipc.observation import FramePreprocessor
 from deepipc.synthetic import calibrate_batchnorm, synthetic_observation
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_torch_thread():
-    """One torch thread for these small models: with two, torch's busy-waiting OpenMP threads made this file
-    several times slower whenever another process used a core (the whole model test set: 116 s against 19 s)."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 # fp32 backends run the same graph as eager: only summation order differs.
 FP32_WAYPOINT_TOL_M = 1e-4

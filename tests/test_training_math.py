@@ -14,14 +14,7 @@ from deepipc.mgn import MGN
 from deepipc.model import DeepIPC
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_torch_thread():
-    """One torch thread for these small models: with two, torch's busy-waiting OpenMP threads made this file
-    several times slower whenever another process used a core (the whole model test set: 116 s against 19 s)."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def test_bce_dice_hand_computed():
