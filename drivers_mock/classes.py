@@ -8,20 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
-NAMES: tuple[str, ...] = (
-    "none", "road", "sidewalk", "building", "wall", "fence", "pole", "traffic_light", "traffic_sign",
-    "vegetation", "terrain", "sky", "person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle",
-)
+from deepipc.classes import CLASS_NAMES, NUM_CLASSES, PALETTE_RGB  # noqa: F401  (re-exported)
+
+# One table for the model and the world: the names here are deepipc.classes' with "_" for " " (world files are
+# written with these), the ids and the palette are the same.
+NAMES: tuple[str, ...] = tuple(n.replace(" ", "_") for n in CLASS_NAMES)
 ID: dict[str, int] = {n: i for i, n in enumerate(NAMES)}
-NUM_CLASSES = len(NAMES)
 assert NUM_CLASSES == 20
 
-# Cityscapes palette (RGB); None is black.
-PALETTE_RGB = np.array([
-    (0, 0, 0), (128, 64, 128), (244, 35, 232), (70, 70, 70), (102, 102, 156), (190, 153, 153), (153, 153, 153),
-    (250, 170, 30), (220, 220, 0), (107, 142, 35), (152, 251, 152), (70, 130, 180), (220, 20, 60), (255, 0, 0),
-    (0, 0, 142), (0, 0, 70), (0, 60, 100), (0, 80, 100), (0, 0, 230), (119, 11, 32),
-], dtype=np.uint8)
 PALETTE_BGR = np.ascontiguousarray(PALETTE_RGB[:, ::-1])
 
 # Ground a wheelchair base may drive on. Everything else on the ground (terrain, vegetation, building

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers_mock.geo import bearing_from_yaw, wrap_pi
-from drivers_mock.heading_filter import HeadingFilter
+from drivers.heading_filter import HeadingFilter
 from drivers_mock.imu import G, ImuOptions, MagneticField, MockImu
 from drivers_mock.kinematics import DiffDrive, DriveLimits
 from drivers_mock.whill import MockWhill

@@ -21,7 +21,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from drivers_mock.geo import wrap_pi
+from drivers.witmotion_protocol import wrap_pi  # scalar, into (-pi, pi]
 
 
 class HeadingFilter:
