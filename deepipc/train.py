@@ -35,6 +35,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .checkpoint import TrainingMetadata, save_checkpoint
@@ -63,6 +64,10 @@ class TrainOptions:
     mgn_lr: float = 1e-4
     mgn_alpha: float = 1.5
     epoch_samples: int | None = None
+    # Draw manoeuvre samples (turns, swerves round obstacles: DrivingDataset.manoeuvre_mask) this many times as
+    # often as cruising ones. 1 = uniform. Straight lane driving is ~3/4 of the expert's data; without this the
+    # model learns to follow the route and hardly ever to go round a parked car.
+    manoeuvre_oversample: float = 1.0
     val_every: int = 1  # use every k-th validation sample
     max_minutes: float | None = None  # stop (saving state) after this much training time
     stop_after_steps: int | None = None  # stop (saving state) after this many steps in this process (tests)
@@ -220,12 +225,37 @@ class Trainer:
     # -- loops -----------------------------------------------------------------------------------------------
     def epoch_order(self, epoch: int) -> list[int]:
         g = torch.Generator().manual_seed(self.opt.seed * 100003 + epoch)
-        order = torch.randperm(len(self.train_set), generator=g).tolist()
-        if self.opt.epoch_samples:
-            order = order[: self.opt.epoch_samples]
+        n = len(self.train_set)
+        k = min(n, self.opt.epoch_samples or n)
+        weights = self.sample_weights()
+        if weights is None:
+            order = torch.randperm(n, generator=g).tolist()[:k]
+        else:  # a weighted draw without replacement: every sample still comes once per full epoch
+            order = torch.multinomial(weights, k, replacement=False, generator=g).tolist()
         per = self.opt.batch_size * self.world
         order = order[: len(order) // per * per]
         return order[self.rank::self.world]
+
+    def sample_weights(self):
+        """Per-sample draw weights for ``manoeuvre_oversample`` (None: uniform). Cached per training set."""
+        factor = float(self.opt.manoeuvre_oversample)
+        if factor == 1.0:
+            return None
+        if factor <= 0:
+            raise ValueError(f"manoeuvre_oversample must be > 0, got {factor}")
+        cached = getattr(self, "_weights", None)
+        if cached is not None and cached[0] is self.train_set:
+            return cached[1]
+        mask_fn = getattr(self.train_set, "manoeuvre_mask", None)
+        if mask_fn is None:
+            raise ValueError("manoeuvre_oversample needs a training set with manoeuvre_mask() (a DrivingDataset)")
+        mask = torch.from_numpy(np.asarray(mask_fn(), dtype=bool))
+        weights = torch.where(mask, factor, 1.0).to(torch.float64)
+        self._weights = (self.train_set, weights)
+        if self.main:
+            print(f"manoeuvre samples: {int(mask.sum())} of {len(mask)} ({100 * float(mask.float().mean()):.0f} %), "
+                  f"drawn {factor:g}x as often", file=sys.stderr)
+        return weights
 
     def _batch(self, b: dict) -> tuple:
         d = self.device

@@ -58,3 +58,70 @@ def test_yaw_wraps():
     wp = waypoint_targets(t, poses, 0.5)
     assert wp[0, 1] == pytest.approx(1.0, abs=0.02)
     assert abs(wp[0, 0]) < 0.05
+
+
+def _fake_run(route_points, steering):
+    """A CachedRun-like object with only the small per-sample arrays manoeuvre_mask reads."""
+    from types import SimpleNamespace
+
+    n = len(steering)
+    return SimpleNamespace(arrays={"route": np.asarray(route_points, np.float32),
+                                   "steering": np.asarray(steering, np.float32)},
+                           meta={"samples": n})
+
+
+def _mask_of(run, every=1):
+    from deepipc.dataset import DrivingDataset
+
+    ds = DrivingDataset.__new__(DrivingDataset)  # no images needed: index over the fake run only
+    ds.runs = [run]
+    ds.index = [(0, j) for j in range(0, run.meta["samples"], every)]
+    return ds.manoeuvre_mask()
+
+
+def test_manoeuvre_mask_marks_turns_and_swerves_not_cruising():
+    ahead = [[0.0, 6.0], [0.0, 18.0]]  # route straight ahead, vehicle on its line
+    beside = [[-1.0, 6.0], [-1.0, 18.0]]  # route straight ahead, vehicle 1 m to its right (going round a car)
+    far_beside = [[-5.0, 6.0], [-5.0, 18.0]]  # 5 m off: a route point switch, not a swerve
+    turning = [[4.0, 4.0], [14.0, 6.0]]  # the route turns right: only steering can mark it
+    run = _fake_run([ahead, beside, far_beside, turning, turning, ahead],
+                    [0.0, 0.05, 0.0, -0.4, 0.1, 0.2])
+    assert _mask_of(run).tolist() == [False, True, False, True, False, True]
+    assert _mask_of(run, every=2).tolist() == [False, False, False]  # samples 0, 2, 4
+
+
+def test_oversampled_epoch_order_draws_manoeuvres_more_often_and_each_sample_once(tmp_path):
+    import torch
+
+    from deepipc.train import Trainer
+
+    class Data:
+        def __init__(self, mask):
+            self.mask = np.asarray(mask)
+
+        def __len__(self):
+            return len(self.mask)
+
+        def manoeuvre_mask(self):
+            return self.mask
+
+    mask = np.zeros(400, bool)
+    mask[:40] = True  # 10 % manoeuvres
+    t = Trainer.__new__(Trainer)
+    t.train_set, t.rank, t.world = Data(mask), 0, 1
+    t.main = False
+    from deepipc.train import TrainOptions
+
+    t.opt = TrainOptions(batch_size=8, epoch_samples=80, manoeuvre_oversample=5.0)
+    order = t.epoch_order(0)
+    assert len(order) == len(set(order)) == 80
+    share = mask[order].mean()
+    assert share > 0.25  # uniform would give ~0.10; 5x weights give ~0.36 expected
+    t.opt = TrainOptions(batch_size=8, manoeuvre_oversample=5.0)  # a full epoch: still every sample exactly once
+    assert sorted(t.epoch_order(1)) == list(range(400))
+    t.opt = TrainOptions(batch_size=8, epoch_samples=80)  # default: uniform
+    t._weights = None
+    assert mask[t.epoch_order(0)].mean() < 0.25
+    with pytest.raises(ValueError, match="manoeuvre_oversample"):
+        t.opt = TrainOptions(batch_size=8, manoeuvre_oversample=-1.0)
+        t.epoch_order(0)
