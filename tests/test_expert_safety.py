@@ -37,6 +37,7 @@ class PoseLog:
             self.poses.append((d["x_m"], d["y_m"]))
 
 
+@pytest.mark.timeout(600)  # all 18 routes, CPU-bound: ~1 min on an idle 2-core machine, several under load
 def test_expert_completes_every_route_without_collision(world):
     for name in world.routes:
         sim = build_sim(world, route=name, devices=("whill",), run_seed=0)
@@ -147,12 +148,14 @@ def test_the_expert_drive_in_lockstep_completes_a_test_route_faster_than_real_ti
     ls.add(ex)
     mon = DriveMonitorCore(driver="expert", video=False)
     ls.add(mon)
-    t0 = time.perf_counter()
+    # CPU time of this process, not wall time: the claim is about the simulation's cost, and a shared machine's
+    # other load must not decide the test
+    t0 = time.process_time()
     end = ls.run_until(int(300 * S), stop=lambda: bool(mon.route and mon.route["arrived"]))
-    wall = time.perf_counter() - t0
+    cpu = time.process_time() - t0
     s = mon.summary()
     assert s["completed"] and s["collisions"] == 0 and s["off_road_events"] == 0, s
-    assert wall < end / S, f"{wall:.1f} s of wall time for {end / S:.1f} s of driving"
+    assert cpu < end / S, f"{cpu:.1f} s of CPU time for {end / S:.1f} s of driving"
 
 
 def test_boxed_in_the_safety_driver_puts_the_vehicle_back_onto_the_lane(world):
