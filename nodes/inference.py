@@ -133,25 +133,36 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="run a randomly initialised model of this config (paper, lite, tiny): smoke runs only")
     g.add_argument("--backend", default="fast", help="eager | onnxruntime | openvino | fast (default)")
     g.add_argument("--threads", type=int, default=None, help="threads for the backend")
+    # fp32 by default: the live model then equals the one the evaluations scored (OpenVINO fp32 is within 1e-6 m of
+    # eager on waypoints, ~17 ms for lite here), while bf16 moves lite's waypoints by ~3 cm (segmentation argmax
+    # flips at class edges). bf16 is for a model too slow in fp32 (the paper config: ~59 vs ~112 ms).
+    g.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="fp32",
+                   help="OpenVINO precision: fp32 (default), bf16, auto (bf16 where the CPU has it)")
     g.add_argument("--no-images", action="store_true", help="do not publish the seg/BEV monitoring images")
 
 
 def build_predictor(args: argparse.Namespace):
+    from deepipc.backends import resolve_backend_name
     from deepipc.inference import Predictor
+
+    precision = getattr(args, "precision", "fp32")
+    precision = None if precision == "auto" else precision
+    if precision == "bf16" and resolve_backend_name(args.backend) != "openvino":
+        raise ValueError(f"--precision bf16 needs the openvino backend (--backend {args.backend} runs fp32 only)")
+    kw = {"num_threads": args.threads, "precision": precision}
 
     args.checkpoint = args.checkpoint or None  # the process list passes "" for "the shipped one"
     if args.untrained and args.checkpoint:
         raise ValueError("give --checkpoint or --untrained, not both")
     if args.untrained:
-        return Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads), \
-            f"untrained-{args.untrained}"
+        return Predictor.untrained(args.untrained, backend=args.backend, **kw), f"untrained-{args.untrained}"
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     if not path.is_file():
         if args.checkpoint:
             raise FileNotFoundError(f"checkpoint not found: {path}")
         log.warning("no shipped checkpoint at %s: running an UNTRAINED lite model (it will not drive well)", path)
-        return Predictor.untrained("lite", backend=args.backend, num_threads=args.threads), "untrained-lite"
-    return Predictor.load(path, backend=args.backend, num_threads=args.threads), path.stem
+        return Predictor.untrained("lite", backend=args.backend, **kw), "untrained-lite"
+    return Predictor.load(path, backend=args.backend, **kw), path.stem
 
 
 def build(args: argparse.Namespace) -> InferenceCore:

@@ -132,3 +132,20 @@ def test_plans_at_4_hz_on_average_each_on_a_fresh_frame(predictor):
     assert 15 <= len(plans) <= 17  # ~4 Hz over 4 s
     assert set(plans) <= set(frames)  # every plan was made as a frame arrived
     assert set(np.round(gaps).astype(int)) <= {200, 300}  # 200/300 ms apart: 4 Hz on average
+
+
+def test_precision_flag_defaults_to_fp32_and_bf16_needs_openvino():
+    import argparse
+
+    from nodes.inference import add_args, build_predictor
+
+    p = argparse.ArgumentParser()
+    add_args(p)
+    args = p.parse_args(["--untrained", "tiny", "--backend", "eager"])
+    assert args.precision == "fp32"
+    predictor, name = build_predictor(args)
+    assert name == "untrained-tiny" and predictor.backend.precision == "fp32"
+    with pytest.raises(ValueError, match="bf16 needs the openvino backend"):
+        build_predictor(p.parse_args(["--untrained", "tiny", "--backend", "onnxruntime", "--precision", "bf16"]))
+    with pytest.raises(SystemExit):
+        p.parse_args(["--precision", "fp16"])
