@@ -193,29 +193,27 @@ class DrivingDataset:
         routes = sorted({(r.meta["route"], r.meta["condition"], r.meta["run_seed"]) for r in self.runs})
         return f"{len(self)} samples from {len(self.runs)} runs ({', '.join(f'{a}/{b}/r{c}' for a, b, c in routes)})"
 
-    def manoeuvre_mask(self, steering_min: float = MANOEUVRE_STEERING, offset_m: tuple[float, float] = MANOEUVRE_OFFSET_M,
-                       straight_deg: float = 15.0) -> np.ndarray:
+    def manoeuvre_mask(self, steering_min: float = MANOEUVRE_STEERING,
+                       offset_m: tuple[float, float] = MANOEUVRE_OFFSET_M, straight_deg: float = 15.0) -> np.ndarray:
         """Which samples show a manoeuvre rather than cruising (bool per sample, in index order): the expert steers
         by more than ``steering_min`` (turns, swerves), or the route runs straight ahead while the vehicle is
         ``offset_m`` to one side of the route's line (going round a parked car or a person). On the paper-like
         drives of the simulated town about 1 sample in 4 is one; the rest is driving straight down a lane, which a
         uniform sampler mostly shows the model (see ``TrainOptions.manoeuvre_oversample``). Reads only the small
         per-sample arrays (route points, steering), not the images."""
-        out = np.zeros(len(self.index), dtype=bool)
-        by_run: dict[int, list[int]] = {}
-        for k, (ri, j) in enumerate(self.index):
-            by_run.setdefault(ri, []).append(k)
-        for ri, ks in by_run.items():
-            a = self.runs[ri].arrays
-            js = np.asarray([self.index[k][1] for k in ks])
-            st = np.abs(np.asarray(a["steering"])[js].astype(np.float64))
-            rp = np.asarray(a["route"])[js].astype(np.float64)  # (n, 2, 2): two route points, x right, y forward
+        idx = np.asarray(self.index, dtype=np.int64).reshape(-1, 2)  # (run, sample in run) per dataset sample
+        out = np.zeros(len(idx), dtype=bool)
+        for ri, run in enumerate(self.runs):
+            sel = idx[:, 0] == ri
+            js = idx[sel, 1]
+            st = np.abs(np.asarray(run.arrays["steering"])[js].astype(np.float64))
+            rp = np.asarray(run.arrays["route"])[js].astype(np.float64)  # (n, 2, 2): route points, x right, y fwd
             p1, d = rp[:, 0], rp[:, 1] - rp[:, 0]
             length = np.linalg.norm(d, axis=1)
             d = d / np.maximum(length, 1e-9)[:, None]
             lateral = np.abs(p1[:, 0] * d[:, 1] - p1[:, 1] * d[:, 0])  # the vehicle's distance from the route line
             straight = (np.abs(np.degrees(np.arctan2(d[:, 0], d[:, 1]))) < straight_deg) & (length > 5.0)
-            out[ks] = (st > steering_min) | (straight & (lateral > offset_m[0]) & (lateral < offset_m[1]))
+            out[sel] = (st > steering_min) | (straight & (lateral > offset_m[0]) & (lateral < offset_m[1]))
         return out
 
     def __getitem__(self, i: int) -> dict:

@@ -142,14 +142,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_predictor(args: argparse.Namespace):
-    from deepipc.backends import resolve_backend_name
     from deepipc.inference import Predictor
 
-    precision = getattr(args, "precision", "fp32")
-    precision = None if precision == "auto" else precision
-    if precision == "bf16" and resolve_backend_name(args.backend) != "openvino":
-        raise ValueError(f"--precision bf16 needs the openvino backend (--backend {args.backend} runs fp32 only)")
-    kw = {"num_threads": args.threads, "precision": precision}
+    # "auto" = let the backend choose; a precision the backend cannot run is refused by deepipc.backends
+    kw = {"num_threads": args.threads, "precision": None if args.precision == "auto" else args.precision}
 
     args.checkpoint = args.checkpoint or None  # the process list passes "" for "the shipped one"
     if args.untrained and args.checkpoint:

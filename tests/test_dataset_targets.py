@@ -91,8 +91,6 @@ def test_manoeuvre_mask_marks_turns_and_swerves_not_cruising():
 
 
 def test_oversampled_epoch_order_draws_manoeuvres_more_often_and_each_sample_once(tmp_path):
-    import torch
-
     from deepipc.train import Trainer
 
     class Data:
@@ -120,7 +118,6 @@ def test_oversampled_epoch_order_draws_manoeuvres_more_often_and_each_sample_onc
     t.opt = TrainOptions(batch_size=8, manoeuvre_oversample=5.0)  # a full epoch: still every sample exactly once
     assert sorted(t.epoch_order(1)) == list(range(400))
     t.opt = TrainOptions(batch_size=8, epoch_samples=80)  # default: uniform
-    t._weights = None
     assert mask[t.epoch_order(0)].mean() < 0.25
     with pytest.raises(ValueError, match="manoeuvre_oversample"):
         t.opt = TrainOptions(batch_size=8, manoeuvre_oversample=-1.0)

@@ -145,7 +145,7 @@ def test_precision_flag_defaults_to_fp32_and_bf16_needs_openvino():
     assert args.precision == "fp32"
     predictor, name = build_predictor(args)
     assert name == "untrained-tiny" and predictor.backend.precision == "fp32"
-    with pytest.raises(ValueError, match="bf16 needs the openvino backend"):
+    with pytest.raises(ValueError, match="onnxruntime backend runs fp32 only"):
         build_predictor(p.parse_args(["--untrained", "tiny", "--backend", "onnxruntime", "--precision", "bf16"]))
     with pytest.raises(SystemExit):
         p.parse_args(["--precision", "fp16"])
