@@ -19,7 +19,9 @@ metadata record):
   (the ``paper`` input) ~0.8 MB.
 
 Protocol (paper Table 1): every train-val route once per condition (run seed 0) and every test route three times
-per condition (run seeds 1, 2, 3). ``--split``, ``--routes``, ``--conditions`` and ``--runs`` select a part of it.
+per condition (run seeds 1, 2, 3). ``--split``, ``--routes``, ``--conditions`` and ``--runs`` select a part of it;
+``--seeds`` drives other run seeds (other parked cars and people, other sensor noise): more days of the same
+train-val routes, since one drive per route and condition shows the model only a handful of obstacles to go round.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -116,21 +119,38 @@ class RunSpec:
         return f"{self.route}_{self.condition}_r{self.run_seed}"
 
 
-def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITIONS, runs=None) -> list[RunSpec]:
+PROTOCOL_SEEDS = {"trainval": (0,), "test": (1, 2, 3)}
+
+
+def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITIONS, runs=None,
+             seeds=None) -> list[RunSpec]:
     """The paper's protocol: train-val routes once per condition (seed 0), test routes 3x (seeds 1, 2, 3).
-    ``routes``: names or 0-based indices within each split; ``runs``: limit the runs per route."""
+    ``routes``: names or 0-based indices within each split; ``runs``: limit the runs per route; ``seeds``: run
+    these run seeds instead (more drives of the same routes with other parked cars, people, noise: the paper's
+    train-val routes were driven on one day per condition, so a second day is a second seed)."""
     out = []
     for split in splits:
         names = world.route_names(split)
         chosen = select_routes(names, routes) if routes else names
-        seeds = [0] if split == "trainval" else [1, 2, 3]
+        seeds_here = list(PROTOCOL_SEEDS[split] if seeds is None else seeds)
         if runs is not None:
-            seeds = seeds[:runs] if split == "test" else seeds
+            seeds_here = seeds_here[:runs] if split == "test" else seeds_here
         for name in chosen:
             for cond in conditions:
-                for seed in seeds:
+                for seed in seeds_here:
                     out.append(RunSpec(name, split, cond, seed))
     return out
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``--seeds``: comma-separated non-negative integers, each once."""
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    if not items or not all(t.isdigit() for t in items):
+        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated non-negative integers, got {text!r}")
+    seeds = tuple(int(t) for t in items)
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds lists a seed twice: {text!r}")
+    return seeds
 
 
 def select_routes(names: list[str], spec) -> list[str]:
@@ -155,11 +175,9 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
                 camera_hz: float = 4.0, max_s: float = 600.0, tail_s: float = 3.5, cache_dir=None,
                 compression_level: int = 3) -> dict:
     """Drive one run with the expert and record it to ``path``. Returns a summary dict."""
-    from drivers_mock.expert import ExpertCore
     from drivers_mock.sim import build_sim
-    from nodes.localization import LocalizationCore, Route as LocRoute
     from nodes.lockstep import Lockstep
-    from nodes.mcap_io import McapWriter, RecordingWriter
+    from nodes.mcap_io import McapWriter
 
     t0 = time.perf_counter()
     sim = build_sim(world, route=spec.route, condition=spec.condition, run_seed=spec.run_seed,
@@ -168,6 +186,25 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".mcap.part")
     w = McapWriter(tmp, level=compression_level)
+    try:
+        return _drive_and_record(world, spec, sim, ls, w, tmp, path, store=store, camera_hz=camera_hz, max_s=max_s,
+                                 tail_s=tail_s, t0=t0)
+    except BaseException:
+        # interrupted (Ctrl-C, SIGTERM) or failed: an expert drive cut short is not a run of the protocol, so
+        # nothing is left under the run's name; the next `deepipc collect` records it again
+        try:
+            w.close()
+        finally:
+            tmp.unlink(missing_ok=True)
+        raise
+
+
+def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, camera_hz, max_s, tail_s,
+                      t0) -> dict:
+    from drivers_mock.expert import ExpertCore
+    from nodes.localization import LocalizationCore, Route as LocRoute
+    from nodes.mcap_io import RecordingWriter
+
     rw = RecordingWriter(w)
     counts: dict[str, int] = {}
 
@@ -204,6 +241,10 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
     return meta
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def _rate(core: Core, hz: float) -> Core:
     core.rate_hz = float(hz)
     return core
@@ -220,6 +261,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--routes", default=None, help="route names or 0-based indices within each split, comma-separated")
     p.add_argument("--conditions", default="noon,evening")
     p.add_argument("--runs", type=int, default=None, help="test runs per route and condition (default 3)")
+    p.add_argument("--seeds", type=parse_seeds, default=None,
+                   help="run seeds to drive, comma-separated (default: the protocol's, 0 for train-val and 1,2,3 "
+                        "for test); e.g. --split trainval --seeds 10 adds a second drive of every train-val route")
     p.add_argument("--store", type=parse_store, default=(128, 256),
                    help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
     p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")
@@ -235,21 +279,29 @@ def run(args: argparse.Namespace) -> int:
     world = resolve_world(None, args.world_seed, args.world_cache)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    specs = protocol(world, splits, args.routes, conds, args.runs)
+    specs = protocol(world, splits, args.routes, conds, args.runs, args.seeds)
     out = Path(args.out)
     summaries = []
     t0 = time.perf_counter()
-    for i, spec in enumerate(specs):
-        path = out / spec.split / f"{spec.stem}.mcap"
-        if path.exists() and not args.overwrite:
-            print(f"[{i + 1}/{len(specs)}] {path} exists, skipped", flush=True)
-            continue
-        s = collect_run(world, spec, path, store=args.store, camera_hz=args.camera_hz, max_s=args.max_s,
-                        cache_dir=args.world_cache)
-        summaries.append(s)
-        print(f"[{i + 1}/{len(specs)}] {spec.stem}: {'completed' if s['completed'] else 'NOT completed'} in "
-              f"{s['sim_s']:.0f} s simulated, {s['wall_s']:.0f} s wall, {s['frames']} frames, "
-              f"{s['bytes'] / 1e6:.1f} MB -> {path}", flush=True)
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        for i, spec in enumerate(specs):
+            path = out / spec.split / f"{spec.stem}.mcap"
+            if path.exists() and not args.overwrite:
+                print(f"[{i + 1}/{len(specs)}] {path} exists, skipped", flush=True)
+                continue
+            s = collect_run(world, spec, path, store=args.store, camera_hz=args.camera_hz, max_s=args.max_s,
+                            cache_dir=args.world_cache)
+            summaries.append(s)
+            print(f"[{i + 1}/{len(specs)}] {spec.stem}: {'completed' if s['completed'] else 'NOT completed'} in "
+                  f"{s['sim_s']:.0f} s simulated, {s['wall_s']:.0f} s wall, {s['frames']} frames, "
+                  f"{s['bytes'] / 1e6:.1f} MB -> {path}", flush=True)
+    except KeyboardInterrupt:
+        print(f"interrupted: {len(summaries)} runs recorded; the run in progress was discarded "
+              f"(run the same command again to go on)", file=sys.stderr, flush=True)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     total = {"runs": len(summaries), "frames": sum(s["frames"] for s in summaries),
              "bytes": sum(s["bytes"] for s in summaries), "wall_s": time.perf_counter() - t0,
              "completed": sum(bool(s["completed"]) for s in summaries)}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +134,26 @@ def test_train_resume_after_interruption_matches_an_uninterrupted_run(cached, tm
     assert r_res["best_val"] == pytest.approx(r_full["best_val"])
 
 
+def test_resume_on_another_validation_set_restarts_the_best_checkpoint(cached, tmp_path):
+    from deepipc.config import get_config
+    from deepipc.dataset import DrivingDataset
+    from deepipc.train import TrainOptions, Trainer
+
+    first = _trainer(cached, tmp_path)
+    first.fit()
+    assert math.isfinite(first.best_val)
+    same = _trainer(cached, tmp_path, resume=True)
+    assert same.load_state() and same.best_val == first.best_val  # same data: the best stands
+    ds = DrivingDataset(cached, get_config("tiny"))
+    fewer = DrivingDataset(cached, get_config("tiny"), every=2)  # e.g. recordings added or removed
+    assert len(fewer) != len(ds)
+    opt = TrainOptions(config="tiny", out=str(tmp_path), epochs=2, seed=3, save_every_s=1e9, threads=1, resume=True)
+    other = Trainer(opt, ds, fewer)
+    assert other.load_state()
+    assert other.best_val == math.inf and other.bad_epochs == 0 and other.sched.num_bad_epochs == 0
+    assert other.step == first.step  # the weights and the optimiser carry on
+
+
 def test_checkpoint_carries_mgn_weights_and_loads_in_the_predictor(cached, tmp_path):
     from deepipc.inference import Predictor
 
@@ -219,3 +240,57 @@ def test_dead_steering_unit_is_revived(cached, tmp_path):
     st = out.mlp_steering
     assert float((st > -1).float().mean()) > 0.5  # alive again: steering no longer pinned at -1
     assert tr.revive_control_head(inputs, targets) == []  # healthy: no-op
+
+
+def test_protocol_runs_and_extra_seeds():
+    from nodes.collect import parse_seeds, protocol
+
+    world = testing.default_world()
+    n_tv, n_test = len(world.route_names("trainval")), len(world.route_names("test"))
+    paper = protocol(world)
+    assert len(paper) == 2 * (n_tv + 3 * n_test)
+    assert {s.run_seed for s in paper if s.split == "trainval"} == {0}
+    assert {s.run_seed for s in paper if s.split == "test"} == {1, 2, 3}
+    # a second day of the train-val routes: other seeds, the same routes and conditions
+    extra = protocol(world, ("trainval",), conditions=("noon",), seeds=parse_seeds("10, 12"))
+    assert [(s.run_seed, s.condition) for s in extra[:2]] == [(10, "noon"), (12, "noon")]
+    assert len(extra) == 2 * n_tv and {s.split for s in extra} == {"trainval"}
+    assert extra[0].stem == f"{world.route_names('trainval')[0]}_noon_r10"
+    for bad in ("", "a", "1,-2", "3,3"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_seeds(bad)
+
+
+def test_interrupted_collection_leaves_no_half_written_run(tmp_path, monkeypatch, capsys):
+    import nodes.collect as C
+    from nodes.lockstep import Lockstep
+
+    world = testing.default_world()
+    path = tmp_path / "test" / "test_01_noon_r1.mcap"
+
+    def interrupted(self, *a, **k):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(Lockstep, "run_until", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            collect_run(world, RunSpec("test_01", "test", "noon", 1), path, store=(64, 128), max_s=SIM_S,
+                        cache_dir=testing.cache_dir())
+    assert list(tmp_path.rglob("*")) == [path.parent]  # neither the .mcap nor its .part
+
+    # the CLI stops at the interruption, says so, and exits 130 (the runs before it stay)
+    done = []
+
+    def fake_run(world, spec, path, **kw):
+        if done:
+            raise KeyboardInterrupt
+        done.append(spec)
+        return {"completed": True, "sim_s": 1.0, "wall_s": 1.0, "frames": 1, "bytes": 1}
+
+    monkeypatch.setattr(C, "collect_run", fake_run)
+    p = argparse.ArgumentParser()
+    C.add_arguments(p)
+    args = p.parse_args(["--out", str(tmp_path), "--split", "test", "--conditions", "noon",
+                         "--world-cache", str(testing.cache_dir())])
+    assert C.run(args) == 130
+    assert len(done) == 1 and "interrupted: 1 runs recorded" in capsys.readouterr().err
