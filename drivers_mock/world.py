@@ -212,6 +212,20 @@ class Route:
         d = self.xy[1] - self.xy[0]
         return float(self.xy[0, 0]), float(self.xy[0, 1]), math.atan2(d[1], d[0])
 
+    def section(self, first: int, last: int) -> "Route":
+        """The part of the route from route point ``first`` to route point ``last`` (0-based, inclusive): a
+        drive that starts at standstill somewhere along the route, as after a stop or a safety-driver
+        intervention. The lane centre line is cut at its points nearest to the two route points."""
+        n = len(self.xy)
+        if not (0 <= first < last < n):
+            raise WorldError(f"route {self.name}: a section needs 0 <= first < last < {n}, got {first}..{last}")
+        i0 = int(np.argmin(np.linalg.norm(self.path_xy - self.xy[first], axis=1)))
+        i1 = int(np.argmin(np.linalg.norm(self.path_xy - self.xy[last], axis=1)))
+        if i1 - i0 < 2:
+            raise WorldError(f"route {self.name}: route points {first}..{last} cut no lane between them")
+        return Route(self.name, self.region, self.latlon[first:last + 1], self.xy[first:last + 1],
+                     self.path_xy[i0:i1 + 1])
+
 
 @dataclass(frozen=True)
 class Slot:

@@ -113,21 +113,66 @@ class RunSpec:
     split: str  # "trainval" or "test"
     condition: str
     run_seed: int
+    section: tuple[int, int] | None = None  # drive only route points first..last, from standstill at the first
 
     @property
     def stem(self) -> str:
-        return f"{self.route}_{self.condition}_r{self.run_seed}"
+        stem = f"{self.route}_{self.condition}_r{self.run_seed}"
+        return stem if self.section is None else f"{stem}_p{self.section[0]:02d}-{self.section[1]:02d}"
+
+
+# `--starts obstacles`: where a drive may start at standstill behind something in the lane
+OBSTACLE_AHEAD_M = (4.0, 14.0)  # along the lane from the start point (nothing is placed within 4 m of a start)
+OBSTACLE_LATERAL_M = 1.8  # centre within this of the lane centre: the vehicle must go round it
+SECTION_POINTS = 2  # route points driven after the start (~24 m: past the obstacle, then back in the lane)
+
+
+def obstacle_starts(world, route_name: str, run_seed: int, *, ahead_m=OBSTACLE_AHEAD_M,
+                    lateral_m: float = OBSTACLE_LATERAL_M, points: int = SECTION_POINTS,
+                    cache_dir=None) -> list[tuple[int, int]]:
+    """The route sections (first, last route point) that start at standstill with a parked car or a person in the
+    lane ahead, in the scene that run would have (placement keeps each start itself clear, as for every run).
+
+    Why: a drive of the whole route starts from standstill once, and mostly on a clear lane; the model then
+    learns that a standing vehicle drives straight on. On the test routes, and after every safety-driver
+    intervention, it starts from standstill right behind the obstacle it has to go round."""
+    from drivers_mock.primitives import compile_objects
+    from drivers_mock.scene import place_variation
+
+    route = world.route(route_name)
+    static = compile_objects(world.objects)
+    path = route.path_xy
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    out = []
+    for k in range(1, len(route.xy) - 1):  # k = 0 is the drive of the whole route
+        i0 = int(np.argmin(np.linalg.norm(path - route.xy[k], axis=1)))
+        ahead = (s >= s[i0] + ahead_m[0]) & (s <= s[i0] + ahead_m[1])
+        if not ahead.any():
+            continue
+        lane = path[ahead]
+        placed = place_variation(world, run_seed, static, [tuple(route.xy[k])])
+        centres = np.array([o["center"] if "center" in o else o["at"] for o in placed], dtype=np.float64)
+        if len(centres) == 0:
+            continue
+        d = np.linalg.norm(centres[:, None, :] - lane[None, :, :], axis=2).min(axis=1)
+        if (d < lateral_m).any():
+            out.append((k, min(k + points, len(route.xy) - 1)))
+    return out
 
 
 PROTOCOL_SEEDS = {"trainval": (0,), "test": (1, 2, 3)}
 
 
 def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITIONS, runs=None,
-             seeds=None) -> list[RunSpec]:
+             seeds=None, starts: str = "route", cache_dir=None) -> list[RunSpec]:
     """The paper's protocol: train-val routes once per condition (seed 0), test routes 3x (seeds 1, 2, 3).
     ``routes``: names or 0-based indices within each split; ``runs``: limit the runs per route; ``seeds``: run
     these run seeds instead (more drives of the same routes with other parked cars, people, noise: the paper's
-    train-val routes were driven on one day per condition, so a second day is a second seed)."""
+    train-val routes were driven on one day per condition, so a second day is a second seed); ``starts``:
+    "route" drives each whole route, "obstacles" instead the short sections of it that start at standstill
+    behind an obstacle (:func:`obstacle_starts`)."""
+    if starts not in ("route", "obstacles"):
+        raise ValueError(f"starts must be 'route' or 'obstacles', got {starts!r}")
     out = []
     for split in splits:
         names = world.route_names(split)
@@ -138,7 +183,11 @@ def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITI
         for name in chosen:
             for cond in conditions:
                 for seed in seeds_here:
-                    out.append(RunSpec(name, split, cond, seed))
+                    if starts == "route":
+                        out.append(RunSpec(name, split, cond, seed))
+                    else:
+                        out.extend(RunSpec(name, split, cond, seed, sec)
+                                   for sec in obstacle_starts(world, name, seed, cache_dir=cache_dir))
     return out
 
 
@@ -180,8 +229,10 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
     from nodes.mcap_io import McapWriter
 
     t0 = time.perf_counter()
-    sim = build_sim(world, route=spec.route, condition=spec.condition, run_seed=spec.run_seed,
-                    cache_dir=cache_dir)
+    route = world.route(spec.route)
+    if spec.section is not None:
+        route = route.section(*spec.section)
+    sim = build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir)
     ls = Lockstep()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".mcap.part")
@@ -232,7 +283,8 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
             "store": "full" if store is None else f"{store[0]}x{store[1]}",
             "crop": f"{CROP_HW[0]}x{CROP_HW[1]}", "camera_hz": camera_hz, "completed": done,
             "sim_s": ls.now_ns / NS, "driver": "expert",
-            "route_length_m": sim.route.length_m}
+            "route_length_m": sim.route.length_m,
+            "section": None if spec.section is None else list(spec.section)}
     w.add_metadata(METADATA_NAME, meta)
     w.close()
     os.replace(tmp, path)
@@ -264,6 +316,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=parse_seeds, default=None,
                    help="run seeds to drive, comma-separated (default: the protocol's, 0 for train-val and 1,2,3 "
                         "for test); e.g. --split trainval --seeds 10 adds a second drive of every train-val route")
+    p.add_argument("--starts", choices=("route", "obstacles"), default="route",
+                   help="route: drive each whole route (default); obstacles: drive instead the ~24 m sections of "
+                        "it that start at standstill with a parked car or a person in the lane ahead")
     p.add_argument("--store", type=parse_store, default=(128, 256),
                    help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
     p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")
@@ -279,7 +334,7 @@ def run(args: argparse.Namespace) -> int:
     world = resolve_world(None, args.world_seed, args.world_cache)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    specs = protocol(world, splits, args.routes, conds, args.runs, args.seeds)
+    specs = protocol(world, splits, args.routes, conds, args.runs, args.seeds, args.starts, args.world_cache)
     out = Path(args.out)
     summaries = []
     t0 = time.perf_counter()

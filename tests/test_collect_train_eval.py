@@ -294,3 +294,33 @@ def test_interrupted_collection_leaves_no_half_written_run(tmp_path, monkeypatch
                          "--world-cache", str(testing.cache_dir())])
     assert C.run(args) == 130
     assert len(done) == 1 and "interrupted: 1 runs recorded" in capsys.readouterr().err
+
+
+def test_route_section_and_obstacle_starts(tmp_path):
+    from drivers_mock.world import WorldError
+    from nodes.collect import obstacle_starts, protocol
+    from nodes.dataset_build import build_cache
+
+    world = testing.default_world()
+    r = world.route("trainval_05")
+    sec = r.section(1, 3)
+    assert np.array_equal(sec.xy, r.xy[1:4]) and np.array_equal(sec.latlon, r.latlon[1:4])
+    assert np.linalg.norm(sec.path_xy[0] - r.xy[1]) < 1.0 and np.linalg.norm(sec.path_xy[-1] - r.xy[3]) < 1.0
+    assert 20.0 < sec.length_m < 30.0
+    for bad in ((3, 3), (-1, 2), (2, len(r.xy))):
+        with pytest.raises(WorldError):
+            r.section(*bad)
+
+    starts = obstacle_starts(world, "trainval_05", 0)
+    assert (1, 3) in starts and all(0 < a < b < len(r.xy) for a, b in starts)
+    specs = protocol(world, ("trainval",), routes="trainval_05", conditions=("noon",), starts="obstacles")
+    assert [s.section for s in specs] == starts and specs[0].stem == "trainval_05_noon_r0_p01-03"
+
+    # the expert starts at standstill at route point 1 and goes round what stands in the lane
+    path = tmp_path / "trainval" / f"{specs[0].stem}.mcap"
+    summary = collect_run(world, specs[0], path, store=(64, 128), max_s=60.0, cache_dir=testing.cache_dir())
+    assert summary["completed"] and summary["section"] == [1, 3]
+    run = build_cache([path], tmp_path / "cache", log=lambda s: None)[0]
+    steering = np.asarray(run.arrays["steering"])
+    assert np.abs(steering[:16]).max() > 0.3  # a swerve in the first 4 s
+    assert run.meta["route"] == "trainval_05"
