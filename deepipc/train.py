@@ -187,7 +187,7 @@ class Trainer:
             "mgn": self.mgn.state_dict(), "epoch": self.epoch, "batch_pos": self.batch_pos, "step": self.step,
             "best_val": self.best_val, "best_epoch": self.best_epoch, "bad_epochs": self.bad_epochs,
             "history": self.history, "train_time_s": self.train_time_s,
-            "torch_rng": torch.get_rng_state(), "val_samples": len(self.val_set), "train_samples": len(self.train_set),
+            "torch_rng": torch.get_rng_state(), "val_samples": len(self.val_set),
         }
         tmp = self.state_path.with_suffix(".pt.tmp")
         torch.save(state, tmp)
@@ -210,18 +210,18 @@ class Trainer:
         self.best_val, self.best_epoch, self.bad_epochs = s["best_val"], s["best_epoch"], s["bad_epochs"]
         self.history, self.train_time_s = s["history"], s["train_time_s"]
         torch.set_rng_state(s["torch_rng"])
-        if s.get("val_samples") != len(self.val_set):
-            # resumed on other data (more recordings): a best validation loss measured on another validation set
-            # says nothing about this one, so the best checkpoint and the plateau/early-stop counters start over
-            self.restart_validation_bookkeeping(f"the validation set changed ({s.get('val_samples')} -> "
-                                                f"{len(self.val_set)} samples)")
+        if s.get("val_samples") != len(self.val_set):  # resumed on other data (more recordings)
+            self.restart_validation_bookkeeping(s.get("val_samples"), len(self.val_set))
         return True
 
-    def restart_validation_bookkeeping(self, why: str) -> None:
+    def restart_validation_bookkeeping(self, old_samples, new_samples: int) -> None:
+        """A best validation loss measured on another validation set says nothing about this one: the best
+        checkpoint and the plateau / early-stop counters start over."""
         self.best_val, self.bad_epochs = math.inf, 0
         self.sched.best, self.sched.num_bad_epochs = self.sched.mode_worse, 0
         if self.main:
-            print(f"{why}: best checkpoint, plateau and early-stop counters start over", file=sys.stderr)
+            print(f"the validation set changed ({old_samples} -> {new_samples} samples): best checkpoint, plateau "
+                  f"and early-stop counters start over", file=sys.stderr)
 
     def metadata(self, epoch: int, val_loss: float) -> TrainingMetadata:
         return TrainingMetadata(
@@ -472,8 +472,7 @@ class Trainer:
             if new is not None:
                 self.train_set, val_set = new
                 if len(val_set) != len(self.val_set):
-                    self.restart_validation_bookkeeping(f"the validation set changed ({len(self.val_set)} -> "
-                                                        f"{len(val_set)} samples)")
+                    self.restart_validation_bookkeeping(len(self.val_set), len(val_set))
                 self.val_set = val_set
         if self.bad_epochs >= opt.early_stop:
             self.stop_reason = f"early stop: {self.bad_epochs} epochs without improvement"

@@ -212,6 +212,10 @@ class Route:
         d = self.xy[1] - self.xy[0]
         return float(self.xy[0, 0]), float(self.xy[0, 1]), math.atan2(d[1], d[0])
 
+    def path_index(self, k: int) -> int:
+        """The index of the lane centre line's point nearest to route point ``k``."""
+        return int(np.argmin(np.linalg.norm(self.path_xy - self.xy[k], axis=1)))
+
     def section(self, first: int, last: int) -> "Route":
         """The part of the route from route point ``first`` to route point ``last`` (0-based, inclusive): a
         drive that starts at standstill somewhere along the route, as after a stop or a safety-driver
@@ -219,8 +223,7 @@ class Route:
         n = len(self.xy)
         if not (0 <= first < last < n):
             raise WorldError(f"route {self.name}: a section needs 0 <= first < last < {n}, got {first}..{last}")
-        i0 = int(np.argmin(np.linalg.norm(self.path_xy - self.xy[first], axis=1)))
-        i1 = int(np.argmin(np.linalg.norm(self.path_xy - self.xy[last], axis=1)))
+        i0, i1 = self.path_index(first), self.path_index(last)
         if i1 - i0 < 2:
             raise WorldError(f"route {self.name}: route points {first}..{last} cut no lane between them")
         return Route(self.name, self.region, self.latlon[first:last + 1], self.xy[first:last + 1],

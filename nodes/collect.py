@@ -128,8 +128,7 @@ SECTION_POINTS = 2  # route points driven after the start (~24 m: past the obsta
 
 
 def obstacle_starts(world, route_name: str, run_seed: int, *, ahead_m=OBSTACLE_AHEAD_M,
-                    lateral_m: float = OBSTACLE_LATERAL_M, points: int = SECTION_POINTS,
-                    cache_dir=None) -> list[tuple[int, int]]:
+                    lateral_m: float = OBSTACLE_LATERAL_M, points: int = SECTION_POINTS) -> list[tuple[int, int]]:
     """The route sections (first, last route point) that start at standstill with a parked car or a person in the
     lane ahead, in the scene that run would have (placement keeps each start itself clear, as for every run).
 
@@ -145,7 +144,7 @@ def obstacle_starts(world, route_name: str, run_seed: int, *, ahead_m=OBSTACLE_A
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
     out = []
     for k in range(1, len(route.xy) - 1):  # k = 0 is the drive of the whole route
-        i0 = int(np.argmin(np.linalg.norm(path - route.xy[k], axis=1)))
+        i0 = route.path_index(k)
         ahead = (s >= s[i0] + ahead_m[0]) & (s <= s[i0] + ahead_m[1])
         if not ahead.any():
             continue
@@ -164,7 +163,7 @@ PROTOCOL_SEEDS = {"trainval": (0,), "test": (1, 2, 3)}
 
 
 def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITIONS, runs=None,
-             seeds=None, starts: str = "route", cache_dir=None) -> list[RunSpec]:
+             seeds=None, starts: str = "route") -> list[RunSpec]:
     """The paper's protocol: train-val routes once per condition (seed 0), test routes 3x (seeds 1, 2, 3).
     ``routes``: names or 0-based indices within each split; ``runs``: limit the runs per route; ``seeds``: run
     these run seeds instead (more drives of the same routes with other parked cars, people, noise: the paper's
@@ -187,7 +186,7 @@ def protocol(world, splits=("trainval", "test"), routes=None, conditions=CONDITI
                         out.append(RunSpec(name, split, cond, seed))
                     else:
                         out.extend(RunSpec(name, split, cond, seed, sec)
-                                   for sec in obstacle_starts(world, name, seed, cache_dir=cache_dir))
+                                   for sec in obstacle_starts(world, name, seed))
     return out
 
 
@@ -334,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     world = resolve_world(None, args.world_seed, args.world_cache)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    specs = protocol(world, splits, args.routes, conds, args.runs, args.seeds, args.starts, args.world_cache)
+    specs = protocol(world, splits, args.routes, conds, args.runs, args.seeds, args.starts)
     out = Path(args.out)
     summaries = []
     t0 = time.perf_counter()
