@@ -84,6 +84,8 @@ def waypoint_targets(times_s: Sequence[float], poses: np.ndarray, t: float,
 # the route's line while the route runs straight ahead.
 MANOEUVRE_STEERING = 0.15
 MANOEUVRE_OFFSET_M = (0.3, 3.0)
+# What counts as a start sample (DrivingDataset.start_mask): this many seconds from the recording's first sample.
+START_S = 5.0
 
 
 class DatasetError(ValueError):
@@ -214,6 +216,24 @@ class DrivingDataset:
             lateral = np.abs(p1[:, 0] * d[:, 1] - p1[:, 1] * d[:, 0])  # the vehicle's distance from the route line
             straight = (np.abs(np.degrees(np.arctan2(d[:, 0], d[:, 1]))) < straight_deg) & (length > 5.0)
             out[sel] = (st > steering_min) | (straight & (lateral > offset_m[0]) & (lateral < offset_m[1]))
+        return out
+
+    def start_mask(self, start_s: float = START_S) -> np.ndarray:
+        """Which samples lie in the first ``start_s`` seconds of their recording (bool per sample, in index order).
+        Every recording starts at standstill; the obstacle sections (``deepipc collect --starts obstacles``) start
+        right behind a parked car or a person, as some test drives do and as every drive does again after a
+        safety-driver intervention. The model must steer round at once there, from a few frames of each drive
+        only (see ``TrainOptions.start_oversample``)."""
+        if start_s <= 0:
+            raise ValueError(f"start_s must be > 0, got {start_s}")
+        idx = np.asarray(self.index, dtype=np.int64).reshape(-1, 2)
+        out = np.zeros(len(idx), dtype=bool)
+        for ri, run in enumerate(self.runs):
+            sel = idx[:, 0] == ri
+            stamps = np.asarray(run.arrays["stamp_ns"]).astype(np.int64)
+            if len(stamps) == 0:
+                continue
+            out[sel] = (stamps[idx[sel, 1]] - stamps.min()) < int(start_s * 1e9)
         return out
 
     def __getitem__(self, i: int) -> dict:

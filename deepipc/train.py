@@ -68,6 +68,11 @@ class TrainOptions:
     # often as cruising ones. 1 = uniform. Straight lane driving is ~3/4 of the expert's data; without this the
     # model learns to follow the route and hardly ever to go round a parked car.
     manoeuvre_oversample: float = 1.0
+    # Draw the samples of the first ``start_s`` seconds of each recording (DrivingDataset.start_mask) this many
+    # times as often again (on top of manoeuvre_oversample). A drive starting behind a parked car must swerve at
+    # once, from standstill; each recording shows that in a handful of frames only.
+    start_oversample: float = 1.0
+    start_s: float = 5.0
     val_every: int = 1  # use every k-th validation sample
     max_minutes: float | None = None  # stop (saving state) after this much training time
     stop_after_steps: int | None = None  # stop (saving state) after this many steps in this process (tests)
@@ -248,24 +253,34 @@ class Trainer:
         return order[self.rank::self.world]
 
     def sample_weights(self):
-        """Per-sample draw weights for ``manoeuvre_oversample`` (None: uniform). Cached per training set."""
-        factor = float(self.opt.manoeuvre_oversample)
-        if factor == 1.0:
+        """Per-sample draw weights for ``manoeuvre_oversample`` and ``start_oversample`` (None: uniform). Cached per
+        training set."""
+        factors = {"manoeuvre_oversample": float(self.opt.manoeuvre_oversample),
+                   "start_oversample": float(self.opt.start_oversample)}
+        for name, factor in factors.items():
+            if not factor > 0:  # also refuses NaN
+                raise ValueError(f"{name} must be > 0, got {factor}")
+        if all(f == 1.0 for f in factors.values()):
             return None
-        if factor <= 0:
-            raise ValueError(f"manoeuvre_oversample must be > 0, got {factor}")
         cached = getattr(self, "_weights", None)
         if cached is not None and cached[0] is self.train_set:
             return cached[1]
-        mask_fn = getattr(self.train_set, "manoeuvre_mask", None)
-        if mask_fn is None:
-            raise ValueError("manoeuvre_oversample needs a training set with manoeuvre_mask() (a DrivingDataset)")
-        mask = torch.from_numpy(np.asarray(mask_fn(), dtype=bool))
-        weights = torch.where(mask, factor, 1.0).to(torch.float64)
+        weights = torch.ones(len(self.train_set), dtype=torch.float64)
+        for name, mask_name, args in (("manoeuvre_oversample", "manoeuvre_mask", ()),
+                                      ("start_oversample", "start_mask", (float(self.opt.start_s),))):
+            factor = factors[name]
+            if factor == 1.0:
+                continue
+            mask_fn = getattr(self.train_set, mask_name, None)
+            if mask_fn is None:
+                raise ValueError(f"{name} needs a training set with {mask_name}() (a DrivingDataset)")
+            mask = torch.from_numpy(np.asarray(mask_fn(*args), dtype=bool))
+            weights = torch.where(mask, weights * factor, weights)
+            if self.main:
+                what = "manoeuvre" if name == "manoeuvre_oversample" else f"start (first {self.opt.start_s:g} s)"
+                print(f"{what} samples: {int(mask.sum())} of {len(mask)} ({100 * float(mask.float().mean()):.0f} %), "
+                      f"drawn {factor:g}x as often", file=sys.stderr)
         self._weights = (self.train_set, weights)
-        if self.main:
-            print(f"manoeuvre samples: {int(mask.sum())} of {len(mask)} ({100 * float(mask.float().mean()):.0f} %), "
-                  f"drawn {factor:g}x as often", file=sys.stderr)
         return weights
 
     def _batch(self, b: dict) -> tuple:

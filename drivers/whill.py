@@ -44,6 +44,7 @@ NS = 1_000_000_000
 class WhillCore(BridgeCore):
     name = "whill"
     inputs = {"cmd": "control.cmd", "manual": "control.manual"}
+    intermittent = ("manual",)  # the joystick is only published while somebody drives with it
     outputs = ("whill.state",)
     rate_hz = 20.0
 

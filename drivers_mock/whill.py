@@ -38,6 +38,7 @@ MAX_STEP_S = 0.05  # a late tick integrates at most this much (a stalled process
 class MockWhill(Core):
     name = "mock_whill"
     inputs = {"cmd": "control.cmd", "manual": "control.manual", "reset": "sim.reset"}
+    intermittent = ("manual",)  # the joystick is only published while somebody drives with it
     outputs = ("whill.state", "sim.pose")
     rate_hz = 100.0
 

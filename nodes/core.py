@@ -78,6 +78,9 @@ class Core:
     rate_hz: float = 10.0
     wake_on: tuple[str, ...] = ()
     grace_s: float = 3.0
+    # Inputs that are published only for a while (an override such as the joystick): their going stale is how
+    # they normally end, so it is logged as information, not as a warning.
+    intermittent: tuple[str, ...] = ()
 
     def __init__(self) -> None:
         self.counters: dict[str, int] = defaultdict(int)
@@ -229,7 +232,8 @@ class CoreRunner:
                 continue  # an event input (engage requests) that has simply not happened yet
             if not st.ok and not st.waiting:
                 if was is None:
-                    log.warning("%s: input %s not ok: %s", self.core.name, n, st.reason)
+                    level = logging.INFO if n in self.core.intermittent else logging.WARNING
+                    log.log(level, "%s: input %s not ok: %s", self.core.name, n, st.reason)
                 self._failing[n] = st.reason
             elif st.ok and was is not None:
                 log.info("%s: input %s ok again", self.core.name, n)

@@ -32,7 +32,7 @@ from deepipc.dataset import (STEERING_SIGN, DatasetError, CachedRun, waypoint_ta
 NS = 1_000_000_000
 NEEDED = ("camera.rgbd", "sim.labels", "route.local", "whill.state", "control.manual", "sim.pose")
 CROP_HW = (512, 1024)
-EXTRACT_VERSION = 2  # part of the cache folder name: a new extraction rule re-extracts
+EXTRACT_VERSION = 3  # part of the cache folder name: a new extraction rule re-extracts
 
 
 def _name_of(ch) -> str | None:
@@ -76,7 +76,7 @@ def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sampl
     res = ReadResult()
     frames = []  # (log_ns, stamp_ns, seq, rgb, depth, fields)
     labels: dict[int, np.ndarray] = {}
-    route_t, route_v = [], []
+    route_t, route_v, route_ok = [], [], []
     whill_t, whill_v = [], []
     man_t, man_v = [], []
     pose_t, pose_v = [], []
@@ -118,6 +118,9 @@ def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sampl
         elif name == "route.local":
             route_t.append(t)
             route_v.append((msg["rp1"], msg["rp2"]))
+            # Before its first usable GNSS fix and heading the localization node publishes placeholder zeros marked
+            # invalid; the inference node does not drive on them, so no sample may be made of them.
+            route_ok.append(bool(msg.valid))
         elif name == "whill.state":
             whill_t.append(t)
             whill_v.append((msg["left_radps"], msg["right_radps"]))
@@ -141,7 +144,7 @@ def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sampl
     poses = np.array(pose_v, dtype=np.float64)
     out = {k: [] for k in ("rgb", "depth", "labels", "route", "wheels", "waypoints", "steering", "throttle",
                            "stamp_ns", "pose")}
-    dropped = {"no_labels": 0, "no_route": 0, "no_wheels": 0, "no_command": 0, "no_future": 0}
+    dropped = {"no_labels": 0, "no_route": 0, "invalid_route": 0, "no_wheels": 0, "no_command": 0, "no_future": 0}
     fields0 = None
     for (t, stamp, seq, rgb, depth, f) in frames:
         lab = labels.get(stamp)
@@ -153,6 +156,9 @@ def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sampl
         i_m = np.searchsorted(man_t, t, side="left")
         if i_r < 0:
             dropped["no_route"] += 1
+            continue
+        if not route_ok[i_r]:
+            dropped["invalid_route"] += 1
             continue
         if i_w < 0:
             dropped["no_wheels"] += 1

@@ -150,6 +150,16 @@ def plot_run(rec: dict, sim, path: Path) -> Path | None:
     ax.plot(lane[:, 0], lane[:, 1], "-", color="0.6", lw=3, label="route (lane centre)")
     pts = np.asarray(sim.route.xy)
     ax.plot(pts[:, 0], pts[:, 1], "o", mfc="none", color="tab:blue", label="route points")
+    # This run's parked cars and people beside the route: most interventions are about one of them.
+    placed = getattr(getattr(sim, "scene", None), "placed", None) or []
+    for kinds, marker, color, label in ((("person", "rider"), "^", "tab:purple", "people"),
+                                        (None, "s", "tab:orange", "parked vehicles")):
+        xy = np.asarray([o.get("center", o.get("at")) for o in placed
+                         if (o["kind"] in kinds if kinds else o["kind"] not in ("person", "rider"))], dtype=float)
+        if len(xy):
+            near = np.min(np.hypot(xy[:, None, 0] - lane[None, :, 0], xy[:, None, 1] - lane[None, :, 1]), axis=1) < 6
+            if near.any():
+                ax.plot(xy[near, 0], xy[near, 1], marker, color=color, ms=7, ls="none", label=label)
     if rec["path"]:
         p = np.asarray(rec["path"])
         ax.plot(p[:, 0], p[:, 1], "-", color="tab:green", lw=1.5, label="driven")

@@ -37,6 +37,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="samples per epoch (a random subset each epoch; default the whole training set)")
     p.add_argument("--manoeuvre-oversample", type=float, default=d.manoeuvre_oversample, metavar="K",
                    help="draw turn and swerve samples K times as often as straight cruising (default 1 = uniform)")
+    p.add_argument("--start-oversample", type=float, default=d.start_oversample, metavar="K",
+                   help="draw the samples of each recording's first --start-s seconds (starting from standstill, "
+                        "e.g. behind a parked car) K times as often again (default 1)")
+    p.add_argument("--start-s", type=float, default=d.start_s, metavar="S",
+                   help="how many seconds from a recording's start --start-oversample covers (default %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
@@ -102,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         config=args.config, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         weight_decay=args.weight_decay, plateau_patience=args.plateau_patience, early_stop=args.early_stop,
         seed=args.seed, mgn_every=args.mgn_every, mgn_lr=args.mgn_lr, epoch_samples=args.epoch_samples,
-        manoeuvre_oversample=args.manoeuvre_oversample,
+        manoeuvre_oversample=args.manoeuvre_oversample, start_oversample=args.start_oversample,
+        start_s=args.start_s,
         val_every=args.val_every, max_minutes=args.max_minutes, stop_after_steps=args.stop_after_steps,
         save_every_s=args.save_every_s, num_workers=args.num_workers, threads=args.threads,
         imagenet=args.imagenet, device=args.device, resume=args.resume,

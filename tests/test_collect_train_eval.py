@@ -70,6 +70,9 @@ def test_dataset_samples(cached):
     assert np.all(np.diff(wp[:, 1]) > 0) and wp[0, 1] > 0.3
     assert float(s["wheel_speeds"].min()) > 0
     assert float(s["route_points"][0, 1]) > 0
+    # the localization node's placeholder before its first fix and heading (zeros, marked invalid) makes no sample
+    assert run.meta["dropped"]["invalid_route"] >= 1
+    assert not np.any(np.all(np.asarray(run.arrays["route"]) == 0, axis=(1, 2)))
     # the point cloud matches the full-frame preprocessing: Z is the depth, X grows to the right
     pc = s["point_cloud"].numpy()
     z = pc[2]

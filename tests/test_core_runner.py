@@ -112,3 +112,26 @@ def test_lockstep_is_deterministic_and_wakes_subscribers():
     last = decode(states[-1][2])
     assert last["applied_throttle"] == 0.4  # 0.1 * 1 new state + 0.3
     assert np.isclose(decoded(type("E", (), {"payload": cmds[0][2], "attachment": None})())["throttle"], 0.4)
+
+
+def test_an_intermittent_input_going_stale_is_logged_as_information(caplog):
+    """The joystick override ends by going quiet: a warning would be noise in every safety-driver takeover."""
+    import logging
+
+    class Override(Echo):
+        inputs = {"cmd": "control.cmd", "manual": "control.manual"}
+        intermittent = ("manual",)
+
+    r = CoreRunner(Override(), start_ns=0)
+    r.receive("cmd", *_cmd(0.5), S)
+    r.receive("manual", *_cmd(0.2), S)
+    with caplog.at_level(logging.INFO, logger="nodes.core"):
+        r.receive("cmd", *_cmd(0.5, seq=1), 2 * S)
+        r.step(2 * S)  # manual (last at 1 s) is stale now, cmd has just arrived
+    levels = {rec.getMessage().split(" not ok")[0].split("input ")[-1]: rec.levelno for rec in caplog.records
+              if "not ok" in rec.getMessage()}
+    assert levels.get("manual") == logging.INFO
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="nodes.core"):
+        r.step(3 * S)  # cmd now stale too: a warning
+    assert any("input cmd not ok" in rec.getMessage() and rec.levelno == logging.WARNING for rec in caplog.records)

@@ -90,6 +90,51 @@ def test_manoeuvre_mask_marks_turns_and_swerves_not_cruising():
     assert _mask_of(run, every=2).tolist() == [False, False, False]  # samples 0, 2, 4
 
 
+def test_start_mask_marks_the_first_seconds_of_each_recording():
+    from types import SimpleNamespace
+
+    from deepipc.dataset import DrivingDataset
+
+    # Two recordings at 4 Hz; the second one's clock starts late (a recording keeps the bus's time stamps).
+    runs = [SimpleNamespace(arrays={"stamp_ns": (np.arange(12) * 0.25e9 + t0).astype(np.int64)}, meta={"samples": 12})
+            for t0 in (0, 7e9)]
+    ds = DrivingDataset.__new__(DrivingDataset)
+    ds.runs = runs
+    ds.index = [(0, j) for j in range(12)] + [(1, j) for j in range(0, 12, 2)]
+    mask = ds.start_mask(1.0)  # samples at 0, 0.25, 0.5, 0.75 s of each recording
+    assert mask[:12].tolist() == [True] * 4 + [False] * 8
+    assert mask[12:].tolist() == [True, True, False, False, False, False]  # its samples 0, 2, 4, ...
+    with pytest.raises(ValueError, match="start_s"):
+        ds.start_mask(0.0)
+
+
+def test_start_oversample_multiplies_the_manoeuvre_weights():
+    from deepipc.train import Trainer, TrainOptions
+
+    class Data:
+        def __len__(self):
+            return 4
+
+        def manoeuvre_mask(self):
+            return np.array([True, True, False, False])
+
+        def start_mask(self, start_s):
+            assert start_s == 2.5
+            return np.array([True, False, True, False])
+
+    t = Trainer.__new__(Trainer)
+    t.train_set, t.main = Data(), False
+    t.opt = TrainOptions(manoeuvre_oversample=3.0, start_oversample=2.0, start_s=2.5)
+    assert t.sample_weights().tolist() == [6.0, 3.0, 2.0, 1.0]
+    t._weights = None
+    t.opt = TrainOptions(start_oversample=2.0, start_s=2.5)
+    assert t.sample_weights().tolist() == [2.0, 1.0, 2.0, 1.0]
+    t._weights = None
+    t.opt = TrainOptions(start_oversample=float("nan"))
+    with pytest.raises(ValueError, match="start_oversample"):
+        t.sample_weights()
+
+
 def test_oversampled_epoch_order_draws_manoeuvres_more_often_and_each_sample_once(tmp_path):
     from deepipc.train import Trainer
 
