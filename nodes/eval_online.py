@@ -10,9 +10,9 @@ after ``--max-s`` simulated seconds, or when the vehicle has made no progress fo
 
 Per run: interventions (count, seconds), collisions (rising edges of the true pose's collision flag), route
 completion and progress, a trajectory plot (``OUT/online/<route>_<condition>_r<seed>.png``: lane centre line,
-route points, driven path, intervention points). Per condition: mean +- std over the runs in a markdown table,
-JSON and CSV (``OUT/online.*``); ``--json`` prints one line with, per condition, ``interventions_mean``,
-``intervention_s_mean``, ``completed_fraction``, ``collisions``.
+route points, the run's parked vehicles and people near the route, driven path, intervention points). Per
+condition: mean +- std over the runs in a markdown table, JSON and CSV (``OUT/online.*``); ``--json`` prints one
+line with, per condition, ``interventions_mean``, ``intervention_s_mean``, ``completed_fraction``, ``collisions``.
 
 Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the WHILL
 (mock and real) takes positive = right (``drivers_mock.kinematics``). The inference node converts
