@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Iterable
 
@@ -215,9 +217,30 @@ def cache_folder(cache_root: Path, recording: Path) -> Path:
     return cache_root / f"{recording.stem}-{h}"
 
 
+def stale_caches(cache_root: Path, recording: Path, keep: Path) -> list[Path]:
+    """The other cache folders of this same recording: made from an older version of the file or by an older
+    extraction rule (``EXTRACT_VERSION``), so nothing reads them any more. Only folders whose ``meta.json`` names this
+    recording as its source count (a recording of the same name elsewhere keeps its cache)."""
+    out = []
+    target = recording.resolve()
+    for folder in cache_root.glob(f"{glob_escape(recording.stem)}-*"):
+        suffix = folder.name[len(recording.stem) + 1:]
+        if folder == keep or len(suffix) != 8 or any(c not in "0123456789abcdef" for c in suffix):
+            continue
+        try:
+            source = json.loads((folder / "meta.json").read_text()).get("source")
+        except (OSError, ValueError):
+            continue  # not a finished cache (or not ours): leave it alone
+        if source and Path(source).resolve() == target:
+            out.append(folder)
+    return out
+
+
 def build_cache(recordings: Iterable[str | Path], cache_root: str | Path, *, full_store=(256, 512),
                 log=print) -> list[CachedRun]:
-    """Extract every recording not yet cached (a changed file gets a new folder); returns the cached runs."""
+    """Extract every recording not yet cached (a changed file gets a new folder); returns the cached runs. Once a
+    recording's new cache is written, its stale ones are deleted: a full data set's cache is ~23 GB, and a new
+    extraction rule would otherwise double it on disk."""
     cache_root = Path(cache_root)
     runs = []
     paths = []
@@ -234,5 +257,8 @@ def build_cache(recordings: Iterable[str | Path], cache_root: str | Path, *, ful
             write_cache(folder, arrays, meta)
             log(f"cached {p.name}: {meta['frames']} frames -> {len(arrays['rgb'])} samples "
                 f"(dropped {json.dumps(meta['dropped'])}) in {time.perf_counter() - t0:.0f} s -> {folder}")
+            for old in stale_caches(cache_root, p, folder):
+                shutil.rmtree(old, ignore_errors=True)
+                log(f"removed the stale cache {old}")
         runs.append(CachedRun.open(folder))
     return runs

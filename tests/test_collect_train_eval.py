@@ -327,3 +327,29 @@ def test_route_section_and_obstacle_starts(tmp_path):
     steering = np.asarray(run.arrays["steering"])
     assert np.abs(steering[:16]).max() > 0.3  # a swerve in the first 4 s
     assert run.meta["route"] == "trainval_05"
+
+
+def test_a_rebuilt_cache_replaces_the_stale_one(recording, tmp_path, monkeypatch):
+    """A new extraction rule rebuilds every cache; the old folders go, or a full data set's cache doubles on disk.
+    A cache of another recording with the same file name stays."""
+    import shutil
+
+    from nodes import dataset_build
+
+    src, _ = recording
+    root = tmp_path / "cache"
+    (old,) = dataset_build.build_cache([src], root, log=lambda s: None)
+    other_dir = tmp_path / "elsewhere"
+    other_dir.mkdir()
+    other = other_dir / src.name
+    shutil.copy(src, other)
+    (kept,) = dataset_build.build_cache([other], root, log=lambda s: None)
+    assert old.folder != kept.folder and old.folder.parent == kept.folder.parent == root
+    half = root / f"{src.stem}-0000beef"  # an unfinished folder (no meta.json): not ours to judge
+    half.mkdir()
+    monkeypatch.setattr(dataset_build, "EXTRACT_VERSION", dataset_build.EXTRACT_VERSION + 1)
+    said = []
+    (new,) = dataset_build.build_cache([src], root, log=said.append)
+    assert new.folder != old.folder and (new.folder / "meta.json").is_file()
+    assert not old.folder.exists() and kept.folder.exists() and half.exists()
+    assert any("removed the stale cache" in s and str(old.folder) in s for s in said)
