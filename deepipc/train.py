@@ -40,6 +40,7 @@ import torch
 
 from .checkpoint import TrainingMetadata, save_checkpoint
 from .config import DeepIPCConfig, get_config
+from .dataset import START_S
 from .losses import TASKS, DrivingTargets, task_losses
 from .mgn import MGN
 from .model import DeepIPC, count_parameters
@@ -72,7 +73,7 @@ class TrainOptions:
     # times as often again (on top of manoeuvre_oversample). A drive starting behind a parked car must swerve at
     # once, from standstill; each recording shows that in a handful of frames only.
     start_oversample: float = 1.0
-    start_s: float = 5.0
+    start_s: float = START_S
     val_every: int = 1  # use every k-th validation sample
     max_minutes: float | None = None  # stop (saving state) after this much training time
     stop_after_steps: int | None = None  # stop (saving state) after this many steps in this process (tests)
@@ -266,8 +267,10 @@ class Trainer:
         if cached is not None and cached[0] is self.train_set:
             return cached[1]
         weights = torch.ones(len(self.train_set), dtype=torch.float64)
-        for name, mask_name, args in (("manoeuvre_oversample", "manoeuvre_mask", ()),
-                                      ("start_oversample", "start_mask", (float(self.opt.start_s),))):
+        start_s = float(self.opt.start_s)
+        masks = (("manoeuvre_oversample", "manoeuvre_mask", (), "manoeuvre"),
+                 ("start_oversample", "start_mask", (start_s,), f"start (first {start_s:g} s)"))
+        for name, mask_name, args, what in masks:
             factor = factors[name]
             if factor == 1.0:
                 continue
@@ -277,7 +280,6 @@ class Trainer:
             mask = torch.from_numpy(np.asarray(mask_fn(*args), dtype=bool))
             weights = torch.where(mask, weights * factor, weights)
             if self.main:
-                what = "manoeuvre" if name == "manoeuvre_oversample" else f"start (first {self.opt.start_s:g} s)"
                 print(f"{what} samples: {int(mask.sum())} of {len(mask)} ({100 * float(mask.float().mean()):.0f} %), "
                       f"drawn {factor:g}x as often", file=sys.stderr)
         self._weights = (self.train_set, weights)

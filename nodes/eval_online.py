@@ -152,10 +152,10 @@ def plot_run(rec: dict, sim, path: Path) -> Path | None:
     ax.plot(pts[:, 0], pts[:, 1], "o", mfc="none", color="tab:blue", label="route points")
     # This run's parked cars and people beside the route: most interventions are about one of them.
     placed = getattr(getattr(sim, "scene", None), "placed", None) or []
-    for kinds, marker, color, label in ((("person", "rider"), "^", "tab:purple", "people"),
-                                        (None, "s", "tab:orange", "parked vehicles")):
+    for people, marker, color, label in ((True, "^", "tab:purple", "people"),
+                                         (False, "s", "tab:orange", "parked vehicles")):
         xy = np.asarray([o.get("center", o.get("at")) for o in placed
-                         if (o["kind"] in kinds if kinds else o["kind"] not in ("person", "rider"))], dtype=float)
+                         if (o["kind"] in ("person", "rider")) == people], dtype=float)
         if len(xy):
             near = np.min(np.hypot(xy[:, None, 0] - lane[None, :, 0], xy[:, None, 1] - lane[None, :, 1]), axis=1) < 6
             if near.any():
