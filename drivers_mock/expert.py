@@ -34,6 +34,10 @@ class ExpertOptions:
     lateral_accel: float = 0.5  # m/s^2 in turns: slows to sqrt(a / kappa)
     check_ahead_m: float = 7.0  # how far along its path it looks for obstacles
     clearance_m: float = 0.25  # margin kept from obstacles
+    # A new way round is first looked for with this much room, then with ``clearance_m``: between a tight gap on
+    # one side and open road on the other, a careful driver takes the open side (a squeeze leaves no room for the
+    # corner the vehicle cuts when it shifts sideways from a standstill)
+    roomy_clearance_m: float = 0.5
     offsets_m: tuple[float, ...] = (0.6, -0.6, 1.0, -1.0, 1.4, -1.4, 1.8, -1.8, 2.3, -2.3)
     goal_tolerance_m: float = 1.0
 
@@ -91,9 +95,11 @@ class PathFollower:
         p = self.path[i] + f * (self.path[i + 1] - self.path[i]) + offset * self.normal[i]
         return p, math.atan2(self.tangent[i, 1], self.tangent[i, 0])
 
-    def _free(self, s0: float, offset: float, ramp_from: float, near) -> bool:
-        """Is the path shifted by ``offset`` (ramped in from ``ramp_from``) free of obstacles and on drivable
-        ground over the look-ahead window? ``near``: the obstacles close enough to matter (or None: none)."""
+    def _free(self, s0: float, offset: float, ramp_from: float, near, clearance_m: float | None = None) -> bool:
+        """Is the path shifted by ``offset`` (ramped in from ``ramp_from``) free of obstacles, with
+        ``clearance_m`` of room (default: the options'), and on drivable ground over the look-ahead window?
+        ``near``: the obstacles close enough to matter (or None: none)."""
+        clearance = self.opt.clearance_m if clearance_m is None else clearance_m
         if self.scene is None:
             return True
         for s in np.arange(s0, min(s0 + self.opt.check_ahead_m, self.length_m) + 1e-6, 0.5):
@@ -104,7 +110,7 @@ class PathFollower:
                 cx, cy, a, hl, hw = WHILL_FOOTPRINT.rect(p[0], p[1], yaw)
                 # Right where the vehicle is, only a true overlap counts: having come close must not block
                 # every way out.
-                margin = self.opt.clearance_m if s - s0 > 1.5 else 0.0
+                margin = clearance if s - s0 > 1.5 else 0.0
                 if near.overlaps_rect(cx, cy, a, hl, hw, margin).any():
                     return False
             if off != 0.0 and self.scene.off_road(p[0], p[1], yaw):
@@ -125,10 +131,13 @@ class PathFollower:
             return self.offset, False  # keep going round what we are passing
         if self._free(s0, 0.0, self.offset, near):
             return 0.0, False
-        for off in self.opt.offsets_m:
-            if self._free(s0, off, self.offset, near):
-                self.offset_until_s = s0 + self.opt.check_ahead_m
-                return off, False
+        # the first free offset in the list (the smallest shift, left before right) with room to spare, else the
+        # first with the minimum clearance
+        for clearance in (max(self.opt.roomy_clearance_m, self.opt.clearance_m), self.opt.clearance_m):
+            for off in self.opt.offsets_m:
+                if self._free(s0, off, self.offset, near, clearance):
+                    self.offset_until_s = s0 + self.opt.check_ahead_m
+                    return off, False
         return self.offset, True
 
     def lane_pose_near(self, x: float, y: float, ahead_m: float = 1.0) -> tuple[float, float, float]:

@@ -164,3 +164,25 @@ def test_boxed_in_the_safety_driver_puts_the_vehicle_back_onto_the_lane(world):
     assert safe.collisions == 0
     assert safety.counters["repositions"] >= 1
     assert any(e["reason"] == "repositioned" for e in safety.events)
+
+
+def test_the_expert_goes_round_on_the_side_with_room_not_through_a_squeeze(world):
+    """test_05 with run seed 1 starts 4 m behind a parked truck: past its left side there is a 1.4 m gap to a
+    person, on its right open road. The smallest free shift in the planner's list (left before right) is the gap,
+    at the bare minimum clearance; a vehicle shifting sideways from standstill cuts the corner there and hits the
+    truck. The expert must take the open side and drive the route without touching anything."""
+    from drivers_mock.expert import ExpertOptions
+
+    sim = build_sim(world, route="test_05", devices=("whill",), run_seed=1)
+    x, y, yaw = sim.route.start_pose
+    squeeze = ExpertCore(sim.route, sim.scene, ExpertOptions(roomy_clearance_m=0.25)).follower
+    assert squeeze.command(x, y, yaw).offset_m > 0  # the old rule: the left gap
+    assert ExpertCore(sim.route, sim.scene).follower.command(x, y, yaw).offset_m < 0  # the open right side
+    ls = Lockstep()
+    ls.add(sim.whill)
+    ex = ExpertCore(sim.route, sim.scene)
+    ls.add(ex)
+    log = PoseLog(ls)
+    end = ls.run_until(int(2.5 * sim.route.length_m / 1.25 * S), stop=lambda: ex.done)
+    assert ex.done, f"not done after {end / S:.0f} s ({ex.note})"
+    assert log.collisions == 0 and log.off_road == 0
