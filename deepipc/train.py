@@ -82,6 +82,9 @@ class TrainOptions:
     num_workers: int = 0
     threads: int | None = None
     imagenet: str | None = None  # torchvision EfficientNet weights file for the RGB encoder
+    # Fine-tune: start from this checkpoint's weights and MGN loss weights (a fresh optimiser and lr schedule),
+    # e.g. the shipped model on new recordings (another day, a real vehicle). A resumed state.pt takes precedence.
+    init: str | None = None
     device: str = "auto"
     resume: bool = False
     command: str = ""
@@ -151,8 +154,12 @@ class Trainer:
         torch.manual_seed(opt.seed)
         self.config = opt.model_config()
         self.model = DeepIPC(self.config)
+        if opt.imagenet and opt.init:
+            raise ValueError("init and imagenet exclude each other: the init checkpoint replaces every weight, the "
+                             "ImageNet RGB encoder included")
         if opt.imagenet:
             self.model.load_imagenet_rgb_encoder(opt.imagenet)
+        self.init_loss_weights = self._load_init(opt.init) if opt.init else None
         self.model.to(self.device)
         self.net = self.model
         if self.distributed:
@@ -162,6 +169,10 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(self.optim, mode="min", factor=opt.lr_factor,
                                                                 patience=opt.plateau_patience, min_lr=opt.min_lr)
         self.mgn = MGN(TASKS, alpha=opt.mgn_alpha, lr=opt.mgn_lr)
+        if self.init_loss_weights:
+            with torch.no_grad():  # the weights the checkpoint was trained to (renormalised as MGN keeps them)
+                w = torch.tensor([self.init_loss_weights[t] for t in TASKS], dtype=torch.float64)
+                self.mgn.weights.copy_(w * (self.mgn.total / w.sum()))
         self.epoch = 0
         self.batch_pos = 0  # batches done in the current epoch
         self.step = 0
@@ -177,6 +188,21 @@ class Trainer:
         # while it is being collected). A new validation set restarts the best-loss bookkeeping.
         self.refresh = None
         self._head_checked = False
+
+    def _load_init(self, path: str) -> dict[str, float] | None:
+        """Loads the weights of checkpoint ``path`` (which must be for this config) into the model; returns its
+        MGN loss weights (None when it has none, e.g. an untrained export)."""
+        from .checkpoint import load_checkpoint
+
+        ck = load_checkpoint(path, expected_config=self.config)  # a clear CheckpointError on a wrong file
+        self.model.load_state_dict(ck.model.state_dict())
+        lw = ck.metadata.loss_weights or None
+        if lw is not None and (set(lw) != set(TASKS) or not all(math.isfinite(v) and v > 0 for v in lw.values())):
+            raise ValueError(f"{path}: loss weights {lw} are not positive weights of the tasks {list(TASKS)}")
+        if self.rank == 0:
+            print(f"initialised from {path}" + (f" (loss weights {', '.join(f'{k} {v:.2f}' for k, v in lw.items())})"
+                                                  if lw else ""), file=sys.stderr)
+        return lw
 
     # -- persistence -----------------------------------------------------------------------------------------
     @property

@@ -267,6 +267,8 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
         if core is sim.camera:
             stride = CROP_HW[0] // store[0] if store else None
             core = CroppedCamera(core, stride, camera_hz) if store else _rate(core, camera_hz)
+        if core is sim.whill:  # the expert drives with the joystick: no autonomy command comes, by design
+            core.intermittent = (*core.intermittent, "cmd")
         ls.add(core)
     loc = LocalizationCore(LocRoute(spec.route, sim.route.latlon))
     ls.add(loc)

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--imagenet", default=None, help="torchvision EfficientNet weights for the RGB encoder")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="fine-tune: start from this checkpoint's weights and MGN loss weights (fresh optimiser; "
+                        "a --resume state takes precedence)")
     p.add_argument("--device", default="auto")
     p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
     p.add_argument("--ship", default=None, metavar="PATH", help="copy best.pt here at the end")
@@ -111,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         start_s=args.start_s,
         val_every=args.val_every, max_minutes=args.max_minutes, stop_after_steps=args.stop_after_steps,
         save_every_s=args.save_every_s, num_workers=args.num_workers, threads=args.threads,
-        imagenet=args.imagenet, device=args.device, resume=args.resume,
+        imagenet=args.imagenet, init=args.init, device=args.device, resume=args.resume,
         command="deepipc train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["train"]
         else " ".join(shlex.quote(a) for a in sys.argv), data_note=note)
     print(f"train: {note['train']}\nval: {note['val']}", file=sys.stderr)

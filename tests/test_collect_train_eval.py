@@ -175,6 +175,27 @@ def checkpoint(cached, tmp_path_factory):
     return out / "best.pt"
 
 
+def test_fine_tune_starts_from_a_checkpoints_weights_and_loss_weights(cached, checkpoint, tmp_path):
+    from deepipc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from deepipc.config import get_config
+    from deepipc.model import DeepIPC
+
+    ck = load_checkpoint(checkpoint)
+    tuned = _trainer(cached, tmp_path / "ft", init=str(checkpoint))
+    for k, v in ck.model.state_dict().items():
+        assert torch.equal(tuned.model.state_dict()[k], v), k
+    assert tuned.mgn.loss_weights == pytest.approx(ck.metadata.loss_weights)
+    assert tuned.step == 0 and tuned.optim.state_dict()["state"] == {}  # a fresh optimiser
+    r = tuned.fit()
+    assert r["step"] > 0 and (tmp_path / "ft" / "best.pt").is_file()
+    # a checkpoint of another config is refused by name, and so is --imagenet beside --init
+    other = save_checkpoint(tmp_path / "lite.pt", DeepIPC(get_config("lite")))
+    with pytest.raises(CheckpointError, match="lite"):
+        _trainer(cached, tmp_path / "bad", init=str(other))
+    with pytest.raises(ValueError, match="imagenet"):
+        _trainer(cached, tmp_path / "bad", init=str(checkpoint), imagenet="x.pth")
+
+
 def test_eval_offline_end_to_end(recording, checkpoint, tmp_path, capsys):
     from nodes import eval_offline
 
