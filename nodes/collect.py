@@ -331,7 +331,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from drivers_mock.world import resolve_world
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    # its own progress at info; the cores' input-freshness chatter (every run starts with inputs still waiting)
+    # only when it is a warning
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    log.setLevel(logging.INFO)
     world = resolve_world(None, args.world_seed, args.world_cache)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
