@@ -159,7 +159,7 @@ class Trainer:
                              "ImageNet RGB encoder included")
         if opt.imagenet:
             self.model.load_imagenet_rgb_encoder(opt.imagenet)
-        self.init_loss_weights = self._load_init(opt.init) if opt.init else None
+        init_loss_weights = self._load_init(opt.init) if opt.init else None
         self.model.to(self.device)
         self.net = self.model
         if self.distributed:
@@ -169,9 +169,9 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(self.optim, mode="min", factor=opt.lr_factor,
                                                                 patience=opt.plateau_patience, min_lr=opt.min_lr)
         self.mgn = MGN(TASKS, alpha=opt.mgn_alpha, lr=opt.mgn_lr)
-        if self.init_loss_weights:
+        if init_loss_weights:
             with torch.no_grad():  # the weights the checkpoint was trained to (renormalised as MGN keeps them)
-                w = torch.tensor([self.init_loss_weights[t] for t in TASKS], dtype=torch.float64)
+                w = torch.tensor([init_loss_weights[t] for t in TASKS], dtype=torch.float64)
                 self.mgn.weights.copy_(w * (self.mgn.total / w.sum()))
         self.epoch = 0
         self.batch_pos = 0  # batches done in the current epoch
@@ -194,11 +194,12 @@ class Trainer:
         MGN loss weights (None when it has none, e.g. an untrained export)."""
         from .checkpoint import load_checkpoint
 
-        ck = load_checkpoint(path, expected_config=self.config)  # a clear CheckpointError on a wrong file
+        # a clear CheckpointError on a wrong file; its metadata's loss weights are checked positive and finite there
+        ck = load_checkpoint(path, expected_config=self.config)
         self.model.load_state_dict(ck.model.state_dict())
         lw = ck.metadata.loss_weights or None
-        if lw is not None and (set(lw) != set(TASKS) or not all(math.isfinite(v) and v > 0 for v in lw.values())):
-            raise ValueError(f"{path}: loss weights {lw} are not positive weights of the tasks {list(TASKS)}")
+        if lw is not None and set(lw) != set(TASKS):
+            raise ValueError(f"{path}: loss weights {lw} are not weights of the tasks {list(TASKS)}")
         if self.rank == 0:
             print(f"initialised from {path}" + (f" (loss weights {', '.join(f'{k} {v:.2f}' for k, v in lw.items())})"
                                                   if lw else ""), file=sys.stderr)

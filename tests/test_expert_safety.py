@@ -37,16 +37,22 @@ class PoseLog:
             self.poses.append((d["x_m"], d["y_m"]))
 
 
+def _expert_drive(world, route, run_seed):
+    """The expert alone drives ``route`` in lockstep until it is done (or 2.5x the route's time at cruise)."""
+    sim = build_sim(world, route=route, devices=("whill",), run_seed=run_seed)
+    ls = Lockstep()
+    ls.add(sim.whill)
+    ex = ExpertCore(sim.route, sim.scene)
+    ls.add(ex)
+    log = PoseLog(ls)
+    end = ls.run_until(int(2.5 * sim.route.length_m / 1.25 * S), stop=lambda: ex.done)
+    return sim, ex, log, end
+
+
 @pytest.mark.timeout(600)  # all 18 routes, CPU-bound: ~1 min on an idle 2-core machine, several under load
 def test_expert_completes_every_route_without_collision(world):
     for name in world.routes:
-        sim = build_sim(world, route=name, devices=("whill",), run_seed=0)
-        ls = Lockstep()
-        ls.add(sim.whill)
-        ex = ExpertCore(sim.route, sim.scene)
-        ls.add(ex)
-        log = PoseLog(ls)
-        end = ls.run_until(int(2.5 * sim.route.length_m / 1.25 * S), stop=lambda: ex.done)
+        sim, ex, log, end = _expert_drive(world, name, run_seed=0)
         assert ex.done, f"{name}: not done after {end / S:.0f} s ({ex.note})"
         assert log.collisions == 0 and log.off_road == 0, name
         x, y = log.poses[-1]
@@ -178,11 +184,6 @@ def test_the_expert_goes_round_on_the_side_with_room_not_through_a_squeeze(world
     squeeze = ExpertCore(sim.route, sim.scene, ExpertOptions(roomy_clearance_m=0.25)).follower
     assert squeeze.command(x, y, yaw).offset_m > 0  # the old rule: the left gap
     assert ExpertCore(sim.route, sim.scene).follower.command(x, y, yaw).offset_m < 0  # the open right side
-    ls = Lockstep()
-    ls.add(sim.whill)
-    ex = ExpertCore(sim.route, sim.scene)
-    ls.add(ex)
-    log = PoseLog(ls)
-    end = ls.run_until(int(2.5 * sim.route.length_m / 1.25 * S), stop=lambda: ex.done)
+    _, ex, log, end = _expert_drive(world, "test_05", run_seed=1)
     assert ex.done, f"not done after {end / S:.0f} s ({ex.note})"
     assert log.collisions == 0 and log.off_road == 0
