@@ -9,13 +9,16 @@ back-projection, the network including argmax and BEV projection, and Algorithm 
 fast calls alternate in blocks (``--block``), so both see the same machine load; medians are reported because this
 2-core machine is shared and noisy.
 
+    .venv/bin/python bench/inference.py --checkpoint checkpoints/deepipc_lite.pt --frames runs/cache  # + real frames
+
 Without a checkpoint the model is randomly initialised (seeded). Deviation = max over the observations of
 |fast - eager| for waypoints (m) and the MLP commands, and the fraction of pixels whose predicted class differs.
 Read the deviations of a random model with care: a fresh model's BatchNorm layers are identities, its GRU
 saturates and its waypoints hardly depend on the image, so bf16 errors in perception barely reach them (a lower
 bound); ``--calibrate-bn`` sets BN statistics from synthetic frames, which makes the random model sensitive, indeed
 chaotic (its segmentation logits have no margins), so its deviations are an upper bound. Only ``--checkpoint`` with
-a trained model measures what a vehicle would see.
+a trained model measures what a vehicle would see, and ``--frames`` adds the deviation on recorded frames (the
+network inputs of a data-set cache, ``deepipc train --cache``), spread evenly over all its runs.
 
 FLOPs are counted from the conv/linear/GRU layers (``deepipc.flops``); "achieved GFLOP/s" divides them by the
 median end-to-end latency, so it includes preprocessing and control. With ``--json`` the last line is one JSON
@@ -47,9 +50,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from deepipc.backends import resolve_backend_name  # noqa: E402
 from deepipc.checkpoint import load_checkpoint  # noqa: E402
 from deepipc.config import get_config  # noqa: E402
+from deepipc.dataset import DatasetError, DrivingDataset, open_runs  # noqa: E402
 from deepipc.flops import count_flops  # noqa: E402
 from deepipc.inference import Predictor  # noqa: E402
 from deepipc.model import DeepIPC, count_parameters  # noqa: E402
+from deepipc.observation import NetworkInputs  # noqa: E402
 from deepipc.synthetic import calibrate_batchnorm, synthetic_observation  # noqa: E402
 
 
@@ -60,7 +65,8 @@ def timed_call(predictor, obs) -> tuple[float, object]:
 
 
 def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, threads: int | None,
-                 cache_dir: str | None, precision: str | None, block: int = 10) -> dict:
+                 cache_dir: str | None, precision: str | None, block: int = 10,
+                 frames: list[NetworkInputs] | None = None) -> dict:
     cfg = model.config
     observations = [synthetic_observation(seed=100 + i) for i in range(num_obs)]
     common = dict(num_threads=threads, cache_dir=cache_dir)
@@ -99,6 +105,8 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
             fast_ms.append(ms)
             fast_parts.append(pred.timing)
 
+    recorded = frame_deviation(eager, fast, frames) if frames else {}
+
     flops = count_flops(model)["total"]
     e_med, f_med = statistics.median(eager_ms), statistics.median(fast_ms)
     return {
@@ -127,7 +135,41 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
         "fast_control_ms": round(statistics.median(t.control_ms for t in fast_parts), 3),
         "setup_s": {"eager": round(t1 - t0, 1), "fast": round(t2 - t1, 1)},
         "repeats": repeats,
+        **recorded,
     }
+
+
+def cached_frames(roots: list[str], config, count: int) -> list[NetworkInputs]:
+    """``count`` network inputs spread evenly over every cached run under ``roots``, as the data set feeds them."""
+    runs = open_runs(roots)
+    if not runs:
+        raise SystemExit(f"--frames: no data-set cache under {', '.join(roots)}")
+    try:
+        dataset = DrivingDataset(runs, config)
+    except DatasetError as exc:
+        raise SystemExit(f"--frames: {exc}") from exc
+    frames = []
+    for i in np.linspace(0, len(dataset) - 1, min(count, len(dataset))).astype(int):
+        s = dataset[int(i)]
+        frames.append(NetworkInputs(
+            rgb=np.ascontiguousarray(s["rgb"].permute(1, 2, 0).numpy().astype(np.uint8))[None],
+            point_cloud=np.ascontiguousarray(s["point_cloud"].permute(1, 2, 0).numpy())[None],
+            route_points=s["route_points"].numpy()[None], wheel_speeds=s["wheel_speeds"].numpy()[None]))
+    return frames
+
+
+def frame_deviation(eager, fast, frames: list[NetworkInputs]) -> dict:
+    """Network outputs of the fast backend against eager on each frame: max and median waypoint deviation (m),
+    max MLP command deviation, max fraction of pixels whose class differs."""
+    wp, ctl, seg = [], [], []
+    for inputs in frames:
+        e, f = eager.backend.run(inputs), fast.backend.run(inputs)
+        wp.append(float(np.abs(e.waypoints - f.waypoints).max()))
+        ctl.append(max(abs(e.mlp_steering - f.mlp_steering), abs(e.mlp_throttle - f.mlp_throttle)))
+        seg.append(float(np.mean(e.seg_class != f.seg_class)))
+    return {"frames": len(frames), "frames_wp_dev_m": float(f"{max(wp):.3g}"),
+            "frames_wp_dev_median_m": float(f"{statistics.median(wp):.3g}"),
+            "frames_mlp_dev": float(f"{max(ctl):.3g}"), "frames_seg_pixels_differing": float(f"{max(seg):.3g}")}
 
 
 def main(argv=None) -> int:
@@ -141,6 +183,9 @@ def main(argv=None) -> int:
     parser.add_argument("--precision", default=None, help="fast backend precision: bf16 or fp32 (default: best)")
     parser.add_argument("--threads", type=int, default=None, help="backend threads (default: all cores)")
     parser.add_argument("--checkpoint", default=None, help="bench this checkpoint instead of random weights")
+    parser.add_argument("--frames", default=None,
+                        help="comma-separated data-set cache folders: also measure the deviation on recorded frames")
+    parser.add_argument("--frame-count", type=int, default=40, help="recorded frames for --frames (default 40)")
     parser.add_argument("--calibrate-bn", action="store_true",
                         help="set a random model's BN statistics from synthetic frames (see above)")
     parser.add_argument("--cache-dir", default=None, help="ONNX cache (default $DEEPIPC_CACHE_DIR or ~/.cache/deepipc)")
@@ -166,8 +211,10 @@ def main(argv=None) -> int:
           f"{os.environ.get('OMP_WAIT_POLICY')}; fast backend {fast_backend}; {args.repeats} timed calls per backend, "
           f"alternating")
     for name, model in models.items():
+        frames = (cached_frames([f.strip() for f in args.frames.split(",") if f.strip()], model.config,
+                                args.frame_count) if args.frames else None)
         r = bench_config(model, fast_backend, args.repeats, args.observations, args.threads, args.cache_dir,
-                         args.precision, args.block)
+                         args.precision, args.block, frames)
         results[model.config.name if name == "checkpoint" else name] = r
         print(f"\n[{name}] {r['params']:,} params, input {r['input']}, {r['gflops']} GFLOP/frame")
         print(f"  eager          median {r['eager_ms']:8.2f} ms  p90 {r['eager_p90_ms']:8.2f}  "
@@ -181,6 +228,10 @@ def main(argv=None) -> int:
               f"MLP steering {r['mlp_steering_dev']:.2e}, throttle {r['mlp_throttle_dev']:.2e}, final steering "
               f"{r['final_steering_dev']:.2e}, throttle {r['final_throttle_dev']:.2e}, "
               f"seg pixels differing {100 * r['seg_pixels_differing']:.3f} %")
+        if "frames" in r:
+            print(f"  on {r['frames']} recorded frames: waypoints max {r['frames_wp_dev_m']:.2e} m, median "
+                  f"{r['frames_wp_dev_median_m']:.2e} m; MLP commands max {r['frames_mlp_dev']:.2e}; seg pixels "
+                  f"differing max {100 * r['frames_seg_pixels_differing']:.3f} %")
         print(f"  setup: eager {r['setup_s']['eager']} s, fast {r['setup_s']['fast']} s (export/compile or cache, "
               f"warm-up)")
     if args.json:

@@ -2,11 +2,15 @@
 
 The network is run as two graphs with the same weights:
 
-``perception``: (rgb (1,H,W,3) uint8, point_cloud (1,H,W,3) float32) -> (seg_class (1,H,W) uint8,
-    rgb_features f8, bev_features f8). Normalisation, RGB encoder, U-Net decoder, argmax, BEV projection (one
-    ScatterElements) and BEV encoder: everything heavy, and everything a fast backend may run in bf16. The
-    exported form computes the first U-Net block with the exact low-resolution-tap rewrite of
-    :mod:`deepipc.export_rewrites` (~1.4 of 18 GFLOP less for paper).
+``perception``: (rgb (1,H,W,3) uint8, bev_cells (1,H,W) int32) -> (seg_class (1,H,W) uint8, rgb_features f8,
+    bev_features f8). Normalisation, RGB encoder, U-Net decoder, argmax, BEV scatter and BEV encoder: everything
+    heavy, and everything a fast backend may run in bf16. ``bev_cells`` is each pixel's BEV cell, computed from the
+    point cloud in NumPy by :func:`deepipc.bev.bev_cell_index`, bit-identical to the eager projection. (When the graph
+    computed them, OpenVINO rewrote ``z / 24`` as ``z * (1 / 24)`` and sent points lying exactly on a cell boundary,
+    such as every Z = 12.0 m point of the float16 depth the data set stores, to the neighbouring row: a trained lite
+    model's waypoints moved by up to 5.6 mm in fp32, and 2.6 cm in bf16.) The exported form also computes
+    the first U-Net block with the exact low-resolution-tap rewrite (~1.4 of 18 GFLOP less for paper) and scatters
+    the BEV channels last (:mod:`deepipc.export_rewrites`).
 ``driving``: (rgb_features, bev_features, route_points (1,2,2), wheel_speeds (1,2)) -> (waypoints (1,N,2),
     mlp_controls (1,2) = clipped steering, throttle). Fusion, GRU and MLP: tiny, always fp32, because bf16 there
     alone moved the waypoints by ~2e-3 m on a random model while costing <1 ms in fp32.
@@ -38,50 +42,71 @@ import torch
 from torch import Tensor, nn
 
 from .bev import class_map_from_logits
-from .export_rewrites import FastSegDecoder
+from .export_rewrites import CellBEVScatter, FastSegDecoder, PooledFusion
 from .model import SKIP_STAGES, DeepIPC, mlp_controls
 from .observation import NetworkInputs
 
-EXPORT_VERSION = "deepipc-export-2"  # bump when the graph modules below change
+EXPORT_VERSION = "deepipc-export-3"  # bump when the graph modules below change
 ONNX_OPSET = 17
 BACKENDS = ("eager", "onnxruntime", "openvino")
 FAST_BACKEND_PREFERENCE = ("openvino", "onnxruntime")
 
 
 class PerceptionGraph(nn.Module):
-    """RGB + point cloud (HWC, as preprocessing leaves them) -> class map and both encoders' f8 features.
+    """The eager reference: RGB + point cloud (HWC, as preprocessing leaves them) -> class map and both encoders'
+    f8 features, with the model's own modules."""
 
-    ``rewrite=True`` (used for export) swaps in the exact low-resolution-tap form of the first U-Net block
-    (:mod:`deepipc.export_rewrites`); the eager reference runs the model's own modules."""
-
-    def __init__(self, model: DeepIPC, rewrite: bool = False) -> None:
+    def __init__(self, model: DeepIPC) -> None:
         super().__init__()
         self.model = model
-        self.seg_decoder = (FastSegDecoder(model.seg_decoder, model.rgb_encoder.stage_channels[8]) if rewrite
-                            else model.seg_decoder)
 
     def forward(self, rgb: Tensor, point_cloud: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         m = self.model
         feats = m.rgb_encoder(m.rgb_normalization(rgb.permute(0, 3, 1, 2).to(torch.float32)))
         rgb_features = feats[8]
-        logits = self.seg_decoder(rgb_features, [feats[i] for i in SKIP_STAGES])
+        logits = m.seg_decoder(rgb_features, [feats[i] for i in SKIP_STAGES])
         class_map = class_map_from_logits(logits)
         bev = m.bev_projection(class_map, point_cloud.permute(0, 3, 1, 2))
         bev_features = m.bev_encoder(bev)[8]
         return class_map.to(torch.uint8), rgb_features, bev_features
 
 
-class DrivingGraph(nn.Module):
-    """f8 features + route points + wheel speeds -> waypoints and the MLP agent's clipped commands."""
+class ExportPerceptionGraph(nn.Module):
+    """What is exported: RGB + precomputed BEV cells -> the same outputs as :class:`PerceptionGraph`, with the exact
+    rewrites of :mod:`deepipc.export_rewrites` (low-resolution taps in the first U-Net block, the BEV scattered
+    channels last from NumPy's cells)."""
 
     def __init__(self, model: DeepIPC) -> None:
         super().__init__()
         self.model = model
+        self.seg_decoder = FastSegDecoder(model.seg_decoder, model.rgb_encoder.stage_channels[8])
+        p = model.bev_projection
+        self.bev_scatter = CellBEVScatter(p.num_classes, p.height, p.width)
+
+    def forward(self, rgb: Tensor, bev_cells: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        m = self.model
+        feats = m.rgb_encoder(m.rgb_normalization(rgb.permute(0, 3, 1, 2).to(torch.float32)))
+        rgb_features = feats[8]
+        class_map = class_map_from_logits(self.seg_decoder(rgb_features, [feats[i] for i in SKIP_STAGES]))
+        bev_features = m.bev_encoder(self.bev_scatter(class_map, bev_cells))[8]
+        return class_map.to(torch.uint8), rgb_features, bev_features
+
+
+class DrivingGraph(nn.Module):
+    """f8 features + route points + wheel speeds -> waypoints and the MLP agent's clipped commands.
+
+    ``rewrite=True`` (used for export) pools before the fusion conv (:class:`~deepipc.export_rewrites.PooledFusion`,
+    exact); the eager reference runs the model's own modules."""
+
+    def __init__(self, model: DeepIPC, rewrite: bool = False) -> None:
+        super().__init__()
+        self.model = model
+        self.fusion = PooledFusion(model.fusion) if rewrite else model.fusion
 
     def forward(self, rgb_features: Tensor, bev_features: Tensor, route_points: Tensor,
                 wheel_speeds: Tensor) -> tuple[Tensor, Tensor]:
         m = self.model
-        h0 = m.fusion(rgb_features, bev_features)
+        h0 = self.fusion(rgb_features, bev_features)
         waypoints, h = m.waypoint_decoder(h0, route_points, wheel_speeds)
         steering, throttle = mlp_controls(m.control_head(h))
         return waypoints, torch.stack([steering, throttle], dim=1)
@@ -104,6 +129,10 @@ class InferenceBackend(ABC):
     @abstractmethod
     def run(self, inputs: NetworkInputs) -> RawOutputs:
         ...
+
+    def bev_cells(self, inputs: NetworkInputs) -> np.ndarray:
+        """(1, H, W) int32 BEV cell of each pixel, the exported perception graph's second input."""
+        return self._bev_projection.cell_index(inputs.point_cloud)
 
     def warmup(self, runs: int = 3) -> None:
         """Run on blank inputs so lazy initialisation and first-run slowness happen before serving."""
@@ -179,9 +208,10 @@ def _example_inputs(model: DeepIPC) -> tuple[tuple[Tensor, Tensor], tuple[Tensor
     c = model.config
     rgb = torch.zeros(1, c.input_height, c.input_width, 3, dtype=torch.uint8)
     pc = torch.zeros(1, c.input_height, c.input_width, 3)
+    cells = torch.from_numpy(model.bev_projection.cell_index(pc.numpy()))
     with torch.no_grad():
         _, rgb_f, bev_f = PerceptionGraph(model).eval()(rgb, pc)
-    return (rgb, pc), (rgb_f, bev_f, torch.zeros(1, 2, 2), torch.zeros(1, 2))
+    return (rgb, cells), (rgb_f, bev_f, torch.zeros(1, 2, 2), torch.zeros(1, 2))
 
 
 def export_onnx(model: DeepIPC, cache_dir: str | os.PathLike | None = None) -> ExportedGraphs:
@@ -204,10 +234,10 @@ def export_onnx(model: DeepIPC, cache_dir: str | os.PathLike | None = None) -> E
             # The legacy (TorchScript) exporter: the dynamo one needs onnxscript, which is not a dependency.
             # Its tracer warns about our shape checks (constant for a fixed input size) and about its deprecation.
             warnings.simplefilter("ignore")
-            torch.onnx.export(PerceptionGraph(model, rewrite=True).eval(), perception_args, tmp / "perception.onnx", dynamo=False,
-                              opset_version=ONNX_OPSET, input_names=["rgb", "point_cloud"],
+            torch.onnx.export(ExportPerceptionGraph(model).eval(), perception_args, tmp / "perception.onnx",
+                              dynamo=False, opset_version=ONNX_OPSET, input_names=["rgb", "bev_cells"],
                               output_names=["seg_class", "rgb_features", "bev_features"])
-            torch.onnx.export(DrivingGraph(model).eval(), driving_args, tmp / "driving.onnx", dynamo=False,
+            torch.onnx.export(DrivingGraph(model, rewrite=True).eval(), driving_args, tmp / "driving.onnx", dynamo=False,
                               opset_version=ONNX_OPSET,
                               input_names=["rgb_features", "bev_features", "route_points", "wheel_speeds"],
                               output_names=["waypoints", "mlp_controls"])
@@ -239,6 +269,7 @@ class OnnxRuntimeBackend(InferenceBackend):
         import onnxruntime as ort
 
         self.config = model.config
+        self._bev_projection = model.bev_projection
         self.graphs = export_onnx(model, cache_dir)
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -253,7 +284,8 @@ class OnnxRuntimeBackend(InferenceBackend):
         self.driving = ort.InferenceSession(str(self.graphs.driving), options, providers=providers)
 
     def run(self, inputs: NetworkInputs) -> RawOutputs:
-        seg_class, rgb_f, bev_f = self.perception.run(None, {"rgb": inputs.rgb, "point_cloud": inputs.point_cloud})
+        seg_class, rgb_f, bev_f = self.perception.run(None, {"rgb": inputs.rgb,
+                                                             "bev_cells": self.bev_cells(inputs)})
         waypoints, controls = self.driving.run(None, {"rgb_features": rgb_f, "bev_features": bev_f,
                                                       "route_points": inputs.route_points,
                                                       "wheel_speeds": inputs.wheel_speeds})
@@ -299,6 +331,7 @@ class OpenVinoBackend(InferenceBackend):
                  precision: str | None = None) -> None:
         ov = _import_openvino()
         self.config = model.config
+        self._bev_projection = model.bev_projection
         self.graphs = export_onnx(model, cache_dir)
         core = ov.Core()
         capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
@@ -322,7 +355,7 @@ class OpenVinoBackend(InferenceBackend):
 
     def run(self, inputs: NetworkInputs) -> RawOutputs:
         p = self._perception_request
-        p.infer({"rgb": inputs.rgb, "point_cloud": inputs.point_cloud}, share_inputs=True)
+        p.infer({"rgb": inputs.rgb, "bev_cells": self.bev_cells(inputs)}, share_inputs=True)
         d = self._driving_request
         d.infer({"rgb_features": p.get_tensor("rgb_features").data, "bev_features": p.get_tensor("bev_features").data,
                  "route_points": inputs.route_points, "wheel_speeds": inputs.wheel_speeds}, share_inputs=True)

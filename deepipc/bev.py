@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .geometry import NAN_REPLACEMENT_M, NEGINF_REPLACEMENT_M, POSINF_REPLACEMENT_M
+from .geometry import NAN_REPLACEMENT_M, NEGINF_REPLACEMENT_M, POSINF_REPLACEMENT_M, sanitize_invalid
 
 
 def sanitize_invalid_torch(t: Tensor) -> Tensor:
@@ -68,6 +68,10 @@ class BEVProjection(nn.Module):
         v = v.clamp(-1, self.height).long()
         return v, u, inside
 
+    def cell_index(self, point_cloud: np.ndarray) -> np.ndarray:
+        """NumPy twin of :meth:`cells` for (..., H, W, 3) HWC point clouds: see :func:`bev_cell_index`."""
+        return bev_cell_index(point_cloud, self.height, self.width, self.lateral_range_m, self.forward_range_m)
+
     def forward(self, class_map: Tensor, point_cloud: Tensor) -> Tensor:
         """``class_map`` (B, H, W) int64, ``point_cloud`` (B, 3, H, W) float X/Y/Z metres -> (B, C, Hb, Wb) float
         with 1 where at least one point of that class lands."""
@@ -103,3 +107,51 @@ def metres_to_bev_cell(x_m: np.ndarray | float, z_m: np.ndarray | float, height:
     u = np.round((x + np.float32(lateral_range_m)) * np.float32(width - 1) / np.float32(2.0 * lateral_range_m))
     v = np.round(np.float32(height - 1) - np.float32(height - 1) * z / np.float32(forward_range_m))
     return v.astype(np.int64), u.astype(np.int64)
+
+
+def bev_cell_index(point_cloud: np.ndarray, height: int, width: int, lateral_range_m: float = 24.0,
+                   forward_range_m: float = 24.0) -> np.ndarray:
+    """Flat BEV cell ``v * width + u`` of each point of a (..., H, W, 3) float point cloud (HWC, X right / Z
+    forward), as (..., H, W) int32, -1 where the point falls outside the grid.
+
+    The same float32 operations in the same order as :meth:`BEVProjection.cells` (the invalid-value replacement,
+    then ``round((x + L) * (W - 1) / (2 L))`` and ``round((H - 1) - (H - 1) * z / F)``, half to even), so the cells
+    are bit-identical to the eager model's, ties included. The fast backends feed these indices to their graphs
+    instead of computing them inside: a runtime is free to rewrite that arithmetic (OpenVINO turns ``x / 48`` into
+    ``x * (1 / 48)``, which differs in the last bit for a third of all inputs), and a point exactly on a cell
+    boundary then lands in the neighbouring cell. Quantised depth (float16 in the data set, mm in many sensors) puts
+    whole bands of points on such boundaries (Z = 12.0 m is one for the paper and lite grids)."""
+    pc = np.asarray(point_cloud)
+    if pc.ndim < 3 or pc.shape[-1] < 3:
+        raise ValueError(f"point cloud must be (..., H, W, 3), got shape {pc.shape}")
+    x = _sanitized_copy(pc[..., 0])
+    z = _sanitized_copy(pc[..., 2])
+    x += np.float32(lateral_range_m)
+    x *= np.float32(width - 1)
+    x /= np.float32(2.0 * lateral_range_m)
+    np.round(x, out=x)
+    z *= np.float32(height - 1)
+    z /= np.float32(forward_range_m)
+    np.subtract(np.float32(height - 1), z, out=z)
+    np.round(z, out=z)
+    # Clamp to [-1, size] before the cast (far points cannot overflow); -1 then wraps to a huge unsigned value, so
+    # one unsigned comparison per axis tests 0 <= u <= W - 1.
+    u = np.clip(x, np.float32(-1), np.float32(width), out=x).astype(np.int32)
+    v = np.clip(z, np.float32(-1), np.float32(height), out=z).astype(np.int32)
+    outside = (u.view(np.uint32) >= width) | (v.view(np.uint32) >= height)
+    v *= width
+    v += u
+    # -1 where outside: OR with an all-ones mask (a masked copy or np.where is ~10x slower here).
+    v |= -outside.astype(np.int32)
+    return v
+
+
+def _sanitized_copy(plane: np.ndarray) -> np.ndarray:
+    """Contiguous float32 copy of a (strided) plane with the invalid codes replaced (:func:`sanitize_invalid`);
+    the replacement pass is skipped when every value is finite."""
+    out = np.ascontiguousarray(plane, dtype=np.float32)
+    if out is plane or out.base is plane:
+        out = out.copy()
+    if not np.isfinite(out).all():
+        out = sanitize_invalid(out)
+    return out

@@ -13,6 +13,13 @@ original conv's). The skip part keeps its ordinary 3x3 conv. The results equal t
 order (the fp32 backends are tested against eager at 1e-4 m). Worth it only where the bottleneck is wide and
 low-resolution: the first block (1536 -> 136 for paper, 1280 -> 112 for lite), not the later ones, where 9x more
 channels would have to be upsampled to a larger map.
+
+BEV scatter from precomputed cells, channels last. :class:`CellBEVScatter` takes each pixel's flat BEV cell from
+:func:`deepipc.bev.bev_cell_index` (computed in NumPy, bit-identical to the eager projection; a runtime's own
+arithmetic is not, see there) and writes the class channel of that cell in (H, W, C) order, the layout the BEV
+encoder's first conv reads, so no reorder of the 20 x 256 x 512 map is needed; an add-reduction with a 0/1 update
+per pixel, clamped to 1, replaces the eager projection's spare "dump" slot and the slice that removes it. The map is
+the same 0/1 map. Measured on paper (OpenVINO bf16): ~1.5 ms less per frame than the dump-slot scatter in NCHW.
 """
 
 from __future__ import annotations
@@ -69,3 +76,47 @@ class FastSegDecoder(nn.Module):
         for block, skip in zip(self.blocks, skips):
             x = block(x, skip)
         return self.head(upsample2x(x))
+
+
+class CellBEVScatter(nn.Module):
+    """(class map (B, H, W) int64, flat cells (B, H, W) int32 or int64, -1 = dropped) -> the multi-hot BEV map
+    (B, C, Hb, Wb), equal to :class:`deepipc.bev.BEVProjection` of the same pixels (see the module docstring)."""
+
+    def __init__(self, num_classes: int, height: int, width: int) -> None:
+        super().__init__()
+        self.num_classes, self.height, self.width = num_classes, height, width
+
+    def forward(self, class_map: Tensor, cells: Tensor) -> Tensor:
+        batch = class_map.shape[0]
+        cells = cells.long()
+        inside = cells >= 0
+        flat = torch.where(inside, cells * self.num_classes + class_map, torch.zeros_like(cells)).reshape(batch, -1)
+        hits = torch.zeros(batch, self.height * self.width * self.num_classes)
+        hits = hits.scatter_add(1, flat, inside.reshape(batch, -1).to(hits.dtype))
+        bev = torch.clamp(hits, max=1.0).reshape(batch, self.height, self.width, self.num_classes)
+        return bev.permute(0, 3, 1, 2)
+
+
+class PooledFusion(nn.Module):
+    """The fusion block with its global average pool moved in front of its 1x1 conv; same inputs and output.
+
+    ``mean_p(W x_p + b) = W mean_p(x_p) + b``: a 1x1 conv is the same affine map at every pixel, so it commutes with
+    the mean over pixels, and the conv becomes one matrix-vector product on the pooled (RGB f8, BEV f8) channels
+    instead of one per pixel (paper: 2816 -> 384 channels at 8x16, 128x fewer multiply-adds; OpenVINO ran the
+    driving graph in 1.5 ms before, 0.5 ms after). Equal up to float summation order."""
+
+    def __init__(self, fusion: nn.Module) -> None:
+        super().__init__()
+        conv: nn.Conv2d = fusion.conv
+        if conv.kernel_size != (1, 1) or conv.groups != 1 or conv.stride != (1, 1) or conv.padding != (0, 0):
+            raise ValueError("PooledFusion expects the fusion block's plain 1x1 conv")
+        self.conv = nn.Linear(conv.in_channels, conv.out_channels)
+        self.conv.weight.data.copy_(conv.weight.detach().flatten(1))
+        self.conv.bias.data.copy_(conv.bias.detach())
+        self.linear = fusion.linear
+        for p in self.conv.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, rgb_features: Tensor, bev_features: Tensor) -> Tensor:
+        pooled = torch.cat([rgb_features.mean(dim=(2, 3)), bev_features.mean(dim=(2, 3))], dim=1)
+        return self.linear(self.conv(pooled))

@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from deepipc.bev import BEVProjection, metres_to_bev_cell
+from deepipc.bev import BEVProjection, bev_cell_index, metres_to_bev_cell
 from deepipc.geometry import CameraIntrinsics, CropResize, depth_to_point_cloud, sanitize_invalid
 
 
@@ -167,3 +167,59 @@ def test_bev_projection_exports_to_onnx_without_loops_and_matches(tmp_path):
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     (out,) = session.run(None, {"classes": classes.numpy(), "point_cloud": pc.numpy()})
     np.testing.assert_array_equal(out, proj(classes, pc).numpy())
+
+
+def _tie_heavy_point_clouds() -> np.ndarray:
+    """(2, 48, 96, 3) clouds full of exact cell-boundary ties, invalid codes and far points."""
+    rng = np.random.default_rng(3)
+    pc = (rng.random((2, 48, 96, 3)) * np.array([60, 4, 30]) - np.array([30, 2, 2])).astype(np.float32)
+    pc = pc.astype(np.float16).astype(np.float32)  # quantised depth, as the data-set cache stores it
+    # Exact ties of the paper grid (511 / 48 and 255 / 24 per metre): X = 0 -> u = 255.5, Z = 12 -> v = 127.5, and
+    # every invalid pixel: NaN becomes the camera origin (X = 0, Z = 0).
+    pc[0, :4, :, 0] = 0.0
+    pc[0, 4:8, :, 2] = 12.0
+    pc[1, :3, :10] = np.nan
+    pc[1, 3, :10, 2] = np.inf
+    pc[1, 4, :10, 2] = -np.inf
+    pc[1, 5, :10, 0] = -np.inf
+    pc[1, 6, :10, 0] = 1e30
+    pc[1, 7, :10, 2] = -1e30
+    return pc
+
+
+def test_bev_cell_index_is_bit_identical_to_the_projection_ties_and_codes_included():
+    proj = BEVProjection(20, 256, 512)
+    pc = _tie_heavy_point_clouds()
+    v, u, inside = proj.cells(torch.from_numpy(pc).permute(0, 3, 1, 2))
+    expected = torch.where(inside, v * 512 + u, torch.full_like(v, -1)).numpy()
+    cells = proj.cell_index(pc)
+    assert cells.dtype == np.int32 and cells.shape == (2, 48, 96)
+    np.testing.assert_array_equal(cells, expected)
+    # The ties really are there and round half to even, like torch.round: X = 0 -> column 256, Z = 12 -> row 128.
+    x_ties, z_ties = cells[0, :4], cells[0, 4:8]
+    assert set(np.unique(x_ties[x_ties >= 0] % 512)) == {256}
+    assert set(np.unique(z_ties[z_ties >= 0] // 512)) == {128}
+    assert cells[1, 0, 0] == 255 * 512 + 256  # NaN: the ego cell
+    assert (cells[1, 3, :10] == -1).all() and (cells[1, 6:8, :10] == -1).all()  # +inf Z, far X / Z: dropped
+    # A finite cloud takes the fast path (no replacement pass) and gives the same cells.
+    finite = np.nan_to_num(pc, nan=0.0, posinf=39.99999, neginf=0.2)
+    np.testing.assert_array_equal(proj.cell_index(finite), cells)
+    # Other grid sizes and a single unbatched frame.
+    small = bev_cell_index(pc[0], 64, 128, 8.0, 8.0)
+    v, u, inside = BEVProjection(3, 64, 128, 8.0, 8.0).cells(torch.from_numpy(pc[:1]).permute(0, 3, 1, 2))
+    np.testing.assert_array_equal(small, torch.where(inside, v * 128 + u, torch.full_like(v, -1))[0].numpy())
+    with pytest.raises(ValueError, match="point cloud must be"):
+        proj.cell_index(pc[..., :2])
+
+
+def test_cell_scatter_builds_the_projection_map():
+    from deepipc.export_rewrites import CellBEVScatter
+
+    proj = BEVProjection(20, 256, 512)
+    pc = _tie_heavy_point_clouds()
+    classes = torch.randint(0, 20, (2, 48, 96))
+    classes[0, 0, :3] = 7  # several points of one class in one cell
+    expected = proj(classes, torch.from_numpy(pc).permute(0, 3, 1, 2))
+    got = CellBEVScatter(20, 256, 512)(classes, torch.from_numpy(proj.cell_index(pc)))
+    assert got.shape == expected.shape
+    assert torch.equal(got, expected)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -10,11 +11,12 @@ import pytest
 import torch
 
 from deepipc import backends
-from deepipc.backends import EagerBackend, create_backend, export_onnx, model_cache_key, resolve_backend_name
+from deepipc.backends import (EagerBackend, PerceptionGraph, create_backend, export_onnx, model_cache_key,
+                              resolve_backend_name)
 from deepipc.config import TINY
 from deepipc.inference import Predictor
 from deepipc.model import DeepIPC
-from deepipc.observation import FramePreprocessor
+from deepipc.observation import FramePreprocessor, NetworkInputs
 from deepipc.synthetic import calibrate_batchnorm, synthetic_observation
 
 
@@ -78,9 +80,14 @@ def test_export_leaves_the_model_in_eval_mode_with_unchanged_outputs(frames, tmp
 
 def test_onnx_graphs_hold_argmax_and_scatter_without_loops(sensitive_model, cache):
     graphs = export_onnx(sensitive_model, cache)
-    ops = {n.op_type for n in onnx.load(graphs.perception).graph.node}
+    perception = onnx.load(graphs.perception).graph
+    ops = {n.op_type for n in perception.node}
     assert "ScatterElements" in ops and ops & {"ArgMax", "TopK"}
     assert not ops & {"Loop", "Unique", "If", "Scan"}
+    # The BEV cells are an int32 input computed by NumPy, not arithmetic a runtime may rewrite.
+    assert [(i.name, i.type.tensor_type.elem_type) for i in perception.input] == [
+        ("rgb", onnx.TensorProto.UINT8), ("bev_cells", onnx.TensorProto.INT32)]
+    assert "Round" not in ops
     names = [i.name for i in onnx.load(graphs.driving).graph.input]
     assert names == ["rgb_features", "bev_features", "route_points", "wheel_speeds"]
 
@@ -140,6 +147,60 @@ def test_backend_names_and_missing_openvino(monkeypatch, sensitive_model, cache)
     assert resolve_backend_name("fast") == "onnxruntime"
     with pytest.raises(ImportError, match="pip install openvino"):
         create_backend("openvino", sensitive_model, cache_dir=cache)
+
+
+# An 11 m forward range puts Z = 5.5 m on the boundary between two BEV rows: (64 - 1) * 5.5 / 11 = 31.5, a tie
+# that torch.round sends to the even row 32.
+BOUNDARY_CONFIG = dataclasses.replace(TINY, bev_forward_range_m=11.0)
+BOUNDARY_Z_M = 5.5
+
+
+def _frame_on_cell_boundaries(seed: int) -> NetworkInputs:
+    """A frame of :data:`BOUNDARY_CONFIG` whose ground from 4.5 to 6.5 m ahead lies at exactly Z = 5.5 m."""
+    inputs = FramePreprocessor(BOUNDARY_CONFIG)(synthetic_observation(seed))
+    pc = inputs.point_cloud.copy()
+    band = np.abs(pc[..., 2] - BOUNDARY_Z_M) < 1.0
+    pc[..., 2][band] = BOUNDARY_Z_M
+    assert band.sum() > 50
+    return NetworkInputs(inputs.rgb, pc, inputs.route_points, inputs.wheel_speeds)
+
+
+@pytest.mark.filterwarnings("ignore")
+@pytest.mark.parametrize("name", ["onnxruntime", "openvino"])
+def test_fast_backends_put_points_on_cell_boundaries_where_eager_does(cache, name):
+    """Regression: the fp32 OpenVINO graph used to compute the BEV cells itself, rewriting Z / 11 as Z * (1 / 11),
+    so the Z = 5.5 m points went to row 31 instead of 32 and the BEV encoder's output was off by ~40 % of its scale
+    (here; a trained lite model's waypoints moved by up to 5.6 mm on test frames). The cells now come from NumPy."""
+    if name == "openvino":
+        pytest.importorskip("openvino")
+    torch.manual_seed(0)
+    model = DeepIPC(BOUNDARY_CONFIG).eval()
+    backend = create_backend(name, model, cache_dir=cache, precision="fp32", warmup_runs=1)
+    eager = PerceptionGraph(model).eval()
+    for seed in (0, 1):
+        inputs = _frame_on_cell_boundaries(seed)
+        feed = {"rgb": inputs.rgb, "bev_cells": backend.bev_cells(inputs)}
+        if name == "openvino":
+            bev_features = backend.perception(feed)[backend.perception.output("bev_features")]
+        else:
+            bev_features = backend.perception.run(["bev_features"], feed)[0]
+        with torch.no_grad():
+            _, _, expected = eager(torch.from_numpy(inputs.rgb), torch.from_numpy(inputs.point_cloud))
+        expected = expected.numpy()
+        assert np.abs(bev_features - expected).max() < 1e-4 * np.abs(expected).max()
+
+
+def test_pooled_fusion_equals_the_fusion_block():
+    from deepipc.export_rewrites import PooledFusion
+
+    torch.manual_seed(0)
+    model = DeepIPC(TINY).eval()
+    rgb_f = torch.randn(2, model.rgb_encoder.stage_channels[8], 2, 4)
+    bev_f = torch.randn(2, model.bev_encoder.stage_channels[8], 2, 4)
+    with torch.no_grad():
+        model.fusion.conv.bias.normal_()
+        expected = model.fusion(rgb_f, bev_f)
+        torch.testing.assert_close(PooledFusion(model.fusion)(rgb_f, bev_f), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_low_resolution_tap_rewrite_equals_the_u_net_block():
