@@ -318,11 +318,14 @@ class OpenVinoBackend(InferenceBackend):
     """OpenVINO CPU. Perception in bf16 where the CPU has native bf16 (AMX / AVX-512 BF16), else fp32; the driving
     graph always fp32. ``precision='fp32'`` forces fp32 everywhere.
 
-    Accuracy (max |openvino - eager| over 6 synthetic frames): fp32 ~1e-6 m on waypoints. bf16 on trained weights
-    (the shipped early ``lite`` checkpoint, and a tiny model fitted to synthetic scenes): waypoints 2.6-2.9 cm,
-    MLP steering/throttle 3-4e-3, 0.4-0.7 % of pixels change class. Most of it comes from the segmentation argmax
-    flipping at class boundaries, which moves a few BEV cells (measured by swapping graph parts between precisions):
-    bf16 rounding of the features themselves moved the waypoints only ~0.1-0.3 mm. Check your own checkpoint with
+    Accuracy, max |openvino - eager| for the shipped ``lite`` checkpoint (``bench/inference.py --checkpoint
+    checkpoints/deepipc_lite.pt --frames runs/cache``, 40 recorded test frames and 4 synthetic ones): fp32 1.4e-6 m
+    on waypoints, no pixel changes class. bf16: waypoints 0.9 mm median and 1.5 cm worst on the recorded frames
+    (3 mm on the synthetic ones), MLP commands 5e-3, up to 0.2-0.4 % of the pixels change class. That comes from
+    the segmentation argmax flipping at class boundaries, which moves a few BEV cells: with bf16 up to the logits
+    and fp32 after them, as many pixels flip, so a precise segmentation head alone would not help. (On 40 frames of
+    test_02 and test_05, moving the BEV cells to NumPy took bf16 from 2.6 cm worst / 5.3 mm median to 5.8 / 0.9 mm:
+    most of the old deviation was OpenVINO's cell rounding, see :func:`deepipc.bev.bev_cell_index`.) Check your own checkpoint with
     ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``."""
 
     name = "openvino"

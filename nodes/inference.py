@@ -133,9 +133,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="run a randomly initialised model of this config (paper, lite, tiny): smoke runs only")
     g.add_argument("--backend", default="fast", help="eager | onnxruntime | openvino | fast (default)")
     g.add_argument("--threads", type=int, default=None, help="threads for the backend")
-    # fp32 by default: the live model then equals the one the evaluations scored (OpenVINO fp32 is within 1e-6 m of
-    # eager on waypoints, ~17 ms for lite here), while bf16 moves lite's waypoints by ~3 cm (segmentation argmax
-    # flips at class edges). bf16 is for a model too slow in fp32 (the paper config: ~59 vs ~112 ms).
+    # fp32 by default: the live model then equals the one the evaluations scored (OpenVINO fp32 is within 1.4e-6 m
+    # of eager on waypoints, ~17 ms for lite here), while bf16 moves lite's waypoints by ~1 mm, up to 1.5 cm on a
+    # recorded frame (segmentation argmax flips at class edges). bf16 is for a model too slow in fp32 (the paper
+    # config: ~55-60 vs ~110 ms).
     g.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="fp32",
                    help="OpenVINO precision: fp32 (default), bf16, auto (bf16 where the CPU has it)")
     g.add_argument("--no-images", action="store_true", help="do not publish the seg/BEV monitoring images")
