@@ -87,7 +87,7 @@ def part_of(node_name: str) -> str:
     parts = node_name.strip("/").split("/")
     if parts[0] in ("rgb_encoder", "bev_encoder", "seg_decoder") and len(parts) > 1:
         return "/".join(parts[:2])
-    return parts[0] if parts[0] in ("bev_scatter", "rgb_normalization") else "other"
+    return parts[0] if parts[0] in ("bev_scatter", "rgb_normalization") else "other (argmax, casts, reorders)"
 
 
 def main(argv=None) -> int:
@@ -166,7 +166,7 @@ def main(argv=None) -> int:
     print("  kernel family                       ms      %   GFLOP  GFLOP/s")
     for k, ms in sorted(kernel_ms.items(), key=lambda kv: -kv[1])[:args.top]:
         gf = kernel_flops.get(k, 0) / 1e9
-        rate = f"{gf / (ms / 1e3):8.0f}" if gf else ""
+        rate = f"{gf / (ms / 1e3):8.0f}" if gf >= 0.01 else ""
         print(f"  {k:32s} {ms:7.2f} {100 * ms / profiled:6.1f} {gf:7.2f} {rate}")
     print("  part of the network                 ms      %")
     for k, ms in sorted(part_ms.items(), key=lambda kv: -kv[1])[:args.top]:
