@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .bev import class_map_from_logits
+from .bev import bev_cell_index, class_map_from_logits
 from .export_rewrites import CellBEVScatter, FastSegDecoder, PooledFusion
 from .model import SKIP_STAGES, DeepIPC, mlp_controls
 from .observation import NetworkInputs
@@ -131,8 +131,11 @@ class InferenceBackend(ABC):
         ...
 
     def bev_cells(self, inputs: NetworkInputs) -> np.ndarray:
-        """(1, H, W) int32 BEV cell of each pixel, the exported perception graph's second input."""
-        return self._bev_projection.cell_index(inputs.point_cloud)
+        """(1, H, W) int32 BEV cell of each pixel, the exported perception graph's second input (the config's grid,
+        as the model's :class:`~deepipc.bev.BEVProjection` uses it)."""
+        c = self.config
+        return bev_cell_index(inputs.point_cloud, c.bev_height, c.bev_width, c.bev_lateral_range_m,
+                              c.bev_forward_range_m)
 
     def warmup(self, runs: int = 3) -> None:
         """Run on blank inputs so lazy initialisation and first-run slowness happen before serving."""
@@ -269,7 +272,6 @@ class OnnxRuntimeBackend(InferenceBackend):
         import onnxruntime as ort
 
         self.config = model.config
-        self._bev_projection = model.bev_projection
         self.graphs = export_onnx(model, cache_dir)
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -334,7 +336,6 @@ class OpenVinoBackend(InferenceBackend):
                  precision: str | None = None) -> None:
         ov = _import_openvino()
         self.config = model.config
-        self._bev_projection = model.bev_projection
         self.graphs = export_onnx(model, cache_dir)
         core = ov.Core()
         capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
