@@ -107,16 +107,17 @@ def main(argv=None) -> int:
         parser.error("this CPU has no native bf16; use --precision fp32")
     torch.manual_seed(0)
     model = DeepIPC(get_config(args.config)).eval()
-    graph = onnx.load(export_onnx(model, args.cache_dir).perception)
+    perception_path = export_onnx(model, args.cache_dir).perception
+    graph = onnx.load(perception_path)
     relu_graph, replaced = silu_as_relu(graph)
     flops = conv_flops(graph)
-    options = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": {"bf16": "bf16", "fp32": "f32"}[args.precision],
-               "PERF_COUNT": True}
+    options = {"PERFORMANCE_HINT": "LATENCY", "PERF_COUNT": True,
+               "INFERENCE_PRECISION_HINT": {"bf16": "bf16", "fp32": "f32"}[args.precision]}
     with tempfile.TemporaryDirectory() as tmp:
-        paths = {"model": Path(tmp) / "perception.onnx", "silu_as_relu": Path(tmp) / "relu.onnx"}
-        onnx.save(graph, paths["model"])
-        onnx.save(relu_graph, paths["silu_as_relu"])
-        requests = {k: core.compile_model(str(p), "CPU", options).create_infer_request() for k, p in paths.items()}
+        relu_path = Path(tmp) / "silu_as_relu.onnx"
+        onnx.save(relu_graph, relu_path)
+        requests = {k: core.compile_model(str(p), "CPU", options).create_infer_request()
+                    for k, p in (("model", perception_path), ("silu_as_relu", relu_path))}
     c = model.config
     rng = np.random.default_rng(0)
     feed = {"rgb": rng.integers(0, 256, (1, c.input_height, c.input_width, 3), dtype=np.uint8),
@@ -129,7 +130,6 @@ def main(argv=None) -> int:
     wall = {k: [] for k in requests}
     by_kernel: dict[str, list[float]] = collections.defaultdict(list)
     by_part: dict[str, list[float]] = collections.defaultdict(list)
-    kernel_flops: dict[str, int] = collections.defaultdict(int)
     for start in range(0, args.repeats, args.block):
         for name, request in requests.items():
             for _ in range(min(args.block, args.repeats - start)):
@@ -144,13 +144,14 @@ def main(argv=None) -> int:
                     ms = p.real_time.total_seconds() * 1e3
                     kernels[p.exec_type] += ms
                     parts[part_of(p.node_name)] += ms
-                    if not kernel_flops.get("_done"):
-                        kernel_flops[p.exec_type] += flops.get(p.node_name.replace("/WithoutBiases", ""), 0)
-                kernel_flops["_done"] = 1
                 for k, v in kernels.items():
                     by_kernel[k].append(v)
                 for k, v in parts.items():
                     by_part[k].append(v)
+
+    kernel_flops: dict[str, int] = collections.defaultdict(int)  # the same in every call: from the last one
+    for p in requests["model"].get_profiling_info():
+        kernel_flops[p.exec_type] += flops.get(p.node_name.replace("/WithoutBiases", ""), 0)
 
     model_ms, relu_ms = statistics.median(wall["model"]), statistics.median(wall["silu_as_relu"])
     kernel_ms = {k: statistics.median(v) for k, v in by_kernel.items()}
@@ -161,8 +162,9 @@ def main(argv=None) -> int:
           f"{total_gflop:.2f} GFLOP in its convolutions")
     print(f"  wall median {model_ms:.2f} ms ({total_gflop / (model_ms / 1e3):.0f} GFLOP/s); kernels sum to "
           f"{profiled:.2f} ms")
-    print(f"  with its {replaced} SiLU replaced by ReLU (diagnostic): {relu_ms:.2f} ms, ratio {relu_ms / model_ms:.2f}; "
-          f"the SiLU activations cost ~{model_ms - relu_ms:.1f} ms ({100 * (model_ms - relu_ms) / model_ms:.0f} %)")
+    print(f"  with its {replaced} SiLU replaced by ReLU (diagnostic): {relu_ms:.2f} ms, "
+          f"ratio {relu_ms / model_ms:.2f}; the SiLU activations cost ~{model_ms - relu_ms:.1f} ms "
+          f"({100 * (model_ms - relu_ms) / model_ms:.0f} %)")
     print("  kernel family                       ms      %   GFLOP  GFLOP/s")
     for k, ms in sorted(kernel_ms.items(), key=lambda kv: -kv[1])[:args.top]:
         gf = kernel_flops.get(k, 0) / 1e9

@@ -240,8 +240,8 @@ def export_onnx(model: DeepIPC, cache_dir: str | os.PathLike | None = None) -> E
             torch.onnx.export(ExportPerceptionGraph(model).eval(), perception_args, tmp / "perception.onnx",
                               dynamo=False, opset_version=ONNX_OPSET, input_names=["rgb", "bev_cells"],
                               output_names=["seg_class", "rgb_features", "bev_features"])
-            torch.onnx.export(DrivingGraph(model, rewrite=True).eval(), driving_args, tmp / "driving.onnx", dynamo=False,
-                              opset_version=ONNX_OPSET,
+            torch.onnx.export(DrivingGraph(model, rewrite=True).eval(), driving_args, tmp / "driving.onnx",
+                              dynamo=False, opset_version=ONNX_OPSET,
                               input_names=["rgb_features", "bev_features", "route_points", "wheel_speeds"],
                               output_names=["waypoints", "mlp_controls"])
         (tmp / "config.json").write_text(json.dumps(model.config.to_dict(), indent=2, sort_keys=True))
@@ -327,8 +327,8 @@ class OpenVinoBackend(InferenceBackend):
     the segmentation argmax flipping at class boundaries, which moves a few BEV cells: with bf16 up to the logits
     and fp32 after them, as many pixels flip, so a precise segmentation head alone would not help. (On 40 frames of
     test_02 and test_05, moving the BEV cells to NumPy took bf16 from 2.6 cm worst / 5.3 mm median to 5.8 / 0.9 mm:
-    most of the old deviation was OpenVINO's cell rounding, see :func:`deepipc.bev.bev_cell_index`.) Check your own checkpoint with
-    ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``."""
+    most of the old deviation was OpenVINO's cell rounding, see :func:`deepipc.bev.bev_cell_index`.) Check your
+    own checkpoint with ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``."""
 
     name = "openvino"
 

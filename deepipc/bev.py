@@ -102,11 +102,25 @@ def metres_to_bev_cell(x_m: np.ndarray | float, z_m: np.ndarray | float, height:
 
     Uses the projection's formula in float32 (so it agrees with :class:`BEVProjection` cell for cell); the result
     may lie outside the grid."""
-    x = np.asarray(x_m, dtype=np.float32)
-    z = np.asarray(z_m, dtype=np.float32)
-    u = np.round((x + np.float32(lateral_range_m)) * np.float32(width - 1) / np.float32(2.0 * lateral_range_m))
-    v = np.round(np.float32(height - 1) - np.float32(height - 1) * z / np.float32(forward_range_m))
+    x = np.array(x_m, dtype=np.float32)
+    z = np.array(z_m, dtype=np.float32)
+    v, u = _round_to_cells(x, z, height, width, lateral_range_m, forward_range_m)
     return v.astype(np.int64), u.astype(np.int64)
+
+
+def _round_to_cells(x: np.ndarray, z: np.ndarray, height: int, width: int, lateral_range_m: float,
+                    forward_range_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The projection's cell formula in float32, in place on ``x`` and ``z`` (owned float32 arrays), in the
+    operation order of :meth:`BEVProjection.cells`: returns (row v, column u), rounded half to even, as floats."""
+    x += np.float32(lateral_range_m)
+    x *= np.float32(width - 1)
+    x /= np.float32(2.0 * lateral_range_m)
+    np.round(x, out=x)
+    z *= np.float32(height - 1)
+    z /= np.float32(forward_range_m)
+    np.subtract(np.float32(height - 1), z, out=z)
+    np.round(z, out=z)
+    return z, x
 
 
 def bev_cell_index(point_cloud: np.ndarray, height: int, width: int, lateral_range_m: float = 24.0,
@@ -124,20 +138,12 @@ def bev_cell_index(point_cloud: np.ndarray, height: int, width: int, lateral_ran
     pc = np.asarray(point_cloud)
     if pc.ndim < 3 or pc.shape[-1] < 3:
         raise ValueError(f"point cloud must be (..., H, W, 3), got shape {pc.shape}")
-    x = _sanitized_copy(pc[..., 0])
-    z = _sanitized_copy(pc[..., 2])
-    x += np.float32(lateral_range_m)
-    x *= np.float32(width - 1)
-    x /= np.float32(2.0 * lateral_range_m)
-    np.round(x, out=x)
-    z *= np.float32(height - 1)
-    z /= np.float32(forward_range_m)
-    np.subtract(np.float32(height - 1), z, out=z)
-    np.round(z, out=z)
+    vf, uf = _round_to_cells(_sanitized_copy(pc[..., 0]), _sanitized_copy(pc[..., 2]), height, width,
+                             lateral_range_m, forward_range_m)
     # Clamp to [-1, size] before the cast (far points cannot overflow); -1 then wraps to a huge unsigned value, so
     # one unsigned comparison per axis tests 0 <= u <= W - 1.
-    u = np.clip(x, np.float32(-1), np.float32(width), out=x).astype(np.int32)
-    v = np.clip(z, np.float32(-1), np.float32(height), out=z).astype(np.int32)
+    u = np.clip(uf, np.float32(-1), np.float32(width), out=uf).astype(np.int32)
+    v = np.clip(vf, np.float32(-1), np.float32(height), out=vf).astype(np.int32)
     outside = (u.view(np.uint32) >= width) | (v.view(np.uint32) >= height)
     v *= width
     v += u
@@ -149,9 +155,7 @@ def bev_cell_index(point_cloud: np.ndarray, height: int, width: int, lateral_ran
 def _sanitized_copy(plane: np.ndarray) -> np.ndarray:
     """Contiguous float32 copy of a (strided) plane with the invalid codes replaced (:func:`sanitize_invalid`);
     the replacement pass is skipped when every value is finite."""
-    out = np.ascontiguousarray(plane, dtype=np.float32)
-    if out is plane or out.base is plane:
-        out = out.copy()
+    out = np.array(plane, dtype=np.float32, order="C")  # always a copy: the cell formula works in place
     if not np.isfinite(out).all():
         out = sanitize_invalid(out)
     return out
