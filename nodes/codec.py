@@ -13,7 +13,10 @@ version, a per-publisher sequence number, the capture time (wall-clock ns), the 
 and its generation (changes whenever the process restarts, so consumers can reset what depends on it).
 
 Decoding validates everything against the schema in ``nodes.messages``; a bad message raises ``MessageError``
-whose text names what is wrong. Fields unknown to the schema are kept (fields are only ever added; a breaking
+whose text names what is wrong, and nothing else: the bytes come from the network (see "decoding untrusted bytes"
+below for what is checked before anything is allocated). An array's dtype on the wire is the schema's, exactly as
+``numpy.dtype.str`` spells it little-endian (``"|u1"``, ``"<f4"``); its offset is a multiple of 64, its
+dimensions within the schema's bounds, and arrays do not overlap. Fields unknown to the schema are kept (fields are only ever added; a breaking
 change bumps the version, and a version mismatch is rejected).
 """
 
@@ -26,16 +29,20 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from nodes import keys as K
 from nodes import messages as M
 
-ALIGN = 64
+ALIGN = M.ARRAY_ALIGN
 HEADER_KEYS = ("type", "ver", "seq", "stamp_ns", "source", "gen")
+INT64_MAX = 2**63 - 1  # header integers and int fields: consumers keep stamps, sequence numbers in int64
 
 
 class MessageError(ValueError):
     """A message that cannot be accepted; ``str(err)`` names the reason."""
 
     def __init__(self, reason: str, msg_type: str | None = None):
+        if len(reason) > 300:  # reasons quote untrusted bytes; they go to logs and heartbeats
+            reason = reason[:297] + "..."
         super().__init__(f"{msg_type}: {reason}" if msg_type else reason)
         self.reason = reason
         self.msg_type = msg_type
@@ -101,6 +108,8 @@ def _check_number(name: str, v: Any, f: M.Field) -> float | int:
     if f.kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             raise MessageError(f"field {name!r}: expected an integer, got {type(v).__name__}")
+        if not -INT64_MAX - 1 <= v <= INT64_MAX:  # consumers keep stamps and counters in int64
+            raise MessageError(f"field {name!r}: {v} does not fit in 64 bits")
     else:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise MessageError(f"field {name!r}: expected a number, got {type(v).__name__}")
@@ -165,9 +174,11 @@ def _check_array(name: str, a: np.ndarray, s: M.ArraySpec) -> None:
         raise MessageError(f"array {name!r}: dtype {a.dtype}, expected {s.dtype}")
     if a.ndim != len(s.shape):
         raise MessageError(f"array {name!r}: {a.ndim} dimensions, expected {len(s.shape)} ({s.shape})")
-    for i, (have, want) in enumerate(zip(a.shape, s.shape)):
+    for i, (have, want, bound) in enumerate(zip(a.shape, s.shape, s.max_shape)):
         if isinstance(want, int) and have != want:
             raise MessageError(f"array {name!r}: dimension {i} is {have}, expected {want}")
+        if have > bound:
+            raise MessageError(f"array {name!r}: dimension {i} ({want}) is {have}, above its bound {bound}")
     if s.max_value is not None and a.size and int(a.max()) > s.max_value:
         raise MessageError(f"array {name!r}: value {int(a.max())} above the maximum {s.max_value}")
 
@@ -242,11 +253,77 @@ def encode(msg_type: str, fields: dict[str, Any], arrays: dict[str, np.ndarray] 
     return buf, msgpack.packb(meta, use_bin_type=True)
 
 
-def _unpack(b: bytes, where: str) -> Any:
+# ---------------------------------------------------------------------------------------------------------------
+# decoding untrusted bytes
+#
+# Everything below reads bytes from the bus, which anyone on the network can write (DESIGN.md, rule 9). Nothing
+# here may raise anything but MessageError, and nothing is allocated or viewed from a number before that number
+# has been checked with Python integers against the schema: sizes against the key's limits, dtypes against the
+# schema's exact wire dtype, shapes against the schema's dimensions and bounds, offsets against the payload.
+
+# Nesting of maps and lists in the msgpack part. The deepest in use is 4 (meta > fields > inputs > name > status);
+# msgpack's own limit (1024) is far above what a consumer's recursion (json.dumps, repr) should meet.
+MAX_DEPTH = 16
+# Strings in the header end up in logs and heartbeats.
+MAX_HEADER_STR = 256
+_LEAVES = (type(None), bool, int, float, str, bytes)
+# Readable names of the wire dtype strings, for rejection reasons (an untrusted string is never given to np.dtype).
+_DTYPE_NAMES = {np.dtype(t).newbyteorder("<").str: t for t in (
+    "bool", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64", "float16", "float32",
+    "float64")}
+
+
+def _short(v: Any, n: int = 60) -> str:
+    """``repr`` of an untrusted value, cut short: a forged message must not fill the log."""
+    r = repr(v)
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
+def _bytes_like(b: Any, where: str) -> bytes | bytearray | memoryview:
+    if isinstance(b, (bytes, bytearray)):
+        return b
+    if isinstance(b, memoryview):
+        if not b.c_contiguous:
+            raise MessageError(f"the {where} is a non-contiguous buffer")
+        return b if b.format == "B" and b.ndim == 1 else b.cast("B")
+    raise MessageError(f"the {where} is {type(b).__name__}, not bytes")
+
+
+def _unpack(b: bytes | bytearray | memoryview, where: str, limit: int) -> Any:
+    if len(b) > limit:
+        raise MessageError(f"the {where} has {len(b)} bytes, more than the key's limit of {limit}")
     try:
-        return msgpack.unpackb(b, raw=False, strict_map_key=True)
+        # The lengths msgpack may allocate are bounded by the input anyway; ext types (timestamps, custom) are
+        # never part of a message, so none is accepted.
+        return msgpack.unpackb(b, raw=False, strict_map_key=True, max_str_len=limit, max_bin_len=limit,
+                               max_array_len=limit, max_map_len=limit, max_ext_len=0)
+    except msgpack.StackError:
+        raise MessageError(f"malformed msgpack in the {where}: nested too deeply") from None
     except Exception as e:  # msgpack raises several types for truncated or garbage input
-        raise MessageError(f"malformed msgpack in the {where}: {e}") from None
+        raise MessageError(f"malformed msgpack in the {where}: {_short(str(e), 120)}") from None
+
+
+def _check_tree(meta: Any) -> None:
+    """Walks the decoded msgpack part once (no recursion): nesting depth, string map keys, plain leaves."""
+    stack = [(meta, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise MessageError(f"maps and lists nested deeper than {MAX_DEPTH}")
+        if type(node) is dict:
+            for k, v in node.items():
+                if type(k) is not str:
+                    raise MessageError(f"map key {_short(k)} is not a string")
+                if type(v) is dict or type(v) is list:
+                    stack.append((v, depth + 1))
+                elif type(v) not in _LEAVES:
+                    raise MessageError(f"value of {_short(k)} has the unsupported type {type(v).__name__}")
+        elif type(node) is list:
+            for v in node:
+                if type(v) is dict or type(v) is list:
+                    stack.append((v, depth + 1))
+                elif type(v) not in _LEAVES:
+                    raise MessageError(f"a list holds the unsupported type {type(v).__name__}")
 
 
 def _header(meta: Any) -> dict[str, Any]:
@@ -261,21 +338,45 @@ def _header(meta: Any) -> dict[str, Any]:
     for k in ("type", "source"):
         if not isinstance(h[k], str):
             raise MessageError(f"header.{k}: expected a string")
+        if len(h[k]) > MAX_HEADER_STR:
+            raise MessageError(f"header.{k}: longer than {MAX_HEADER_STR} characters")
     for k in ("ver", "seq", "stamp_ns", "gen"):
-        if isinstance(h[k], bool) or not isinstance(h[k], int) or h[k] < 0:
-            raise MessageError(f"header.{k}: expected a non-negative integer, got {h[k]!r}")
+        v = h[k]
+        if type(v) is not int or not 0 <= v <= INT64_MAX:
+            raise MessageError(f"header.{k}: expected an integer in [0, 2**63), got {_short(v)}")
     return h
 
 
-def decode(payload: bytes | bytearray | memoryview, attachment: bytes | None = None, *,
-           expect: tuple[str, int] | None = None) -> Message:
-    """Decodes and validates one message; ``expect`` = (type, version) the key carries."""
-    meta = _unpack(bytes(attachment) if attachment is not None else bytes(payload),
-                   "attachment" if attachment is not None else "payload")
+def decode(payload: bytes | bytearray | memoryview, attachment: bytes | bytearray | memoryview | None = None, *,
+           expect: tuple[str, int] | None = None, key: K.KeySpec | None = None) -> Message:
+    """Decodes and validates one message from untrusted bytes. ``key``: the key-table entry it arrived on (its
+    type, version and size limits); else ``expect`` = (type, version) and the limits of the largest key.
+
+    Raises only ``MessageError``, whatever the bytes: a failure the checks did not foresee is still a named
+    rejection, never a crash of the consumer."""
+    try:
+        return _decode(payload, attachment, expect, key)
+    except MessageError:
+        raise
+    except Exception as e:  # a case the checks below missed (a bug): still only this message's rejection
+        raise MessageError(f"undecodable message ({type(e).__name__}: {_short(str(e), 120)})") from None
+
+
+def _decode(payload: Any, attachment: Any, expect: tuple[str, int] | None, key: K.KeySpec | None) -> Message:
+    if key is not None:
+        expect = (key.msg_type, key.version)
+    max_meta = key.max_meta_bytes if key is not None else K.META_MAX_BYTES
+    payload = _bytes_like(payload, "payload")
+    if attachment is not None:
+        attachment = _bytes_like(attachment, "attachment")
+        meta = _unpack(attachment, "attachment", max_meta)
+    else:
+        meta = _unpack(payload, "payload", max_meta)
+    _check_tree(meta)
     h = _header(meta)
     if expect is not None and (h["type"], h["ver"]) != tuple(expect):
         raise MessageError(f"wrong type: the key carries {expect[0]} v{expect[1]}, "
-                           f"this message is {h['type']} v{h['ver']}")
+                           f"this message is {_short(h['type'])} v{h['ver']}")
     try:
         schema = M.schema(h["type"], h["ver"])
     except KeyError as e:
@@ -288,34 +389,67 @@ def decode(payload: bytes | bytearray | memoryview, attachment: bytes | None = N
         raise MessageError("'fields' missing or not a map", schema.type)
     arrays: dict[str, np.ndarray] = {}
     if attachment is not None:
-        arrays = _arrays(meta.get("arrays"), payload, schema.type)
+        limit = key.max_array_bytes if key is not None else M.max_array_bytes(schema)
+        arrays = _arrays(meta.get("arrays"), payload, schema, limit)
     elif "arrays" in meta:
         raise MessageError("array table present but no attachment", schema.type)
     fields = validate(schema, fields, arrays, valid)
     return Message(h["type"], h["ver"], h["seq"], h["stamp_ns"], h["source"], h["gen"], valid, fields, arrays)
 
 
-def _arrays(table: Any, payload: bytes | bytearray | memoryview, msg_type: str) -> dict[str, np.ndarray]:
+def _arrays(table: Any, payload: bytes | bytearray | memoryview, schema: M.Schema,
+            limit: int) -> dict[str, np.ndarray]:
+    """The arrays of the table, as read-only (bytes) or writable (bytearray) views of the payload. Every row is
+    checked, and the rows against each other, before the first view is made."""
+    t = schema.type
     if not isinstance(table, list):
-        raise MessageError("array table missing from the attachment", msg_type)
-    buf = memoryview(payload).cast("B") if not isinstance(payload, bytes) else payload
-    out = {}
-    for row in table:
-        if not (isinstance(row, list) and len(row) == 4):
-            raise MessageError(f"bad array table row {row!r}", msg_type)
+        raise MessageError("array table missing from the attachment", t)
+    if len(payload) > limit:
+        raise MessageError(f"payload of {len(payload)} bytes, more than the {limit} its arrays may take", t)
+    if len(table) > len(schema.arrays):
+        raise MessageError(f"array table has {len(table)} rows, the schema {len(schema.arrays)} arrays", t)
+    n = len(payload)
+    rows: dict[str, tuple[np.dtype, tuple[int, ...], int, int]] = {}
+    for i, row in enumerate(table):
+        if type(row) is not list or len(row) != 4:
+            raise MessageError(f"array table row {i}: expected [name, dtype, shape, offset], got {_short(row)}", t)
         name, dtype, shape, offset = row
-        try:
-            dt = np.dtype(dtype)
-            shape = tuple(int(d) for d in shape)
-            if dt.hasobject or any(d < 0 for d in shape) or not isinstance(offset, int) or offset < 0:
-                raise ValueError
-        except (TypeError, ValueError):
-            raise MessageError(f"array {name!r}: bad dtype/shape/offset {dtype!r} {shape!r} {offset!r}",
-                               msg_type) from None
-        count = int(np.prod(shape)) if shape else 1
-        nbytes = count * dt.itemsize
-        if offset + nbytes > len(buf):
+        if type(name) is not str:
+            raise MessageError(f"array table row {i}: the name is not a string", t)
+        spec = schema.arrays.get(name)
+        if spec is None:
+            raise MessageError(f"unknown array {_short(name)}", t)
+        if name in rows:
+            raise MessageError(f"array {name!r} listed twice", t)
+        wire = spec.wire_dtype
+        if dtype != wire.str:
+            shown = _DTYPE_NAMES.get(dtype, _short(dtype)) if isinstance(dtype, str) else type(dtype).__name__
+            raise MessageError(f"array {name!r}: dtype {shown}, expected {spec.dtype} ({wire.str!r})", t)
+        if type(shape) is not list or len(shape) != len(spec.shape) or any(type(d) is not int for d in shape):
+            raise MessageError(f"array {name!r}: shape {_short(shape)} is not {len(spec.shape)} integers "
+                               f"{spec.shape}", t)
+        for d, (have, want, bound) in enumerate(zip(shape, spec.shape, spec.max_shape)):
+            if isinstance(want, int) and have != want:
+                raise MessageError(f"array {name!r}: dimension {d} is {have}, expected {want}", t)
+            if not 0 <= have <= bound:
+                raise MessageError(f"array {name!r}: dimension {d} ({want}) is {have}, outside [0, {bound}]", t)
+        if type(offset) is not int or offset < 0 or offset % ALIGN:
+            raise MessageError(f"array {name!r}: offset {_short(offset)} is not a non-negative multiple of {ALIGN}",
+                               t)
+        nbytes = math.prod(shape) * wire.itemsize  # Python ints: no wrap-around
+        if offset + nbytes > n:
             raise MessageError(f"array {name!r}: payload too short (needs {nbytes} bytes at offset {offset}, "
-                               f"payload has {len(buf)})", msg_type)
-        out[str(name)] = np.frombuffer(buf, dtype=dt, count=count, offset=offset).reshape(shape)
+                               f"payload has {n})", t)
+        rows[name] = (wire, tuple(shape), offset, nbytes)
+    spans = sorted((off, off + nb, name) for name, (_, _, off, nb) in rows.items() if nb)
+    for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
+        if start < end:
+            raise MessageError(f"arrays {a!r} and {b!r} overlap in the payload", t)
+    buf = payload if isinstance(payload, bytes) else memoryview(payload)
+    out = {}
+    for name, (wire, shape, offset, nbytes) in rows.items():
+        if nbytes:
+            out[name] = np.frombuffer(buf, dtype=wire, count=nbytes // wire.itemsize, offset=offset).reshape(shape)
+        else:
+            out[name] = np.zeros(shape, dtype=wire)  # no bytes to view; also what np.frombuffer cannot do
     return out

@@ -10,6 +10,11 @@ another prefix (``replay/ipc/v1/...``) unless asked to stand in for a device.
 
 This module imports nothing from Zenoh so that pure cores and tools can read it; ``nodes.bus`` maps the QoS
 names below to Zenoh's enums.
+
+Size limits: the bus is untrusted, so every key bounds what a consumer accepts before it decodes anything. The
+msgpack part of a message (the payload of a message without arrays, the attachment of one with arrays) is at most
+``max_meta_bytes``; the raw-array payload is at most ``max_array_bytes``, derived from the schema's array bounds
+(``nodes.messages.ArraySpec.max_shape``: for the camera, the ZED's largest frame).
 """
 
 from __future__ import annotations
@@ -17,10 +22,17 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass, field
+from functools import cached_property
+
+from nodes import messages as M
 
 PREFIX = "ipc/v1"
 DEFAULT_VEHICLE = "whill0"
 VEHICLE_ENV = "DEEPIPC_VEHICLE"
+
+# The msgpack part of a message: header, fields and array table. The largest in use are a node's heartbeat and the
+# launcher's process list (a few KiB); 64 KiB leaves room and keeps a forged map cheap to reject.
+META_MAX_BYTES = 64 * 1024
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_\-]+$")
 
@@ -56,6 +68,17 @@ class KeySpec:
     doc: str = ""
     # Lower bound of an acceptable measured rate, as a fraction of rate_hz.
     min_rate_fraction: float = 0.6
+    max_meta_bytes: int = META_MAX_BYTES  # the msgpack part of one message (see the module's docstring)
+
+    @cached_property
+    def max_array_bytes(self) -> int:
+        """The largest raw-array payload of one message on this key (0 for a type without arrays)."""
+        return M.max_array_bytes(M.schema(self.msg_type, self.version))
+
+    @property
+    def max_sample_bytes(self) -> int:
+        """The largest payload of one sample on this key, whichever half carries the msgpack part."""
+        return max(self.max_meta_bytes, self.max_array_bytes)
 
     @property
     def min_rate_hz(self) -> float:
@@ -141,6 +164,8 @@ TABLE: tuple[KeySpec, ...] = (
 LIVELINESS_SUFFIX = "alive/{node}/{gen}"
 
 BY_NAME: dict[str, KeySpec] = {s.name: s for s in TABLE}
+# The most a consumer that does not know the key (a tool reading any key) accepts: the largest key's bound.
+MAX_SAMPLE_BYTES = max(s.max_sample_bytes for s in TABLE)
 assert len(BY_NAME) == len(TABLE), "duplicate key names"
 assert len({s.suffix for s in TABLE}) == len(TABLE), "duplicate key suffixes"
 

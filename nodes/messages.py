@@ -25,6 +25,14 @@ import numpy as np
 
 NUM_CLASSES = 20  # None + the 19 Cityscapes classes
 
+# Wire layout of arrays (nodes.codec): each starts at a multiple of this in the payload.
+ARRAY_ALIGN = 64
+# The largest frame a camera of the system can send: the ZED's 2K mode, 2208 x 1242 (it runs at HD720, 1280 x
+# 720). Bounds the free dimensions of camera-sized arrays, and so the payload a consumer accepts on their keys.
+CAMERA_MAX_HW = (1242, 2208)
+# The monitoring images of a plan (nodes.inference publishes at most 128 x 256; room for larger configs).
+MONITOR_MAX_HW = (512, 1024)
+
 
 @dataclass(frozen=True)
 class Field:
@@ -40,11 +48,36 @@ class Field:
 
 @dataclass(frozen=True)
 class ArraySpec:
+    """One array of a message. On the wire its dtype is exactly ``wire_dtype`` (little-endian; the codec accepts
+    no other spelling or byte order) and each dimension is at most its entry of ``bounds``, so a consumer knows
+    the most bytes an array may take before it looks at one."""
+
     dtype: str
     shape: tuple[int | str, ...]  # ints are fixed, strings name a free dimension ("H", "W")
+    # Upper bound of every dimension, in the order of ``shape`` (a fixed dimension's bound is itself).
+    max_shape: tuple[int, ...]
     required: bool = True
     max_value: int | None = None
     doc: str = ""
+    wire_dtype: np.dtype = field(init=False, repr=False, compare=False)  # set from dtype
+
+    def __post_init__(self) -> None:
+        if len(self.max_shape) != len(self.shape) or any(
+                isinstance(d, int) and b != d for d, b in zip(self.shape, self.max_shape)):
+            raise ValueError(f"max_shape {self.max_shape} does not fit shape {self.shape}")
+        wire = np.dtype(self.dtype).newbyteorder("<")
+        if wire.hasobject or wire.itemsize == 0 or wire.fields is not None or wire.subdtype is not None:
+            raise ValueError(f"dtype {self.dtype!r} cannot travel as raw bytes")
+        object.__setattr__(self, "wire_dtype", wire)
+
+    @property
+    def max_nbytes(self) -> int:
+        return math.prod(self.max_shape) * self.wire_dtype.itemsize
+
+
+def max_array_bytes(s: "Schema") -> int:
+    """The largest raw-array payload a message of schema ``s`` may have: every array at its bounds, aligned."""
+    return sum(-(-a.max_nbytes // ARRAY_ALIGN) * ARRAY_ALIGN for a in s.arrays.values())
 
 
 @dataclass(frozen=True)
@@ -98,13 +131,13 @@ SCHEMAS: tuple[Schema, ...] = (
         "color_order": f("str", choices=("bgr", "rgb")),
         "depth_unit": f("str", choices=("m",)),
     }, {
-        "rgb": ArraySpec("uint8", ("H", "W", 3), doc="colour image, color_order channel order"),
-        "depth": ArraySpec("float32", ("H", "W"),
+        "rgb": ArraySpec("uint8", ("H", "W", 3), (*CAMERA_MAX_HW, 3), doc="colour image, color_order channel order"),
+        "depth": ArraySpec("float32", ("H", "W"), CAMERA_MAX_HW,
                            doc="metric depth along the optical axis; ZED codes: NaN = occluded/unknown, "
                                "+inf = beyond range, -inf = closer than the minimum range"),
     }, check=_check_rgbd, doc="one camera frame"),
     Schema("SegLabels", 1, {"camera_seq": f("int", lo=0)}, {
-        "labels": ArraySpec("uint8", ("H", "W"), max_value=NUM_CLASSES - 1,
+        "labels": ArraySpec("uint8", ("H", "W"), CAMERA_MAX_HW, max_value=NUM_CLASSES - 1,
                             doc="class id per pixel (0 = None, 1.. = Cityscapes order)"),
     }, doc="ground-truth segmentation of the camera frame with the same stamp_ns"),
     Schema("GnssFix", 1, {
@@ -158,8 +191,8 @@ SCHEMAS: tuple[Schema, ...] = (
         "compute_ms": f(lo=0.0),
         "model": f("str", doc="checkpoint or config name"),
     }, {
-        "seg": ArraySpec("uint8", ("H", "W"), required=False, max_value=NUM_CLASSES - 1),
-        "bev": ArraySpec("uint8", ("H", "W"), required=False, max_value=NUM_CLASSES - 1),
+        "seg": ArraySpec("uint8", ("H", "W"), MONITOR_MAX_HW, required=False, max_value=NUM_CLASSES - 1),
+        "bev": ArraySpec("uint8", ("H", "W"), MONITOR_MAX_HW, required=False, max_value=NUM_CLASSES - 1),
     }),
     Schema("DriveCommand", 1, {
         "steering": STEER, "throttle": THROTTLE,

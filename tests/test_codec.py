@@ -129,8 +129,12 @@ def test_wrong_array_size_shape_and_dtype():
     lab = {"labels": np.full((4, 6), 25, np.uint8)}
     assert "above the maximum 19" in _reason(*encode("SegLabels", {"camera_seq": 0}, lab, seq=0, stamp_ns=0,
                                                      source="x", gen=0, check=False))
-    assert "array 'labels' missing" in _reason(*encode("SegLabels", {"camera_seq": 0}, {"x": np.zeros(2, np.uint8)},
-                                                       seq=0, stamp_ns=0, source="x", gen=0, check=False))
+    assert "unknown array 'x'" in _reason(*encode("SegLabels", {"camera_seq": 0}, {"x": np.zeros(2, np.uint8)},
+                                                  seq=0, stamp_ns=0, source="x", gen=0, check=False))
+    meta = msgpack.unpackb(encode("SegLabels", {"camera_seq": 0}, lab, seq=0, stamp_ns=0, source="x", gen=0,
+                                  check=False)[1])
+    meta["arrays"] = []
+    assert "array 'labels' missing" in _reason(b"", msgpack.packb(meta))
 
 
 def test_attachment_without_array_table_and_table_without_attachment():
