@@ -376,7 +376,7 @@ def _decode(payload: Any, attachment: Any, expect: tuple[str, int] | None, key: 
     h = _header(meta)
     if expect is not None and (h["type"], h["ver"]) != tuple(expect):
         raise MessageError(f"wrong type: the key carries {expect[0]} v{expect[1]}, "
-                           f"this message is {_short(h['type'])} v{h['ver']}")
+                           f"this message is {h['type'][:60]} v{h['ver']}")
     try:
         schema = M.schema(h["type"], h["ver"])
     except KeyError as e:

@@ -110,14 +110,24 @@ class Encoded:
 
 
 class _RateLimitedLog:
-    """Logs a repeated complaint once, then at most every ``period_ns`` with the count of repeats."""
+    """Logs a repeated complaint once, then at most every ``period_ns`` with the count of repeats.
 
-    def __init__(self, period_ns: int = 5_000_000_000):
+    Complaints are told apart by ``what``, which may quote untrusted bytes (a rejection's reason): at most
+    ``max_kinds`` are remembered, and beyond that the rest share one entry, so forged messages with ever new
+    reasons cannot grow the table without bound nor flood the log."""
+
+    def __init__(self, period_ns: int = 5_000_000_000, max_kinds: int = 64):
         self.period_ns = period_ns
+        self.max_kinds = max_kinds
         self._last: dict[tuple, int] = {}
         self._repeats: dict[tuple, int] = defaultdict(int)
 
     def __call__(self, level: int, what: tuple, now_ns: int, msg: str) -> None:
+        if what not in self._last and len(self._last) >= self.max_kinds:
+            for k in [k for k, t in self._last.items() if now_ns - t >= self.period_ns and not self._repeats.get(k)]:
+                del self._last[k]
+            if len(self._last) >= self.max_kinds:
+                what = ("other", what[0])
         last = self._last.get(what)
         if last is not None and now_ns - last < self.period_ns:
             self._repeats[what] += 1
@@ -153,6 +163,8 @@ class CoreRunner:
         self._failing: dict[str, str] = {}
         self.start_ns = start_ns
         self.last_step_ns: int | None = None
+        self.last_new: dict[str, list[Message]] = {}  # what the latest step saw arrive, by input
+        self._stepped_latest: dict[str, Message] = {}  # ``latest`` as of the last step that succeeded
 
     # -- inputs ------------------------------------------------------------------------------------------------
     def input_key(self, name: str) -> str:
@@ -167,22 +179,44 @@ class CoreRunner:
         s = self.specs[name]
         mon = self.fresh[name]
         try:
-            msg = decode(payload, attachment, expect=(s.msg_type, s.version))
+            msg = decode(payload, attachment, key=s)
         except MessageError as e:
-            self.rejected[name] += 1
-            self.last_reject[name] = e.reason
-            mon.observe(recv_ns, False, error=e.reason)
-            self._log(logging.WARNING, ("reject", name, e.reason), recv_ns,
-                      f"{self.core.name}: rejected a message on {name}: {e.reason}")
+            self.reject(name, e.reason, recv_ns)
+            return None
+        except Exception as e:  # decode raises only MessageError; should a bug let anything else out, the
+            # message is still just rejected (and the bug logged), never the end of the process
+            log.exception("%s: decoding a message on %s failed", self.core.name, name)
+            self.reject(name, f"decoder failed ({type(e).__name__})", recv_ns)
             return None
         old_gen = mon.generation
-        if mon.observe(recv_ns, msg.valid, msg.gen):
+        if old_gen is not None and msg.gen != old_gen:
             log.info("%s: %s publisher generation changed %s -> %s (%s)", self.core.name, name, old_gen, msg.gen,
                      msg.source)
-            self.core.on_generation_change(name, old_gen, msg.gen)
+            try:
+                self.core.on_generation_change(name, old_gen, msg.gen)
+            except Exception as e:
+                log.exception("%s: on_generation_change(%s) failed", self.core.name, name)
+                self.reject(name, f"on_generation_change raised {type(e).__name__}", recv_ns)
+                return None
+        mon.observe(recv_ns, msg.valid, msg.gen)
         self.latest[name] = msg
         self.pending[name].append(msg)
         return msg
+
+    def reject(self, name: str, reason: str, recv_ns: int, arrival: bool = True) -> None:
+        """Counts and logs (rate-limited) one rejected message on ``name``, and makes the input invalid until a
+        good message arrives. Also for what the shell refuses before decoding (an oversized sample), and
+        (``arrival=False``) for an accepted message that a step then failed on."""
+        self.rejected[name] += 1
+        self.last_reject[name] = reason
+        mon = self.fresh[name]
+        if arrival:
+            mon.observe(recv_ns, False, error=reason)
+        else:  # a message already counted as an arrival when it was accepted
+            mon.rejected += 1
+            mon.valid, mon.invalid_reason = False, f"rejected: {reason}"
+        self._log(logging.WARNING, ("reject", name, reason), recv_ns,
+                  f"{self.core.name}: rejected a message on {name}: {reason}")
 
     def inject(self, name: str, msg: Message, recv_ns: int) -> None:
         """Delivers an already decoded message (lockstep without serialisation)."""
@@ -200,15 +234,37 @@ class CoreRunner:
                       now_ns + self.wall_offset_ns)
 
     def step(self, now_ns: int, wall_ns: int | None = None) -> list[Encoded]:
+        self.last_new = {}
         inp = self.inputs(now_ns)
         if wall_ns is not None:
             inp.wall_ns = wall_ns
         for v in self.pending.values():
             v.clear()
+        self.last_new = {n: v for n, v in inp.new.items() if v}
         self._log_freshness(inp, now_ns)
         outs = self.core.step(inp, now_ns) or []
         self.last_step_ns = now_ns
-        return [self.encode(o, inp.wall_ns) for o in outs]
+        encoded = [self.encode(o, inp.wall_ns) for o in outs]
+        self._stepped_latest = dict(self.latest)
+        return encoded
+
+    def reject_last_new(self, reason: str, recv_ns: int) -> int:
+        """After a step that raised: rejects the messages that step saw arrive (counted and logged as bad input,
+        the input invalid until a good one comes), and puts back, as the newest of each input, the message the
+        last successful step had. Returns how many were rejected; the shell then steps again without them."""
+        n = 0
+        for name, msgs in self.last_new.items():
+            for m in msgs:
+                if self.latest.get(name) is m:  # nothing newer has arrived since
+                    prev = self._stepped_latest.get(name)
+                    if prev is None:
+                        self.latest.pop(name, None)
+                    else:
+                        self.latest[name] = prev
+                self.reject(name, f"{reason} (seq {m.seq} from {m.source[:40]})", recv_ns, arrival=False)
+                n += 1
+        self.last_new = {}
+        return n
 
     def encode(self, o: Out, wall_ns: int) -> Encoded:
         if o.key not in self.core.outputs:

@@ -10,6 +10,11 @@ What the shell does, and nothing more:
   would stall every subscriber of the session);
 * runs the core on the main thread at its rate (or when a ``wake_on`` input arrives) and publishes what it
   returns with the key table's QoS;
+* keeps running whatever arrives: a sample larger than its key's limit is rejected before it is copied, a
+  message that does not decode is rejected (``CoreRunner.receive``), and a step that raises on the messages
+  that arrived for it rejects those messages and steps again without them. Only the node's own logic failing
+  (a step that raises without new messages, or again without them) ``MAX_STEP_ERRORS`` times in a row ends
+  the process, for the launcher to restart it;
 * stops cleanly on SIGINT/SIGTERM: undeclares, publishes a last ``stopping`` status, closes the session.
 
 ``node_main`` is the entry point every node and device module calls.
@@ -32,11 +37,12 @@ from typing import Callable
 from nodes import keys as K
 from nodes.bus import BusArgs, BusError, add_bus_args, init_logging, open_session, publisher_options
 from nodes.codec import encode
-from nodes.core import Core, CoreRunner, Encoded
+from nodes.core import Core, CoreRunner, Encoded, _RateLimitedLog
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
-# Consecutive exceptions from step() after which the process exits (non-zero) for the launcher to restart it.
+# Consecutive failures of the node's own logic after which the process exits (non-zero) for the launcher to
+# restart it. A step that fails on the messages it was given is not one of them (see NodeShell._step).
 MAX_STEP_ERRORS = 5
 
 
@@ -66,7 +72,9 @@ class NodeShell:
         self._hb_thread: threading.Thread | None = None
         self.loop_mono: int | None = None
         self.steps = 0
-        self.step_errors = 0
+        self.step_errors = 0  # consecutive failures of the node's own logic
+        self.step_rejected = 0  # messages rejected because a step raised on them
+        self._fail_log = _RateLimitedLog()
         self.overruns = 0
         self._snapshot: dict = {"inputs": {}, "counters": {}, "note": ""}
         self.state = "starting"
@@ -91,12 +99,22 @@ class NodeShell:
     def _callback(self, name: str) -> Callable:
         q, wake = self.queues[name], self.wake
 
+        spec = self.runner.specs[name]
+
         def on_sample(sample) -> None:
-            # Copy out and return at once: this runs on the session's receive thread.
+            # Copy out and return at once: this runs on the session's receive thread. An oversized sample is not
+            # copied: it goes to the main loop as a rejection.
             att = sample.attachment
             if len(q) == q.maxlen:
                 self.dropped[name] += 1
-            q.append((sample.payload.to_bytes(), None if att is None else att.to_bytes(), time.monotonic_ns()))
+            n_payload, n_att = len(sample.payload), 0 if att is None else len(att)
+            if n_payload > spec.max_sample_bytes or n_att > spec.max_meta_bytes:
+                q.append((None, None, time.monotonic_ns(),
+                          f"sample of {n_payload} + {n_att} bytes, more than the key's limit of "
+                          f"{spec.max_sample_bytes} + {spec.max_meta_bytes}"))
+            else:
+                q.append((sample.payload.to_bytes(), None if att is None else att.to_bytes(), time.monotonic_ns(),
+                          None))
             wake.set()
 
         return on_sample
@@ -116,8 +134,10 @@ class NodeShell:
             woke = False
             for n, q in self.queues.items():
                 while q:
-                    payload, att, recv = q.popleft()
-                    if self.runner.receive(n, payload, att, recv) is not None and n in core.wake_on:
+                    payload, att, recv, refused = q.popleft()
+                    if refused is not None:
+                        self.runner.reject(n, refused, recv)
+                    elif self.runner.receive(n, payload, att, recv) is not None and n in core.wake_on:
                         woke = True
             now = time.monotonic_ns()
             due = period is not None and now >= next_tick
@@ -134,21 +154,41 @@ class NodeShell:
         return 0
 
     def _step(self, now: int) -> bool:
+        """One step of the core. Returns False when the process should exit.
+
+        Which failures are whose: a step that raises after new messages arrived is retried at once without them.
+        If the retry succeeds, the messages were to blame: they are rejected like undecodable ones (counted under
+        ``rejected.<input>`` and ``step_rejected``, logged, the input invalid until a good message arrives) and
+        the node goes on. If the step raises with no new messages, or again without them, the node's own logic
+        failed: ``step_errors`` counts it, and ``MAX_STEP_ERRORS`` in a row end the process."""
         try:
             encoded = self.runner.step(now, time.time_ns())
-        except Exception:
-            self.step_errors += 1
-            log.error("%s: step failed (%d in a row):\n%s", self.name, self.step_errors, traceback.format_exc())
-            if self.step_errors >= MAX_STEP_ERRORS:
-                log.critical("%s: %d consecutive step failures; exiting for a restart", self.name, self.step_errors)
-                return False
-            return True
+        except Exception as e:
+            if not self.runner.last_new:
+                return self._own_failure()
+            reason = f"step raised {type(e).__name__}: {str(e)[:120]}"
+            self._fail_log(logging.ERROR, ("step", type(e).__name__), now,
+                           f"{self.name}: step failed on new input; rejecting it and stepping again without it:\n"
+                           f"{traceback.format_exc()}")
+            self.step_rejected += self.runner.reject_last_new(reason, now)
+            try:
+                encoded = self.runner.step(now, time.time_ns())
+            except Exception:
+                return self._own_failure()
         self.step_errors = 0
         self.steps += 1
         if self.state == "starting":
             self.state = "running"
         for e in encoded:
             self.put(e)
+        return True
+
+    def _own_failure(self) -> bool:
+        self.step_errors += 1
+        log.error("%s: step failed (%d in a row):\n%s", self.name, self.step_errors, traceback.format_exc())
+        if self.step_errors >= MAX_STEP_ERRORS:
+            log.critical("%s: %d consecutive step failures; exiting for a restart", self.name, self.step_errors)
+            return False
         return True
 
     def put(self, e: Encoded) -> None:
@@ -183,7 +223,8 @@ class NodeShell:
         st, loop_age = self.node_state(now)
         snap = self._snapshot
         counters = dict(snap["counters"])
-        counters.update(steps=self.steps, overruns=self.overruns, step_errors=self.step_errors)
+        counters.update(steps=self.steps, overruns=self.overruns, step_errors=self.step_errors,
+                        step_rejected=self.step_rejected)
         counters.update({f"dropped.{n}": v for n, v in self.dropped.items() if v})
         fields = {"node": self.name, "pid": os.getpid(), "host": socket.gethostname(), "state": state or st,
                   "uptime_s": (now - self.start_mono) / NS, "loop_age_s": loop_age,
