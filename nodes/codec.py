@@ -177,8 +177,8 @@ def _check_array(name: str, a: np.ndarray, s: M.ArraySpec) -> None:
     for i, (have, want, bound) in enumerate(zip(a.shape, s.shape, s.max_shape)):
         if isinstance(want, int) and have != want:
             raise MessageError(f"array {name!r}: dimension {i} is {have}, expected {want}")
-        if have > bound:
-            raise MessageError(f"array {name!r}: dimension {i} ({want}) is {have}, above its bound {bound}")
+        if not 1 <= have <= bound:
+            raise MessageError(f"array {name!r}: dimension {i} ({want}) is {have}, outside [1, {bound}]")
     if s.max_value is not None and a.size and int(a.max()) > s.max_value:
         raise MessageError(f"array {name!r}: value {int(a.max())} above the maximum {s.max_value}")
 
@@ -431,8 +431,8 @@ def _arrays(table: Any, payload: bytes | bytearray | memoryview, schema: M.Schem
         for d, (have, want, bound) in enumerate(zip(shape, spec.shape, spec.max_shape)):
             if isinstance(want, int) and have != want:
                 raise MessageError(f"array {name!r}: dimension {d} is {have}, expected {want}", t)
-            if not 0 <= have <= bound:
-                raise MessageError(f"array {name!r}: dimension {d} ({want}) is {have}, outside [0, {bound}]", t)
+            if not 1 <= have <= bound:  # an empty image is no image: no consumer has to handle one
+                raise MessageError(f"array {name!r}: dimension {d} ({want}) is {have}, outside [1, {bound}]", t)
         if type(offset) is not int or offset < 0 or offset % ALIGN:
             raise MessageError(f"array {name!r}: offset {_short(offset)} is not a non-negative multiple of {ALIGN}",
                                t)
@@ -441,15 +441,12 @@ def _arrays(table: Any, payload: bytes | bytearray | memoryview, schema: M.Schem
             raise MessageError(f"array {name!r}: payload too short (needs {nbytes} bytes at offset {offset}, "
                                f"payload has {n})", t)
         rows[name] = (wire, tuple(shape), offset, nbytes)
-    spans = sorted((off, off + nb, name) for name, (_, _, off, nb) in rows.items() if nb)
+    spans = sorted((off, off + nb, name) for name, (_, _, off, nb) in rows.items())
     for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
         if start < end:
             raise MessageError(f"arrays {a!r} and {b!r} overlap in the payload", t)
     buf = payload if isinstance(payload, bytes) else memoryview(payload)
     out = {}
     for name, (wire, shape, offset, nbytes) in rows.items():
-        if nbytes:
-            out[name] = np.frombuffer(buf, dtype=wire, count=nbytes // wire.itemsize, offset=offset).reshape(shape)
-        else:
-            out[name] = np.zeros(shape, dtype=wire)  # no bytes to view; also what np.frombuffer cannot do
+        out[name] = np.frombuffer(buf, dtype=wire, count=nbytes // wire.itemsize, offset=offset).reshape(shape)
     return out

@@ -54,7 +54,8 @@ class ArraySpec:
 
     dtype: str
     shape: tuple[int | str, ...]  # ints are fixed, strings name a free dimension ("H", "W")
-    # Upper bound of every dimension, in the order of ``shape`` (a fixed dimension's bound is itself).
+    # Upper bound of every dimension, in the order of ``shape`` (a fixed dimension's bound is itself); the lower
+    # bound of a free one is 1 (an empty image is no image).
     max_shape: tuple[int, ...]
     required: bool = True
     max_value: int | None = None

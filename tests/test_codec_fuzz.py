@@ -1,0 +1,219 @@
+"""The codec against forged bytes: every crafted array-table case on every key, and a property-based fuzz over the
+array table, the fields and the bytes of every message type. Decoding may only ever raise MessageError, and what
+it accepts is something the encoder would send.
+
+The default run fuzzes a few hundred cases per decoder; the slow run (``deploy/test.sh tests/test_codec_fuzz.py -m
+slow -s``) 10,000 per decoder and prints the cases and rejections of each."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import crafted
+from nodes import keys as K
+from nodes import messages as M
+from nodes.codec import MessageError, decode, encode
+
+TYPES = sorted({(s.type, s.version) for s in M.SCHEMAS})
+KEY_OF = {(s.msg_type, s.version): s for s in reversed(K.TABLE)}  # a key of each type, where one carries it
+ARRAY_NAMES = sorted({n for s in M.SCHEMAS for n in s.arrays})
+STATS: dict[str, Counter] = {}
+
+
+@pytest.mark.parametrize("case", sorted(crafted.CASES))
+def test_every_crafted_case_is_a_named_rejection_on_every_key(case):
+    for spec in K.TABLE:
+        payload, att = crafted.build(case, spec.msg_type, spec.version)
+        for kw in ({"key": spec}, {"expect": (spec.msg_type, spec.version)}, {}):
+            with pytest.raises(MessageError) as e:
+                decode(payload, att, **kw)
+            assert e.value.reason and len(str(e.value)) <= 400, (case, spec.name)
+
+
+def test_the_wrapped_shape_and_v0_dtype_are_named():
+    payload, att = crafted.build("shape_wraps_to_zero", "RGBD", 1)
+    with pytest.raises(MessageError, match=r"array 'rgb': dimension 0 \(H\) is 4294967296, outside \[1, 1242\]"):
+        decode(payload, att, key=K.spec("camera.rgbd"))
+    payload, att = crafted.build("dtype_V0", "LocalRoute", 1)
+    with pytest.raises(MessageError, match="array table has 1 rows, the schema 0 arrays"):
+        decode(payload, att, key=K.spec("route.local"))
+    payload, att = crafted.build("dtype_V0", "RGBD", 1)
+    with pytest.raises(MessageError, match=r"array 'rgb': dtype 'V0', expected uint8"):
+        decode(payload, att, key=K.spec("camera.rgbd"))
+
+
+def test_payload_as_bytearray_or_memoryview():
+    payload, att = crafted.valid("RGBD")
+    for p in (payload, bytearray(payload), memoryview(payload), memoryview(bytearray(payload))):
+        m = decode(p, att, key=K.spec("camera.rgbd"))
+        assert m["rgb"].shape == (4, 6, 3) and m["depth"].dtype == np.dtype("<f4")
+    assert not decode(payload, att)["rgb"].flags.writeable  # views of immutable bytes stay read-only
+    strided = memoryview(bytearray(payload) * 2)[::2]
+    with pytest.raises(MessageError, match="non-contiguous"):
+        decode(strided, att)
+    with pytest.raises(MessageError, match="is str, not bytes"):
+        decode("not bytes", att)
+
+
+def test_size_limits_come_from_the_key_table():
+    rgbd = K.spec("camera.rgbd")
+    assert rgbd.max_array_bytes == M.max_array_bytes(M.schema("RGBD"))
+    # a ZED 2K frame (the largest camera mode) fits; an HD720 one is 6.45 MB of it
+    assert rgbd.max_array_bytes >= 2208 * 1242 * (3 + 4) > 1280 * 720 * 7
+    assert K.spec("control.cmd").max_array_bytes == 0
+    big = bytes(K.META_MAX_BYTES + 1)
+    with pytest.raises(MessageError, match="more than the key's limit of 65536"):
+        decode(big, key=K.spec("control.cmd"))
+    payload, att = crafted.valid("RGBD")
+    narrow = K.KeySpec("x", "x", "RGBD", 1, 10.0, 1.0, False, max_meta_bytes=len(att) - 1)
+    with pytest.raises(MessageError, match="the attachment has"):
+        decode(payload, att, key=narrow)
+
+
+def test_accepted_arrays_keep_to_the_schema_bounds_when_encoding():
+    f, _ = M.example("SegLabels")
+    with pytest.raises(MessageError, match=r"dimension 1 \(W\) is 2209, outside \[1, 2208\]"):
+        encode("SegLabels", f, {"labels": np.zeros((2, 2209), np.uint8)}, seq=0, stamp_ns=0, source="x", gen=0)
+    with pytest.raises(MessageError, match="does not fit in 64 bits"):
+        encode("DriveCommand", dict(M.example("DriveCommand")[0], plan_seq=2**63), seq=0, stamp_ns=0, source="x",
+               gen=0)
+
+
+# -- the fuzz ------------------------------------------------------------------------------------------------------
+SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(), st.text(max_size=12),
+                    st.binary(max_size=12))
+VALUES = st.recursive(SCALARS, lambda inner: st.one_of(
+    st.lists(inner, max_size=4),
+    st.dictionaries(st.one_of(st.text(max_size=8), st.integers(0, 3)), inner, max_size=4)), max_leaves=10)
+DIMS = st.one_of(st.integers(-2, 9), st.booleans(), st.floats(), st.none(), st.text(max_size=2),
+                 st.sampled_from([0, 3, 720, 1242, 1243, 2208, 2209, 2**31, 2**32, 2**63 - 1, 2**64 - 1]))
+DTYPES = st.one_of(st.sampled_from(["|u1", "<f4", ">f4", "=f4", "<u1", "uint8", "float32", "V0", "O", "V8", "|b1",
+                                    "<f8", "<U2", "S3", "(2,)u1", "u1,u1", "<M8[ns]", "(1000000000000,)u1"]),
+                   st.text(max_size=5), st.integers(), st.none())
+OFFSETS = st.one_of(st.integers(-128, 640), st.sampled_from([0, 64, 128, 2**62, 2**64 - 1, -2**63]), st.floats(),
+                    st.none(), st.text(max_size=2))
+NAMES = st.one_of(st.sampled_from(ARRAY_NAMES), st.text(max_size=5), st.integers())
+ROWS = st.one_of(st.tuples(NAMES, DTYPES, st.one_of(st.lists(DIMS, max_size=4), DIMS), OFFSETS).map(list),
+                 st.lists(SCALARS, max_size=5), SCALARS)
+
+
+def _forge_table(data, payload: bytes, meta: dict) -> tuple[bytes, bytes]:
+    if data.draw(st.integers(0, 9)):
+        meta["arrays"] = data.draw(st.lists(ROWS, max_size=3))
+    else:
+        meta["arrays"] = data.draw(VALUES)
+    payload = data.draw(st.one_of(st.just(payload), st.binary(max_size=640), st.integers(0, 4096).map(bytes)))
+    return payload, msgpack.packb(meta, use_bin_type=True)
+
+
+def _forge_meta(data, schema: M.Schema, meta: dict) -> dict:
+    for _ in range(data.draw(st.integers(1, 3))):
+        where = data.draw(st.sampled_from(["fields", "fields", "header", "top", "drop"]))
+        if where in ("fields", "drop") and not isinstance(meta.get("fields"), dict) or \
+                where == "header" and not isinstance(meta.get("header"), dict):
+            where = "top"  # an earlier change replaced the map
+        if where == "fields":
+            meta["fields"][data.draw(st.one_of(st.sampled_from(sorted(schema.fields)), st.text(max_size=6)))] = \
+                data.draw(VALUES)
+        elif where == "header":
+            meta["header"][data.draw(st.sampled_from(["type", "ver", "seq", "stamp_ns", "source", "gen", "x"]))] = \
+                data.draw(VALUES)
+        elif where == "top":
+            meta[data.draw(st.sampled_from(["header", "valid", "fields", "arrays"]))] = data.draw(VALUES)
+        elif meta["fields"]:
+            del meta["fields"][data.draw(st.sampled_from(sorted(meta["fields"])))]
+    return meta
+
+
+def _flip(data, b: bytes) -> bytes:
+    b = bytearray(b)
+    for _ in range(data.draw(st.integers(1, 4))):
+        op = data.draw(st.sampled_from(["set", "cut", "add"]))
+        i = data.draw(st.integers(0, max(0, len(b) - 1)))
+        if op == "set" and b:
+            b[i] = data.draw(st.integers(0, 255))
+        elif op == "cut":
+            del b[i:]
+        else:
+            b[i:i] = data.draw(st.binary(min_size=1, max_size=9))
+    return bytes(b)
+
+
+def _forged(data, msg_type: str, version: int) -> tuple[bytes, bytes | None]:
+    schema = M.schema(msg_type, version)
+    payload, att = crafted.valid(msg_type, version)
+    meta = msgpack.unpackb(att if att is not None else payload)
+    how = data.draw(st.sampled_from(["table", "meta", "bytes", "meta+table"]))
+    if how == "table":
+        return _forge_table(data, payload if att is not None else b"", meta)
+    if how == "meta+table":
+        return _forge_table(data, payload if att is not None else b"", _forge_meta(data, schema, meta))
+    if how == "meta":
+        packed = msgpack.packb(_forge_meta(data, schema, meta), use_bin_type=True)
+        return (payload, packed) if att is not None else (packed, None)
+    if att is not None and data.draw(st.booleans()):
+        return payload, _flip(data, att)
+    return _flip(data, payload), att
+
+
+def _check_accepted(m, msg_type: str, version: int) -> None:
+    schema = M.schema(msg_type, version)
+    for name, a in m.arrays.items():
+        spec = schema.arrays[name]
+        assert a.dtype == spec.wire_dtype and a.ndim == len(spec.shape)
+        assert all(1 <= d <= b for d, b in zip(a.shape, spec.max_shape))
+    # what the decoder accepts, the encoder would have sent
+    encode(m.type, m.fields, m.arrays, seq=m.seq, stamp_ns=m.stamp_ns, source=m.source, gen=m.gen, valid=m.valid,
+           version=m.version)
+
+
+def _fuzz(msg_type: str, version: int, n: int) -> None:
+    key = KEY_OF.get((msg_type, version))
+    stats = STATS.setdefault(f"{msg_type} v{version}", Counter())
+
+    @settings(max_examples=n, deadline=None, derandomize=True, database=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+    @given(st.data())
+    def run(data):
+        payload, att = _forged(data, msg_type, version)
+        wrap = data.draw(st.sampled_from([bytes, bytearray, memoryview]))
+        stats["cases"] += 1
+        outcomes = []
+        for kw in ({"key": key} if key is not None else {"expect": (msg_type, version)}, {}):
+            try:
+                m = decode(wrap(payload), att, **kw)
+            except MessageError as e:
+                assert e.reason
+                outcomes.append(False)
+            else:
+                _check_accepted(m, msg_type, version)
+                outcomes.append(True)
+        stats["rejected"] += not outcomes[0]
+
+    run()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report():
+    yield
+    if STATS:
+        print("\ncodec fuzz: decoder, cases, rejected")
+        for name, c in sorted(STATS.items()):
+            print(f"  {name:18s} {c['cases']:7d} {c['rejected']:7d}")
+
+
+@pytest.mark.parametrize("msg_type, version", TYPES, ids=[f"{t}v{v}" for t, v in TYPES])
+def test_fuzz_decoder(msg_type, version):
+    _fuzz(msg_type, version, 200)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("msg_type, version", TYPES, ids=[f"{t}v{v}" for t, v in TYPES])
+def test_fuzz_decoder_10k(msg_type, version):
+    _fuzz(msg_type, version, 10_000)
