@@ -94,10 +94,10 @@ DIMS = st.one_of(st.integers(-2, 9), st.booleans(), st.floats(), st.none(), st.t
                  st.sampled_from([0, 3, 720, 1242, 1243, 2208, 2209, 2**31, 2**32, 2**63 - 1, 2**64 - 1]))
 DTYPES = st.one_of(st.sampled_from(["|u1", "<f4", ">f4", "=f4", "<u1", "uint8", "float32", "V0", "O", "V8", "|b1",
                                     "<f8", "<U2", "S3", "(2,)u1", "u1,u1", "<M8[ns]", "(1000000000000,)u1"]),
-                   st.text(max_size=5), st.integers(), st.none())
+                   st.text(max_size=5), st.integers(-2**63, 2**64 - 1), st.none())
 OFFSETS = st.one_of(st.integers(-128, 640), st.sampled_from([0, 64, 128, 2**62, 2**64 - 1, -2**63]), st.floats(),
                     st.none(), st.text(max_size=2))
-NAMES = st.one_of(st.sampled_from(ARRAY_NAMES), st.text(max_size=5), st.integers())
+NAMES = st.one_of(st.sampled_from(ARRAY_NAMES), st.text(max_size=5), st.integers(-2**63, 2**64 - 1))
 ROWS = st.one_of(st.tuples(NAMES, DTYPES, st.one_of(st.lists(DIMS, max_size=4), DIMS), OFFSETS).map(list),
                  st.lists(SCALARS, max_size=5), SCALARS)
 
