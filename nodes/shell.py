@@ -131,14 +131,7 @@ class NodeShell:
             if timeout > 0:
                 self.wake.wait(timeout)
             self.wake.clear()
-            woke = False
-            for n, q in self.queues.items():
-                while q:
-                    payload, att, recv, refused = q.popleft()
-                    if refused is not None:
-                        self.runner.reject(n, refused, recv)
-                    elif self.runner.receive(n, payload, att, recv) is not None and n in core.wake_on:
-                        woke = True
+            woke = self._drain()
             now = time.monotonic_ns()
             due = period is not None and now >= next_tick
             if due or woke:
@@ -152,6 +145,18 @@ class NodeShell:
             self.loop_mono = now
             self._snapshot = self.runner.status_fields(now)
         return 0
+
+    def _drain(self) -> bool:
+        """Hands what the callbacks queued to the runner; True when a ``wake_on`` input brought a good message."""
+        woke = False
+        for n, q in self.queues.items():
+            while q:
+                payload, att, recv, refused = q.popleft()
+                if refused is not None:
+                    self.runner.reject(n, refused, recv)
+                elif self.runner.receive(n, payload, att, recv) is not None and n in self.core.wake_on:
+                    woke = True
+        return woke
 
     def _step(self, now: int) -> bool:
         """One step of the core. Returns False when the process should exit.
