@@ -53,7 +53,7 @@ def run_nodes(args: argparse.Namespace) -> int:
 
     def on_status(sample):
         try:
-            m = decode(sample.payload.to_bytes())
+            m = decode(sample.payload.to_bytes(), key=K.spec("node.status"))
         except MessageError:
             return
         veh = str(sample.key_expr).split("/")[len(args.prefix.split("/"))]
@@ -73,7 +73,9 @@ def run_nodes(args: argparse.Namespace) -> int:
             st = statuses.get((veh, node))
             failing = []
             if st and st.get("gen") == gen:
-                failing = [f"{n}: {i.get('reason')}" for n, i in st["inputs"].items() if not i.get("ok")]
+                # "inputs" is a map of maps by convention only: a forged heartbeat may hold anything there
+                failing = [f"{n}: {i.get('reason') if isinstance(i, dict) else i!r}"[:200]
+                           for n, i in st["inputs"].items() if not (isinstance(i, dict) and i.get("ok"))]
                 rows.append({"vehicle": veh, "node": node, "gen": gen, "state": st["state"], "pid": st["pid"],
                              "uptime_s": round(st["uptime_s"], 1), "loop_age_s": round(st["loop_age_s"], 3),
                              "inputs_not_ok": failing, "note": st.get("note", "")})
@@ -159,8 +161,7 @@ def run_hz(args: argparse.Namespace) -> int:
         if args.check:
             spec = K.match(key, "*")
             try:
-                decode(payload, None if att is None else att.to_bytes(),
-                       expect=None if spec is None else (spec.msg_type, spec.version))
+                decode(payload, None if att is None else att.to_bytes(), key=spec)
             except MessageError as e:
                 with lock:
                     meter.rejected[key] += 1
@@ -209,8 +210,7 @@ def run_echo(args: argparse.Namespace) -> int:
         spec = K.match(key, "*")
         att = sample.attachment
         try:
-            m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes(),
-                       expect=None if spec is None else (spec.msg_type, spec.version))
+            m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes(), key=spec)
             body = m.summary()
             if fields is not None:
                 body = {"header": body["header"], **{k: v for k, v in body.items() if k in fields}}

@@ -66,14 +66,20 @@ class SeqTracker:
     def __init__(self) -> None:
         self.last: dict[str, dict[tuple[str, int], int]] = {}
 
+    # Publishers remembered per key: headers are untrusted, and forged ones with ever new sources or generations
+    # must not grow the table without bound (the oldest is forgotten first).
+    MAX_PUBLISHERS = 64
+
     def observe(self, key: str, source: Any, gen: Any, seq: Any, st: KeyStats) -> None:
         if not isinstance(seq, int):
             return
         per = self.last.setdefault(key, {})
-        pub = (str(source), gen if isinstance(gen, int) else -1)
+        pub = (str(source)[:256] if isinstance(source, str) else "?", gen if isinstance(gen, int) else -1)
         prev = per.get(pub)
         if prev is None:
             st.generations += 1
+            if len(per) >= self.MAX_PUBLISHERS:
+                del per[next(iter(per))]
         elif seq > prev + 1:
             st.seq_gaps += seq - prev - 1
         elif seq <= prev:
