@@ -261,12 +261,11 @@ def encode(msg_type: str, fields: dict[str, Any], arrays: dict[str, np.ndarray] 
 # has been checked with Python integers against the schema: sizes against the key's limits, dtypes against the
 # schema's exact wire dtype, shapes against the schema's dimensions and bounds, offsets against the payload.
 
-# Nesting of maps and lists in the msgpack part. The deepest in use is 4 (meta > fields > inputs > name > status);
+# Nesting of maps and lists inside "fields". The deepest in use is 3 (a heartbeat's inputs > name > status);
 # msgpack's own limit (1024) is far above what a consumer's recursion (json.dumps, repr) should meet.
-MAX_DEPTH = 16
+MAX_DEPTH = 8
 # Strings in the header end up in logs and heartbeats.
 MAX_HEADER_STR = 256
-_LEAVES = (type(None), bool, int, float, str, bytes)
 # Readable names of the wire dtype strings, for rejection reasons (an untrusted string is never given to np.dtype).
 _DTYPE_NAMES = {np.dtype(t).newbyteorder("<").str: t for t in (
     "bool", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64", "float16", "float32",
@@ -275,7 +274,10 @@ _DTYPE_NAMES = {np.dtype(t).newbyteorder("<").str: t for t in (
 
 def _short(v: Any, n: int = 60) -> str:
     """``repr`` of an untrusted value, cut short: a forged message must not fill the log."""
-    r = repr(v)
+    try:
+        r = repr(v)
+    except RecursionError:  # a list nested ~1000 deep, which msgpack allows
+        return f"<{type(v).__name__} nested too deeply to show>"
     return r if len(r) <= n else r[: n - 3] + "..."
 
 
@@ -303,27 +305,24 @@ def _unpack(b: bytes | bytearray | memoryview, where: str, limit: int) -> Any:
         raise MessageError(f"malformed msgpack in the {where}: {_short(str(e), 120)}") from None
 
 
-def _check_tree(meta: Any) -> None:
-    """Walks the decoded msgpack part once (no recursion): nesting depth, string map keys, plain leaves."""
-    stack = [(meta, 1)]
+def _check_fields_tree(fields: dict) -> None:
+    """Walks the maps and lists inside ``fields`` once (no recursion): nesting depth and string map keys (msgpack
+    also allows bytes keys, which JSON, and so every tool that prints a message, cannot take). Leaves need no
+    check: msgpack yields only None, bool, int, float, str and bytes once ext types are refused. The rest of the
+    msgpack part is read by name and checked where it is read."""
+    stack = [(fields, 1)]
     while stack:
         node, depth = stack.pop()
         if depth > MAX_DEPTH:
-            raise MessageError(f"maps and lists nested deeper than {MAX_DEPTH}")
+            raise MessageError(f"maps and lists in the fields nested deeper than {MAX_DEPTH}")
         if type(node) is dict:
             for k, v in node.items():
                 if type(k) is not str:
-                    raise MessageError(f"map key {_short(k)} is not a string")
+                    raise MessageError(f"map key {_short(k)} in the fields is not a string")
                 if type(v) is dict or type(v) is list:
                     stack.append((v, depth + 1))
-                elif type(v) not in _LEAVES:
-                    raise MessageError(f"value of {_short(k)} has the unsupported type {type(v).__name__}")
-        elif type(node) is list:
-            for v in node:
-                if type(v) is dict or type(v) is list:
-                    stack.append((v, depth + 1))
-                elif type(v) not in _LEAVES:
-                    raise MessageError(f"a list holds the unsupported type {type(v).__name__}")
+        else:
+            stack.extend((v, depth + 1) for v in node if type(v) is dict or type(v) is list)
 
 
 def _header(meta: Any) -> dict[str, Any]:
@@ -372,7 +371,6 @@ def _decode(payload: Any, attachment: Any, expect: tuple[str, int] | None, key: 
         meta = _unpack(attachment, "attachment", max_meta)
     else:
         meta = _unpack(payload, "payload", max_meta)
-    _check_tree(meta)
     h = _header(meta)
     if expect is not None and (h["type"], h["ver"]) != tuple(expect):
         raise MessageError(f"wrong type: the key carries {expect[0]} v{expect[1]}, "
@@ -387,6 +385,10 @@ def _decode(payload: Any, attachment: Any, expect: tuple[str, int] | None, key: 
     fields = meta.get("fields")
     if not isinstance(fields, dict):
         raise MessageError("'fields' missing or not a map", schema.type)
+    try:
+        _check_fields_tree(fields)
+    except MessageError as e:
+        raise MessageError(e.reason, schema.type) from None
     arrays: dict[str, np.ndarray] = {}
     if attachment is not None:
         limit = key.max_array_bytes if key is not None else M.max_array_bytes(schema)

@@ -126,7 +126,7 @@ def _forge_meta(data, schema: M.Schema, meta: dict) -> dict:
         elif where == "top":
             meta[data.draw(st.sampled_from(["header", "valid", "fields", "arrays"]))] = data.draw(VALUES)
         elif meta["fields"]:
-            del meta["fields"][data.draw(st.sampled_from(sorted(meta["fields"])))]
+            del meta["fields"][data.draw(st.sampled_from(list(meta["fields"])))]
     return meta
 
 
