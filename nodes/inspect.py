@@ -74,7 +74,7 @@ def run_nodes(args: argparse.Namespace) -> int:
             failing = []
             if st and st.get("gen") == gen:
                 # "inputs" is a map of maps by convention only: a forged heartbeat may hold anything there
-                failing = [f"{n}: {i.get('reason') if isinstance(i, dict) else i!r}"[:200]
+                failing = [f"{n}: {i.get('reason') if isinstance(i, dict) else repr(i)}"[:200]
                            for n, i in st["inputs"].items() if not (isinstance(i, dict) and i.get("ok"))]
                 rows.append({"vehicle": veh, "node": node, "gen": gen, "state": st["state"], "pid": st["pid"],
                              "uptime_s": round(st["uptime_s"], 1), "loop_age_s": round(st["loop_age_s"], 3),

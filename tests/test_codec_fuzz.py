@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 import crafted
 from nodes import keys as K
 from nodes import messages as M
-from nodes.codec import MessageError, decode, encode
+from nodes.codec import HEADER_KEYS, MessageError, decode, encode
 
 TYPES = sorted({(s.type, s.version) for s in M.SCHEMAS})
 KEY_OF = {(s.msg_type, s.version): s for s in reversed(K.TABLE)}  # a key of each type, where one carries it
@@ -85,80 +85,99 @@ def test_accepted_arrays_keep_to_the_schema_bounds_when_encoding():
 
 
 # -- the fuzz ------------------------------------------------------------------------------------------------------
-SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(), st.text(max_size=12),
-                    st.binary(max_size=12))
-VALUES = st.recursive(SCALARS, lambda inner: st.one_of(
-    st.lists(inner, max_size=4),
-    st.dictionaries(st.one_of(st.text(max_size=8), st.integers(0, 3)), inner, max_size=4)), max_leaves=10)
+# Each case is one draw of a strategy built per message type (few, flat strategies: the fuzz runs 10,000 cases per
+# decoder on a shared machine). Depth and size bombs are crafted cases above; the fuzz is after the combinations.
+INTS = st.integers(-2**63, 2**64 - 1)  # what msgpack can carry
+SCALARS = st.one_of(st.none(), st.booleans(), INTS, st.floats(), st.text(max_size=8), st.binary(max_size=8))
+VALUES = st.one_of(SCALARS, st.lists(SCALARS, max_size=3),
+                   st.dictionaries(st.one_of(st.text(max_size=4), st.integers(0, 3)), SCALARS, max_size=3),
+                   st.lists(st.lists(SCALARS, max_size=2), max_size=2))
 DIMS = st.one_of(st.integers(-2, 9), st.booleans(), st.floats(), st.none(), st.text(max_size=2),
                  st.sampled_from([0, 3, 720, 1242, 1243, 2208, 2209, 2**31, 2**32, 2**63 - 1, 2**64 - 1]))
 DTYPES = st.one_of(st.sampled_from(["|u1", "<f4", ">f4", "=f4", "<u1", "uint8", "float32", "V0", "O", "V8", "|b1",
                                     "<f8", "<U2", "S3", "(2,)u1", "u1,u1", "<M8[ns]", "(1000000000000,)u1"]),
-                   st.text(max_size=5), st.integers(-2**63, 2**64 - 1), st.none())
+                   st.text(max_size=5), INTS, st.none())
 OFFSETS = st.one_of(st.integers(-128, 640), st.sampled_from([0, 64, 128, 2**62, 2**64 - 1, -2**63]), st.floats(),
                     st.none(), st.text(max_size=2))
-NAMES = st.one_of(st.sampled_from(ARRAY_NAMES), st.text(max_size=5), st.integers(-2**63, 2**64 - 1))
+NAMES = st.one_of(st.sampled_from(ARRAY_NAMES), st.text(max_size=5), INTS)
 ROWS = st.one_of(st.tuples(NAMES, DTYPES, st.one_of(st.lists(DIMS, max_size=4), DIMS), OFFSETS).map(list),
                  st.lists(SCALARS, max_size=5), SCALARS)
+TABLES = st.one_of(st.lists(ROWS, max_size=3), VALUES)
+PAYLOADS = st.one_of(st.none(), st.binary(max_size=640), st.integers(0, 4096))  # None: the valid payload
+WRAPS = st.sampled_from([bytes, bytearray, memoryview])
 
 
-def _forge_table(data, payload: bytes, meta: dict) -> tuple[bytes, bytes]:
-    if data.draw(st.integers(0, 9)):
-        meta["arrays"] = data.draw(st.lists(ROWS, max_size=3))
-    else:
-        meta["arrays"] = data.draw(VALUES)
-    payload = data.draw(st.one_of(st.just(payload), st.binary(max_size=640), st.integers(0, 4096).map(bytes)))
-    return payload, msgpack.packb(meta, use_bin_type=True)
+def _edits(schema: M.Schema):
+    """Changes to the msgpack part: (where, name, value)."""
+    return st.lists(st.tuples(
+        st.sampled_from(["fields", "fields", "header", "top", "drop"]),
+        st.one_of(st.sampled_from(sorted(schema.fields) + [*HEADER_KEYS, "valid", "arrays"]), st.text(max_size=6)),
+        VALUES), min_size=1, max_size=3)
 
 
-def _forge_meta(data, schema: M.Schema, meta: dict) -> dict:
-    for _ in range(data.draw(st.integers(1, 3))):
-        where = data.draw(st.sampled_from(["fields", "fields", "header", "top", "drop"]))
+FLIPS = st.lists(st.tuples(st.sampled_from(["set", "cut", "add"]), st.floats(0, 1), st.binary(min_size=1, max_size=9)),
+                 min_size=1, max_size=4)
+
+
+def _apply_edits(meta: dict, edits) -> dict:
+    for where, name, value in edits:
         if where in ("fields", "drop") and not isinstance(meta.get("fields"), dict) or \
                 where == "header" and not isinstance(meta.get("header"), dict):
             where = "top"  # an earlier change replaced the map
         if where == "fields":
-            meta["fields"][data.draw(st.one_of(st.sampled_from(sorted(schema.fields)), st.text(max_size=6)))] = \
-                data.draw(VALUES)
+            meta["fields"][name] = value
         elif where == "header":
-            meta["header"][data.draw(st.sampled_from(["type", "ver", "seq", "stamp_ns", "source", "gen", "x"]))] = \
-                data.draw(VALUES)
+            meta["header"][name] = value
         elif where == "top":
-            meta[data.draw(st.sampled_from(["header", "valid", "fields", "arrays"]))] = data.draw(VALUES)
-        elif meta["fields"]:
-            del meta["fields"][data.draw(st.sampled_from(list(meta["fields"])))]
+            meta[name] = value
+        else:
+            meta["fields"].pop(name, None)
     return meta
 
 
-def _flip(data, b: bytes) -> bytes:
+def _flip(b: bytes, flips) -> bytes:
     b = bytearray(b)
-    for _ in range(data.draw(st.integers(1, 4))):
-        op = data.draw(st.sampled_from(["set", "cut", "add"]))
-        i = data.draw(st.integers(0, max(0, len(b) - 1)))
+    for op, where, blob in flips:
+        i = int(where * max(0, len(b) - 1))
         if op == "set" and b:
-            b[i] = data.draw(st.integers(0, 255))
+            b[i] = blob[0]
         elif op == "cut":
             del b[i:]
         else:
-            b[i:i] = data.draw(st.binary(min_size=1, max_size=9))
+            b[i:i] = blob
     return bytes(b)
 
 
-def _forged(data, msg_type: str, version: int) -> tuple[bytes, bytes | None]:
+def _cases(msg_type: str, version: int):
+    """A strategy of forged (payload, attachment) of one message type."""
     schema = M.schema(msg_type, version)
     payload, att = crafted.valid(msg_type, version)
-    meta = msgpack.unpackb(att if att is not None else payload)
-    how = data.draw(st.sampled_from(["table", "meta", "bytes", "meta+table"]))
-    if how == "table":
-        return _forge_table(data, payload if att is not None else b"", meta)
-    if how == "meta+table":
-        return _forge_table(data, payload if att is not None else b"", _forge_meta(data, schema, meta))
-    if how == "meta":
-        packed = msgpack.packb(_forge_meta(data, schema, meta), use_bin_type=True)
-        return (payload, packed) if att is not None else (packed, None)
-    if att is not None and data.draw(st.booleans()):
-        return payload, _flip(data, att)
-    return _flip(data, payload), att
+    packed = att if att is not None else payload
+    raw = payload if att is not None else b""
+
+    def meta():
+        return msgpack.unpackb(packed)
+
+    def table(t, p, edits=()):
+        m = _apply_edits(meta(), edits)
+        m["arrays"] = t
+        body = raw if p is None else (bytes(p) if isinstance(p, int) else p)
+        return body, msgpack.packb(m, use_bin_type=True)
+
+    def fields(edits):
+        m = msgpack.packb(_apply_edits(meta(), edits), use_bin_type=True)
+        return (payload, m) if att is not None else (m, None)
+
+    def flipped(which, flips):
+        if att is not None and which:
+            return payload, _flip(att, flips)
+        return _flip(payload, flips), att
+
+    return st.one_of(
+        st.builds(table, TABLES, PAYLOADS),
+        st.builds(table, TABLES, PAYLOADS, _edits(schema)),
+        st.builds(fields, _edits(schema)),
+        st.builds(flipped, st.booleans(), FLIPS))
 
 
 def _check_accepted(m, msg_type: str, version: int) -> None:
@@ -174,26 +193,23 @@ def _check_accepted(m, msg_type: str, version: int) -> None:
 
 def _fuzz(msg_type: str, version: int, n: int) -> None:
     key = KEY_OF.get((msg_type, version))
+    kw = {"key": key} if key is not None else {"expect": (msg_type, version)}
     stats = STATS.setdefault(f"{msg_type} v{version}", Counter())
 
     @settings(max_examples=n, deadline=None, derandomize=True, database=None,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
-    @given(st.data())
-    def run(data):
-        payload, att = _forged(data, msg_type, version)
-        wrap = data.draw(st.sampled_from([bytes, bytearray, memoryview]))
+    @given(_cases(msg_type, version), WRAPS)
+    def run(case, wrap):
+        payload, att = case
         stats["cases"] += 1
-        outcomes = []
-        for kw in ({"key": key} if key is not None else {"expect": (msg_type, version)}, {}):
+        for i, how in enumerate((kw, {})):  # as a node decodes (the key's type and limits), and as a tool does
             try:
-                m = decode(wrap(payload), att, **kw)
+                m = decode(wrap(payload), att, **how)
             except MessageError as e:
                 assert e.reason
-                outcomes.append(False)
+                stats["rejected"] += i == 0
             else:
                 _check_accepted(m, msg_type, version)
-                outcomes.append(True)
-        stats["rejected"] += not outcomes[0]
 
     run()
 
