@@ -212,6 +212,7 @@ def _fuzz(msg_type: str, version: int, n: int) -> None:
                 _check_accepted(m, msg_type, version)
 
     run()
+    print(f"\ncodec fuzz {msg_type} v{version}: {stats['cases']} cases, {stats['rejected']} rejected", flush=True)
 
 
 @pytest.fixture(scope="module", autouse=True)
