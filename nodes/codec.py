@@ -16,8 +16,8 @@ Decoding validates everything against the schema in ``nodes.messages``; a bad me
 whose text names what is wrong, and nothing else: the bytes come from the network (see "decoding untrusted bytes"
 below for what is checked before anything is allocated). An array's dtype on the wire is the schema's, exactly as
 ``numpy.dtype.str`` spells it little-endian (``"|u1"``, ``"<f4"``); its offset is a multiple of 64, its
-dimensions within the schema's bounds, and arrays do not overlap. Fields unknown to the schema are kept (fields are only ever added; a breaking
-change bumps the version, and a version mismatch is rejected).
+dimensions within the schema's bounds, and arrays do not overlap. Fields unknown to the schema are kept (fields
+are only ever added; a breaking change bumps the version, and a version mismatch is rejected).
 """
 
 from __future__ import annotations
