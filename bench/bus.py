@@ -107,7 +107,8 @@ def p99(v: list[float]) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     ap.add_argument("--role", default="bench", choices=("bench", "pub"))
     ap.add_argument("--endpoint")
     ap.add_argument("--kind", default="small")

@@ -173,7 +173,8 @@ def frame_deviation(eager, fast, frames: list[NetworkInputs]) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--configs", default="paper,lite", help="comma-separated presets (default paper,lite)")
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per backend and config (default 30)")
     parser.add_argument("--observations", type=int, default=4, help="distinct synthetic observations (default 4)")

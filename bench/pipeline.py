@@ -51,7 +51,8 @@ def med(v):
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     ap.add_argument("--seconds", type=float, default=40.0, help="measuring time after the first plan (default 40)")
     ap.add_argument("--backend", default="fast")
     ap.add_argument("--checkpoint", default="", help="default: the shipped one, else an untrained lite model")

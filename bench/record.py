@@ -109,7 +109,7 @@ class Proc:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=1.0)
     ap.add_argument("--level", type=int, default=1, help="zstd level of the recorder (default 1)")
     ap.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"))

@@ -46,7 +46,7 @@ def median_ms(ts: list[float]) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n\n")[0])
     ap.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
     ap.add_argument("--condition", default="noon", choices=("noon", "evening"))
     ap.add_argument("--route", default=None, help="route to drive along (default: the first)")

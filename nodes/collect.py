@@ -372,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="deepipc collect", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="deepipc collect", description=__doc__.split("\n")[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 

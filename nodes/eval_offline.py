@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="deepipc eval-offline", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="deepipc eval-offline", description=__doc__.split("\n")[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 

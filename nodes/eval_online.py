@@ -265,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="deepipc eval-online", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="deepipc eval-online", description=__doc__.split("\n")[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 

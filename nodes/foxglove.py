@@ -417,7 +417,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="deepipc export-foxglove", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="deepipc export-foxglove", description=__doc__.split("\n\n")[0], allow_abbrev=False)
     add_arguments(p)
     return run(p.parse_args(argv))
 

@@ -304,7 +304,8 @@ def update(cfg: ProcessConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nodes.process_replay", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m nodes.process_replay", description=__doc__.split("\n\n")[0], allow_abbrev=False)
     ap.add_argument("names", nargs="*", help="processes to run (default: all registered)")
     ap.add_argument("--update", action="store_true", help="regenerate the reference outputs")
     ap.add_argument("--list", action="store_true", help="list the registered processes")

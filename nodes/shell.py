@@ -245,7 +245,7 @@ def setup_logging(level: str, name: str) -> None:
 def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list[str] | None = None,
               add_args: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
     """Parses the standard flags (Zenoh, node) and the node's own, builds the core, runs it until a signal."""
-    p = argparse.ArgumentParser(prog=f"deepipc {name}", description=f"the {name} node")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog=f"deepipc {name}", description=f"the {name} node")
     add_bus_args(p)
     add_node_args(p, name)
     if add_args is not None:
