@@ -73,6 +73,8 @@ def _launch(p):
     g.add_argument("--route", default=None, help="route name of the simulated world (default: the list's)")
     g.add_argument("--condition", default=None, choices=("noon", "evening"))
     g.add_argument("--world-seed", default=None, help="world seed of the simulated town")
+    g.add_argument("--world", metavar="FILE", default=None,
+                   help="a world file (JSON) instead of the town of --world-seed")
     g.add_argument("--checkpoint", default=None, help="model checkpoint for the inference node")
     g.add_argument("--summary-json", default=None, help="also write the drive summary here")
 
@@ -115,12 +117,15 @@ PLUGINS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes")
+    # allow_abbrev=False here and in every subcommand: argparse would take --world for --world-seed, or --dur for
+    # --duration; an option is spelled out or refused.
+    p = argparse.ArgumentParser(
+        prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes", allow_abbrev=False)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, builder, _) in COMMANDS.items():
-        builder(sub.add_parser(name, help=help_, description=help_))
+        builder(sub.add_parser(name, help=help_, description=help_, allow_abbrev=False))
     for name, (help_, module) in PLUGINS.items():
-        sp = sub.add_parser(name, help=help_, description=help_)
+        sp = sub.add_parser(name, help=help_, description=help_, allow_abbrev=False)
         try:
             importlib.import_module(module).add_arguments(sp)
         except ImportError as e:

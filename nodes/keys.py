@@ -133,7 +133,7 @@ TABLE: tuple[KeySpec, ...] = (
     # -- system --------------------------------------------------------------------------------------------------
     KeySpec("node.status", "node/{node}/status", "NodeStatus", 1, 1.0, 3.0, True, _INFO,
             doc="heartbeat of every process: generation, state, input freshness, counters"),
-    KeySpec("launch.control", "launch/control", "LaunchRequest", 1, 0.0, None, False, _CONTROL,
+    KeySpec("launch.control", "launch/control", "LaunchRequest", 2, 0.0, None, False, _CONTROL,
             doc="queryable of the launcher: list, start and stop processes (deepipc swap); replies LaunchReply"),
 )
 

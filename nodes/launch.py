@@ -1,16 +1,23 @@
-"""``deepipc launch``: the supervisor with a bus watcher for its summary (what ``deploy/run_all.sh`` calls)."""
+"""``deepipc launch``: the supervisor with a bus watcher for its summary (what ``deploy/run_all.sh`` calls).
+
+Exit status: 0 when the run ended by ``--duration`` or a signal; 2 for a bad command line or process list; 1 when a
+process of the list kept dying before its ``READY`` line (the last line printed says which and its last error).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
 
 from nodes import keys as K
 from nodes.bus import ENDPOINT_ENV, BusArgs, BusError, init_logging, open_session
+from nodes import messages as M
 from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
 from nodes.files import write_json_atomic
@@ -37,15 +44,20 @@ class BusWatch:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
 
     def _on_query(self, query) -> None:
-        """The launcher's control endpoint (deepipc swap): decode the request, act, reply."""
+        """The launcher's control endpoint (deepipc swap): decode the request, let the supervisor check and act on
+        it, reply (a refusal names the reason)."""
+        spec = K.spec("launch.control")
         try:
-            req = decode(query.payload.to_bytes(), expect=("LaunchRequest", 1)).fields
+            if query.payload is None:
+                raise MessageError("no payload (a LaunchRequest was expected)")
+            req = decode(query.payload.to_bytes(), expect=(spec.msg_type, spec.version)).fields
             rep = self.supervisor.control(req)
         except MessageError as e:
+            self.supervisor.log(f"control request refused: bad request: {e.reason}")
             rep = {"ok": False, "error": f"bad request: {e.reason}", "processes": []}
         self.control_seq += 1
         payload, _ = encode("LaunchReply", rep, seq=self.control_seq, stamp_ns=time.time_ns(), source="launcher",
-                            gen=0)
+                            gen=0, version=M.schema("LaunchReply").version)
         query.reply(query.key_expr, payload)
 
     def _on_sample(self, sample) -> None:
@@ -88,9 +100,13 @@ def run(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port}"
     try:
         variables = _pairs(args.set, "--set")
-        for name in ("driver", "route", "condition", "world_seed", "checkpoint"):
+        for name in ("driver", "route", "condition", "world_seed", "world", "checkpoint"):
             if getattr(args, name, None) is not None:
                 variables[name] = str(getattr(args, name))
+        for option, name in (("--world", "world"), ("--checkpoint", "checkpoint")):
+            path = variables.get(name)
+            if path and not Path(path).is_file():  # the processes would say so too, each after its start-up
+                raise ProcessListError(f"{option} {path}: no such file")
         driver = variables.get("driver")
         devices = _pairs(args.device, "--device")
         for d in (args.real.split(",") if getattr(args, "real", None) else []):
@@ -99,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
                                   only=set(args.only.split(",")) if args.only else None,
                                   profile=driver if driver is not None else _default_profile(args.processes))
     except ProcessListError as e:
-        print(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
         return 2
     run_dir = Path(args.run_dir) / time.strftime("%Y%m%d-%H%M%S")
     n = 1
@@ -109,8 +125,6 @@ def run(args: argparse.Namespace) -> int:
     # Torch's spinning OpenMP threads collapse under contention on a small CPU (measured: lite inference 57 ms ->
     # 2 s with another busy process); passive waiting costs little when idle. A user's own setting wins.
     env = {ENDPOINT_ENV: endpoint, "DEEPIPC_RUN_DIR": str(run_dir)}
-    import os
-
     env.setdefault("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
     sup = Supervisor(specs, run_dir, env=env)
 
@@ -130,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 watch = BusWatch(open_session(BusArgs(connect=[endpoint], connect_timeout_s=5.0)), args.vehicle,
                                  supervisor=sup)
+                sup.log(f"control endpoint up on {K.key('launch.control', args.vehicle)}")
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
         remaining = None if args.duration is None else max(0.0, args.duration - (time.monotonic() - sup.t0))
@@ -154,8 +169,11 @@ def run(args: argparse.Namespace) -> int:
     elif args.summary_json:
         print(f"warning: no drive summary was written (is the monitor in the process list?); "
               f"{args.summary_json} not written")
-    (run_dir / "summary.txt").write_text(text + "\n")
+    (run_dir / "summary.txt").write_text(text + (f"\n\nerror: {sup.failure}" if sup.failure else "") + "\n")
     print(text, flush=True)
+    if sup.failure:
+        print(f"error: {sup.failure}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

@@ -115,6 +115,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--route-file", help="JSON route file: {\"name\": ..., \"points\": [[lat, lon], ...]}")
     g.add_argument("--sim-route", help="a route of the simulated world by name (with --world-seed)")
     g.add_argument("--world-seed", type=int, default=0)
+    g.add_argument("--world", metavar="FILE", default=None,
+                   help="with --sim-route: a world file (JSON) instead of the town of --world-seed")
     g.add_argument("--reach-radius", type=float, default=PAPER_REACH_RADIUS_M,
                    help="drop a route point once within this many metres (paper: 4)")
     g.add_argument("--min-fix", default="float", choices=tuple(RTK_RANK), help="the worst GNSS fix accepted")
@@ -129,7 +131,8 @@ def load_route(args: argparse.Namespace) -> Route:
         return Route.from_file(args.route_file)
     from drivers_mock.world import resolve_world  # simulation only: the world's routes
 
-    return Route(args.sim_route, resolve_world(None, args.world_seed).route(args.sim_route).latlon)
+    world = resolve_world(getattr(args, "world", None), args.world_seed)
+    return Route(args.sim_route, world.route(args.sim_route).latlon)
 
 
 def build(args: argparse.Namespace) -> LocalizationCore:

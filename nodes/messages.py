@@ -194,18 +194,19 @@ SCHEMAS: tuple[Schema, ...] = (
         "counters": f("map", doc="name -> count (published, rejected, skipped, ...)"),
         "note": f("str"),
     }, doc="heartbeat"),
-    Schema("LaunchRequest", 1, {
+    # v2: a request names declared things only (no command, no extra arguments): DESIGN.md rule 9.
+    Schema("LaunchRequest", 2, {
         "op": f("str", choices=("list", "start", "stop")),
-        "name": opt("str", doc="process name (stop)"),
+        "name": opt("str", doc="stop: the process to stop for good"),
         "device": opt("str", doc="start: the device slot the new process will fill"),
-        "variant": opt("str", doc="start: mock, real or replay"),
-        "args": opt("list", doc="start: extra arguments appended to the variant's command"),
-        "command": opt("list", doc="start: a full command instead of the process list's (replay stand-in)"),
-    }, doc="a request to the launcher"),
-    Schema("LaunchReply", 1, {
-        "ok": f("bool"), "error": f("str"),
+        "variant": opt("str", choices=("mock", "real", "replay"),
+                       doc="start: one of the variants the process list declares for the device"),
+        "recording": opt("str", doc="start, replay: the MCAP file the list's replay template plays"),
+    }, doc="a request to the launcher: the process list's names and variants, never a command"),
+    Schema("LaunchReply", 2, {
+        "ok": f("bool"), "error": f("str", doc="why the request was refused ('' when ok)"),
         "name": opt("str", doc="start: the new process's name"),
-        "processes": f("list", doc="[{name, device, variant, pid, running, restarts}]"),
+        "processes": f("list", doc="[{name, device, variant, state, pid, restarts, keys}]; no command lines"),
     }, doc="the launcher's answer"),
 )
 

@@ -1,13 +1,17 @@
 """The launcher: starts the router and every process of a declarative process list, and keeps them running.
 
 The process list (``deploy/processes.toml``) says, per process: its name, its command, which device it stands
-for and the commands for the ``mock`` and the ``real`` variant, its restart policy, and whether the others wait
-for its ``READY`` line. The supervisor
+for and the commands for the ``mock`` and the ``real`` variant (and a ``replay`` template with a ``{recording}``
+placeholder), its restart policy, and whether the others wait for its ``READY`` line. The supervisor
 
 * writes every process's output to ``<run dir>/<name>.log`` and its own to ``supervisor.log``;
 * starts each process in its own process group with a parent-death signal, so neither Ctrl-C races nor a
   killed supervisor leave orphans;
 * restarts a process that exits (per policy) with exponential back-off, reset after a stable period;
+* stops the run (non-zero exit, with the process's last error line) when a process of the list keeps dying before
+  it comes up (``nodes/start_failures.py``), instead of restarting it forever;
+* answers control requests (``deepipc swap``): list, start a declared variant of a device, stop a process; a
+  request is checked by ``nodes/launch_request.py`` and never carries a command;
 * on SIGINT/SIGTERM (or at the end of ``--duration``) stops everything: SIGTERM to each group in reverse start
   order, SIGKILL after a grace period; then prints a one-screen summary (processes, restarts, exit codes, key
   rates measured on the bus against the key table, node states from their heartbeats).
@@ -28,9 +32,16 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from nodes.launch_request import RequestRefused, StartVariant, StopProcess, check_request
+from nodes.start_failures import StartFailures
+
 NS = 1_000_000_000
 RESTART_POLICIES = ("always", "on-failure", "never")
+VARIANTS = ("mock", "real", "replay")  # what a device may declare; replay is a template started on request
+RECORDING = "{recording}"  # the replay template's placeholder for the recording's path (one whole argument)
 _VAR = re.compile(r"{(\w+)}")
+# A log line at ERROR or CRITICAL (the nodes' format: "<time> <name> ERROR <message>"): the best "last error".
+_ERROR_LINE = re.compile(r"\b(ERROR|CRITICAL)\b")
 
 
 class ProcessListError(ValueError):
@@ -49,6 +60,24 @@ class ProcessSpec:
     env: dict[str, str] = field(default_factory=dict)
     keys: tuple[str, ...] = ()  # key-table names a device publishes (what a swap waits for)
     variants: dict[str, list[str]] = field(default_factory=dict)  # every variant's command, for swaps
+
+
+def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str, ...] = ()) -> list[str]:
+    """``{var}`` replaced in every argument; an unknown variable is an error unless it is in ``keep``."""
+    def one(m: re.Match) -> str:
+        if m.group(1) in variables:
+            return variables[m.group(1)]
+        if m.group(0) in keep:
+            return m.group(0)
+        raise ProcessListError(f"{where}: unknown variable {m.group(0)} in its command")
+
+    return [_VAR.sub(one, c) for c in cmd]
+
+
+def _command(v, where: str, what: str) -> list[str]:
+    if not (isinstance(v, list) and v and all(isinstance(c, str) for c in v)):
+        raise ProcessListError(f"{where}: {what} must be a non-empty list of strings")
+    return v
 
 
 def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None,
@@ -92,22 +121,23 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
             raise ProcessListError(f"{where}: duplicate name")
         device = e.get("device")
         variant = None
+        variants = {}
         if device is not None:
             seen_devices.add(device)
+            for v in VARIANTS:
+                if e.get(v) is not None:
+                    variants[v] = _fill(_command(e[v], where, f"the {v!r} command"), variables_all, where,
+                                        keep=(RECORDING,) if v == "replay" else ())
+            if "replay" in variants and RECORDING not in variants["replay"]:
+                raise ProcessListError(f"{where}: the 'replay' command needs a {RECORDING} argument")
             variant = devices.pop(device, e.get("default", "mock"))
             if variant not in ("mock", "real"):
                 raise ProcessListError(f"{where}: device variant must be mock or real, got {variant!r}")
-            cmd = e.get(variant)
-            if cmd is None:
+            if variant not in variants:
                 raise ProcessListError(f"{where}: no {variant!r} command for device {device!r}")
+            cmd = variants[variant]
         else:
-            cmd = e.get("command")
-        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
-            raise ProcessListError(f"{where}: the command must be a non-empty list of strings")
-        try:
-            cmd = [_VAR.sub(lambda m: variables_all[m.group(1)], c) for c in cmd]
-        except KeyError as k:
-            raise ProcessListError(f"{where}: unknown variable {k} in its command") from None
+            cmd = _fill(_command(e.get("command"), where, "the command"), variables_all, where)
         restart = e.get("restart", "on-failure")
         if restart not in RESTART_POLICIES:
             raise ProcessListError(f"{where}: restart must be one of {', '.join(RESTART_POLICIES)}")
@@ -121,11 +151,6 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         for k in keys:
             if k not in K.BY_NAME:
                 raise ProcessListError(f"{where}: unknown key {k!r} (see `deepipc keys`)")
-        variants = {}
-        if device is not None:
-            for v in ("mock", "real"):
-                if isinstance(e.get(v), list):
-                    variants[v] = [_VAR.sub(lambda m: variables_all.get(m.group(1), m.group(0)), c) for c in e[v]]
         out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
                                float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants))
     if devices:
@@ -160,8 +185,13 @@ class Proc:
     ready: threading.Event = field(default_factory=threading.Event)
     reader: threading.Thread | None = None
     last_lines: list[str] = field(default_factory=list)
+    last_error: str | None = None  # its last ERROR/CRITICAL line since it was last started
     gave_up: bool = False
     retiring_since: float | None = None  # asked to stop for good (a swap replaced it)
+    declared: bool = True  # from the process list (False: started on request, e.g. by a swap)
+
+    def last_error_line(self) -> str | None:
+        return self.last_error or next((ln for ln in reversed(self.last_lines) if ln.strip()), None)
 
 
 class Supervisor:
@@ -169,7 +199,8 @@ class Supervisor:
     STABLE_S = 30.0  # a process that ran this long gets its back-off reset
     STOP_GRACE_S = 5.0
 
-    def __init__(self, specs: list[ProcessSpec], run_dir: Path, env: dict[str, str] | None = None, out=sys.stdout):
+    def __init__(self, specs: list[ProcessSpec], run_dir: Path, env: dict[str, str] | None = None, out=sys.stdout,
+                 start_failures: StartFailures | None = None):
         self.specs = specs
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -181,6 +212,8 @@ class Supervisor:
         self.lock = threading.RLock()  # poll() and control requests (from the bus) change self.procs
         self.python = sys.executable
         self.t0 = time.monotonic()
+        self.start_failures = start_failures or StartFailures()
+        self.failure: str | None = None  # why the run was stopped (a process that cannot start); None: it was not
         (self.run_dir / "processes.json").write_text(json.dumps(
             [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
               "restart": s.restart} for s in specs], indent=1))
@@ -196,6 +229,8 @@ class Supervisor:
         logf = open(self.run_dir / f"{s.name}.log", "ab", buffering=0)
         logf.write(f"--- start {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(s.command)}\n".encode())
         p.ready.clear()
+        p.last_lines, p.last_error = [], None
+        p.started_mono = time.monotonic()
         try:
             p.popen = subprocess.Popen(s.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                        stdin=subprocess.DEVNULL, env={**self.env, **s.env},
@@ -204,10 +239,10 @@ class Supervisor:
             logf.write(f"--- cannot start: {e}\n".encode())
             logf.close()
             self.log(f"{s.name}: cannot start {s.command[0]!r}: {e}")
-            p.popen, p.last_rc = None, 127
-            self._schedule_restart(p)
+            p.popen = None
+            p.last_error = f"cannot start {s.command[0]!r}: {e}"
+            self._exited(p, 127, came_up=False)
             return
-        p.started_mono = time.monotonic()
         p.next_start = None
         p.reader = threading.Thread(target=self._pump, args=(p, p.popen, logf), daemon=True)
         p.reader.start()
@@ -222,6 +257,8 @@ class Supervisor:
                 line = raw.decode(errors="replace").rstrip()
                 if line.startswith("READY"):
                     p.ready.set()
+                if _ERROR_LINE.search(line):
+                    p.last_error = line
                 p.last_lines = (p.last_lines + [line])[-5:]
             popen.stdout.close()
 
@@ -238,14 +275,31 @@ class Supervisor:
         self.log(f"{s.name}: exited with {rc}; restarting in {p.backoff_s:.1f} s")
         p.backoff_s = min(self.BACKOFF_MAX_S, p.backoff_s * 2)
 
-    def _wait_ready(self, p: Proc) -> bool:
-        t_end = time.monotonic() + p.spec.ready_timeout_s
-        while not self.stop_event.is_set() and time.monotonic() < t_end:
-            if p.ready.wait(0.05):
-                return True
-            if p.popen is None or p.popen.poll() is not None:
-                return False
-        return p.ready.is_set()
+    def _exited(self, p: Proc, rc: int, came_up: bool) -> None:
+        """After an exit (or a failed exec): restart per policy, unless it keeps failing to start."""
+        s = p.spec
+        p.last_rc = rc
+        will_restart = not (s.restart == "never" or (s.restart == "on-failure" and rc == 0))
+        n = self.start_failures.exited(s.name, came_up)
+        if will_restart and n and self.start_failures.exhausted(s.name):
+            reason = self.start_failures.reason(s.name, n, p.last_error_line())
+            p.gave_up, p.next_start = True, None
+            if p.declared:
+                self.fail(reason)
+            else:  # started on request (a swap): only that one goes; the run and the old driver go on
+                self.log(f"{reason}; giving up on it")
+            return
+        self._schedule_restart(p)
+
+    def fail(self, reason: str) -> None:
+        """Stops the run: the launcher exits non-zero with ``reason``."""
+        if self.failure is None:
+            self.failure = reason
+            self.log(f"stopping the run: {reason}")
+        self.stop_event.set()
+
+    def _came_up(self, p: Proc) -> bool:
+        return p.ready.is_set() or time.monotonic() - p.started_mono >= self.STABLE_S
 
     # -- the whole set -----------------------------------------------------------------------------------------
     def start_all(self) -> None:
@@ -253,12 +307,25 @@ class Supervisor:
             if self.stop_event.is_set():
                 return
             self._start(p)
-            if p.spec.ready and p.popen is not None:
-                if self._wait_ready(p):
-                    self.log(f"{p.spec.name}: ready after {time.monotonic() - p.started_mono:.1f} s")
-                elif not self.stop_event.is_set():
-                    self.log(f"{p.spec.name}: not ready within {p.spec.ready_timeout_s:g} s "
-                             f"(see {self.run_dir / (p.spec.name + '.log')}); going on")
+            if p.spec.ready:
+                self._wait_up(p)
+
+    def _wait_up(self, p: Proc) -> None:
+        """Waits for ``p``'s READY line (through restarts: one that dies before it is noticed by ``poll``, which
+        restarts it or stops the run), or until it runs ``ready_timeout_s`` without one."""
+        while not self.stop_event.is_set():
+            if p.ready.is_set():
+                self.log(f"{p.spec.name}: ready after {time.monotonic() - p.started_mono:.1f} s")
+                return
+            if p.gave_up:
+                return  # exited and not restarted (its policy); already logged
+            alive = p.popen is not None and p.popen.poll() is None
+            if alive and time.monotonic() - p.started_mono > p.spec.ready_timeout_s:
+                self.log(f"{p.spec.name}: running but not ready within {p.spec.ready_timeout_s:g} s "
+                         f"(see {self.run_dir / (p.spec.name + '.log')}); going on")
+                return
+            self.poll()
+            self.stop_event.wait(0.05)
 
     def poll(self) -> None:
         """Notices exits and performs due restarts (called from the main loop)."""
@@ -285,9 +352,11 @@ class Supervisor:
                 if p.reader is not None:
                     p.reader.join(timeout=1)
                 p.popen = None
+                came_up = self._came_up(p)
                 tail = " | ".join(p.last_lines[-2:])
-                self.log(f"{p.spec.name}: died (exit {p.last_rc})" + (f"; last output: {tail}" if tail else ""))
-                self._schedule_restart(p)
+                self.log(f"{p.spec.name}: died (exit {p.last_rc})" + ("" if came_up else " before its READY line")
+                         + (f"; last output: {tail}" if tail else ""))
+                self._exited(p, p.last_rc, came_up)
             elif p.popen is None and p.next_start is not None and now >= p.next_start and not p.gave_up:
                 p.restarts += 1
                 self._start(p)
@@ -303,58 +372,71 @@ class Supervisor:
             self.stop_event.wait(0.1)
 
     # -- control (deepipc swap, through the launcher's queryable) ---------------------------------------------------
+    def _state(self, p: Proc) -> str:
+        alive = p.popen is not None and p.popen.poll() is None
+        if p.retiring_since is not None:
+            return "stopping" if alive else "stopped"
+        if alive:
+            return "running" if self._came_up(p) else "starting"
+        if p.next_start is not None:
+            return "restarting"
+        return "exited" if p.last_rc == 0 else "failed"
+
     def process_table(self) -> list[dict]:
-        return [{"name": p.spec.name, "device": p.spec.device, "variant": p.spec.variant,
-                 "pid": p.popen.pid if p.popen is not None else None,
-                 "running": p.popen is not None and p.popen.poll() is None and p.retiring_since is None,
-                 "restarts": p.restarts, "keys": list(p.spec.keys), "command": p.spec.command}
+        """What a control request may learn: names, variants, states and PIDs (never command lines)."""
+        return [{"name": p.spec.name, "device": p.spec.device, "variant": p.spec.variant, "state": self._state(p),
+                 "pid": p.popen.pid if p.popen is not None else None, "restarts": p.restarts,
+                 "keys": list(p.spec.keys)}
                 for p in self.procs.values()]
 
+    def declared_variants(self) -> dict[str, tuple[str, ...]]:
+        """device -> the variants the process list declares for it (what a start request may name)."""
+        out: dict[str, tuple[str, ...]] = {}
+        for p in self.procs.values():
+            if p.spec.device and p.declared:
+                out.setdefault(p.spec.device, tuple(v for v in VARIANTS if v in p.spec.variants))
+        return out
+
     def control(self, req: dict) -> dict:
-        """One launcher request: list, start (a new process for a device slot) or stop (for good)."""
+        """One launcher request (already decoded): list, start a declared variant of a device, or stop a process
+        for good. A refused request gets the reason; nothing in it is ever run."""
         with self.lock:
-            op = req.get("op")
+            self._poll()  # exits noticed first, so that the states in the reply are current
             try:
-                if op == "list":
-                    return {"ok": True, "error": "", "processes": self.process_table()}
-                if op == "start":
-                    name = self._start_for_device(req)
+                action = check_request(req, variants=self.declared_variants(), processes=tuple(self.procs))
+                if isinstance(action, StartVariant):
+                    name = self._start_variant(action)
                     return {"ok": True, "error": "", "name": name, "processes": self.process_table()}
-                if op == "stop":
-                    self._retire(str(req.get("name")))
-                    return {"ok": True, "error": "", "processes": self.process_table()}
-                raise ProcessListError(f"unknown op {op!r}")
-            except ProcessListError as e:
+                if isinstance(action, StopProcess):
+                    self._retire(action.name)
+                return {"ok": True, "error": "", "processes": self.process_table()}
+            except (RequestRefused, ProcessListError) as e:
+                self.log(f"control request refused: {e}")
                 return {"ok": False, "error": str(e), "processes": self.process_table()}
 
-    def _start_for_device(self, req: dict) -> str:
-        device, variant = req.get("device"), req.get("variant")
-        slot = [p for p in self.procs.values() if p.spec.device == device]
-        if not slot:
-            known = sorted({p.spec.device for p in self.procs.values() if p.spec.device})
-            raise ProcessListError(f"no device {device!r} in this launch (known: {', '.join(known)})")
-        base = slot[0].spec
-        if req.get("command"):
-            cmd = [c.replace("{python}", self.python) for c in req["command"]]
-        elif variant in base.variants:
-            cmd = list(base.variants[variant])
+    def _start_variant(self, a: StartVariant) -> str:
+        base = next(p.spec for p in self.procs.values() if p.spec.device == a.device and p.declared)
+        if a.variant == "replay":
+            # The list's template; the checked recording path fills its {recording} argument, as one argument.
+            cmd = [a.recording if c == RECORDING else c for c in base.variants["replay"]]
         else:
-            raise ProcessListError(f"device {device!r} has no {variant!r} command in the process list "
-                                   f"(has: {', '.join(base.variants) or 'none'})")
+            cmd = list(base.variants[a.variant])
         n = 2
-        while f"{device}-{variant}-{n}" in self.procs:
+        while f"{a.device}-{a.variant}-{n}" in self.procs:
             n += 1
-        name = f"{device}-{variant}-{n}"
-        # A driver from the process list is a node: it takes --name (its liveliness and status show the new name).
-        named = [] if req.get("command") else ["--name", name]
-        spec = ProcessSpec(name, cmd + named + [str(a) for a in req.get("args") or []], device,
-                           variant, base.restart, False, base.ready_timeout_s, dict(base.env), base.keys,
-                           base.variants)
-        p = Proc(spec)
+        name = f"{a.device}-{a.variant}-{n}"
+        # A driver of the process list is a node: it takes --name (its liveliness and status show the new name).
+        if a.variant != "replay":
+            cmd += ["--name", name]
+        spec = ProcessSpec(name, cmd, a.device, a.variant, base.restart, False, base.ready_timeout_s,
+                           dict(base.env), base.keys, base.variants)
+        p = Proc(spec, declared=False)
         self.procs[name] = p
         self._start(p)
         if p.popen is None:
             raise ProcessListError(f"cannot start {cmd[0]!r} for {name}")
+        self.log(f"{name}: started on request ({a.device}: {a.variant}"
+                 + (f", recording {a.recording}" if a.recording else "") + ")")
         return name
 
     def _retire(self, name: str) -> None:

@@ -2,8 +2,9 @@
 
 1. ask the launcher (its ``launch.control`` queryable) which process now fills the device's slot and note the
    generations publishing the device's keys;
-2. ask it to start the replacement (the process list's ``real``/``mock`` command, or a replay standing in for
-   the device);
+2. ask it to start the replacement: a variant the process list declares for the device (``real``, ``mock``, or
+   ``replay`` with a recording: the list's replay template standing in for the device). The request names the
+   variant, never a command: the launcher runs only what its process list declares;
 3. wait until the replacement publishes a *valid* message on every key of the device (a new generation);
 4. only then ask the launcher to stop the old driver for good;
 5. report the overlap, the gap consumers saw on the device's main key and the messages lost to it.
@@ -18,8 +19,10 @@ import json
 import sys
 import threading
 import time
+from pathlib import Path
 
 from nodes import keys as K
+from nodes import messages as M
 from nodes.bus import BusArgs, BusError, init_logging, open_session
 from nodes.codec import MessageError, decode, encode
 
@@ -29,10 +32,16 @@ class SwapError(RuntimeError):
 
 
 def launcher_request(session, req: dict, vehicle: str | None, prefix: str = K.PREFIX, timeout_s: float = 5.0) -> dict:
-    payload, _ = encode("LaunchRequest", req, seq=0, stamp_ns=time.time_ns(), source="swap", gen=0)
+    spec = K.spec("launch.control")
+    payload, _ = encode(spec.msg_type, req, seq=0, stamp_ns=time.time_ns(), source="swap", gen=0,
+                        version=spec.version)
     for reply in session.get(K.key("launch.control", vehicle, prefix), payload=payload, timeout=timeout_s):
         if reply.ok is not None:
-            rep = decode(reply.ok.payload.to_bytes(), expect=("LaunchReply", 1)).fields
+            try:
+                rep = decode(reply.ok.payload.to_bytes(), expect=("LaunchReply", M.schema("LaunchReply").version))
+            except MessageError as e:
+                raise SwapError(f"the launcher's reply is not understood: {e.reason}") from None
+            rep = rep.fields
             if not rep["ok"]:
                 raise SwapError(f"launcher refused {req['op']}: {rep['error']}")
             return rep
@@ -75,11 +84,15 @@ class KeyWatch:
             return [t for t, _, _ in self.arrivals.get(name, [])]
 
 
+LIVE_STATES = ("running", "starting")
+
+
 def swap(session, device: str, to: str, *, vehicle: str | None = None, prefix: str = K.PREFIX,
-         extra_args: list[str] | None = None, replay_file: str | None = None, timeout_s: float = 30.0,
-         settle_s: float = 1.0, out=sys.stdout) -> dict:
+         replay_file: str | None = None, timeout_s: float = 30.0, settle_s: float = 1.0, out=sys.stdout) -> dict:
+    if to == "replay" and not replay_file:
+        raise SwapError("--to replay needs --file RECORDING.mcap")
     table = launcher_request(session, {"op": "list"}, vehicle, prefix)["processes"]
-    old = [p for p in table if p["device"] == device and p["running"]]
+    old = [p for p in table if p["device"] == device and p["state"] in LIVE_STATES]
     slot = [p for p in table if p["device"] == device]
     if not slot:
         known = sorted({p["device"] for p in table if p["device"]})
@@ -95,19 +108,25 @@ def swap(session, device: str, to: str, *, vehicle: str | None = None, prefix: s
         while old and not all(watch.gens(k) for k in keys) and time.monotonic() - t0 < 3.0:
             time.sleep(0.02)
         old_gens = set().union(*(watch.gens(k) for k in keys))
-        req = {"op": "start", "device": device, "variant": to, "args": list(extra_args or [])}
+        req = {"op": "start", "device": device, "variant": to}
         if to == "replay":
-            if not replay_file:
-                raise SwapError("--to replay needs --file RECORDING.mcap")
-            # a stand-in replay gets a new generation and capture stamps shifted to now (replay's defaults)
-            req["command"] = ["{python}", "-m", "nodes", "replay", replay_file, "--stand-in", device]
-            req["variant"] = "replay"
+            # The launcher checks the file and plays it with the list's replay template for the device (a stand-in
+            # replay gets a new generation and capture stamps shifted to now: replay's defaults).
+            req["recording"] = str(Path(replay_file).resolve())
         t_start = time.monotonic()
         name = launcher_request(session, req, vehicle, prefix)["name"]
         print(f"swap {device}: started {name}; waiting for its first valid messages on {', '.join(keys)}",
               file=out, flush=True)
         firsts: dict[str, float] = {}
+        next_check = time.monotonic() + 0.5
         while len(firsts) < len(keys):
+            if time.monotonic() >= next_check:  # a replacement that cannot start: say so now, not at the timeout
+                next_check = time.monotonic() + 0.5
+                mine = [p for p in launcher_request(session, {"op": "list"}, vehicle, prefix)["processes"]
+                        if p["name"] == name]
+                if mine and mine[0]["state"] in ("failed", "exited"):
+                    raise SwapError(f"{name} could not start (the launcher gave up on it; see its log in the run "
+                                    f"folder); the old driver keeps running")
             if time.monotonic() - t_start > timeout_s:
                 launcher_request(session, {"op": "stop", "name": name}, vehicle, prefix)
                 raise SwapError(f"{name} published no valid message on {', '.join(k for k in keys if k not in firsts)}"
@@ -151,8 +170,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the new driver (default 30)")
     p.add_argument("--vehicle", default=None)
     p.add_argument("--prefix", default=K.PREFIX)
-    p.add_argument("--driver-args", default="", metavar="ARGS",
-                   help="extra arguments for the new driver, one string: --driver-args '--port /dev/zed --fps 15'")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -162,12 +179,9 @@ def run(args: argparse.Namespace) -> int:
     except BusError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    import shlex
-
-    extra = shlex.split(args.driver_args)
     try:
-        rep = swap(session, args.device, args.to, vehicle=args.vehicle, prefix=args.prefix, extra_args=extra,
-                   replay_file=args.file, timeout_s=args.timeout)
+        rep = swap(session, args.device, args.to, vehicle=args.vehicle, prefix=args.prefix, replay_file=args.file,
+                   timeout_s=args.timeout)
     except SwapError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -76,3 +76,52 @@ def test_hz_measures_the_rate_against_the_table(children, router):
     assert c.popen.wait(20) == 0
     rep = json.loads(c.lines[-1])["ipc/v1/whill0/sensor/whill/state"]
     assert rep["expected_hz"] == 20 and 15 < rep["hz"] < 25 and rep["ok"] and rep["rejected"] == 0
+
+
+def _long_options(parser) -> list[str]:
+    return [o for a in parser._actions for o in a.option_strings if o.startswith("--") and o != "--help"]
+
+
+def _subparsers(parser) -> dict:
+    import argparse
+
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+def test_every_subcommand_refuses_abbreviated_and_unknown_options(capsys):
+    """argparse would read --world as --world-seed or --dur as --duration; every subcommand refuses both."""
+    p = build_parser()
+    subs = _subparsers(p)
+    assert {"launch", "swap", "replay", "record", "train", "world"} <= set(subs)
+    checked = 0
+    for name, sp in subs.items():
+        options = _long_options(sp)
+        for opt in options:
+            abbrev = opt[:-1]
+            if len(abbrev) < 4 or any(o.startswith(abbrev) and o != opt for o in options):
+                continue  # too short to be read as this option, or ambiguous anyway
+            # how argparse reads one argument (Python 3.11): no action for a prefix of an option
+            assert sp._parse_optional(abbrev)[0] is None, f"deepipc {name} reads {abbrev} as {opt}"
+            assert sp._parse_optional(opt)[0] is not None
+            checked += 1
+        with pytest.raises(SystemExit):
+            p.parse_args([name, "--no-such-option"])
+    assert checked > 100
+    with pytest.raises(SystemExit) as e:
+        main(["launch", "--dur", "5"])
+    assert e.value.code == 2 and "unrecognized arguments: --dur" in capsys.readouterr().err
+
+
+def test_launch_takes_world_as_a_file_not_as_world_seed():
+    a = build_parser().parse_args(["launch", "--world", "town.json"])
+    assert (a.world, a.world_seed) == ("town.json", None)
+
+
+def test_node_and_driver_commands_refuse_abbreviations(capsys):
+    from drivers_mock import whill
+    from nodes import localization
+
+    for mod, argv in ((localization, ["--sim-rout", "test_01"]), (whill, ["--world-s", "1"])):
+        with pytest.raises(SystemExit) as e:
+            mod.main(argv)
+        assert e.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err

@@ -12,7 +12,14 @@ import psutil
 import pytest
 
 from conftest import PROCS, REPO, free_port
+from nodes.start_failures import StartFailures
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
+
+# A process that cannot start: it logs why (as node_main does) and exits before its READY line.
+FAILING = ("['{python}', '-c', 'import sys; print(\"starting\"); "
+           "print(\"12:00:00 bad ERROR bad: cannot start: checkpoint not found: /nonexistent.pt\"); "
+           "print(\"bye\"); sys.exit(2)']")
+STAYS_UP = "['{python}', '-c', 'import time; print(\"READY up\", flush=True); time.sleep(120)']"
 
 
 def _write(tmp_path: Path, text: str) -> Path:
@@ -79,6 +86,8 @@ def test_crashed_process_restarts_with_backoff(tmp_path):
     assert delays[:3] == [0.5, 1.0, 2.0]  # exponential back-off
     assert "exited with 3" in log
     assert (tmp_path / "run" / "crasher.log").read_text().count("READY crasher") >= 3
+    # it was READY each time: the fail-operational path, restarted as long as it takes, never a start failure
+    assert sup.failure is None and "before its READY line" not in log
 
 
 def test_stop_all_leaves_no_orphans(tmp_path):
@@ -98,7 +107,7 @@ def test_launch_duration_runs_and_summarises(tmp_path, children):
     port = free_port()
     p = _write(tmp_path, "[[process]]\nname = 'router'\ncommand = ['{python}', '-m', 'nodes', 'router']\n"
                          f"[[process]]\nname = 'toyplant'\ncommand = ['{{python}}', '{PROCS / 'toy_plant.py'}']\n")
-    c = children([sys.executable, "-m", "nodes", "launch", "--processes", str(p), "--duration", "4",
+    c = children([sys.executable, "-m", "nodes", "launch", "--processes", str(p), "--duration", "8",
                   "--port", str(port), "--run-dir", str(tmp_path / "runs")])
     assert c.popen.wait(40) == 0
     out = "\n".join(c.lines)
@@ -126,3 +135,85 @@ def test_launch_sigterm_stops_everything(tmp_path, children):
     assert c.popen.wait(20) == 0
     for q in map(int, m.groups()):
         assert not psutil.pid_exists(q) or psutil.Process(q).status() == psutil.STATUS_ZOMBIE
+
+
+def test_the_start_failure_rule_counts_failed_starts_in_a_row():
+    f = StartFailures(limit=3)
+    assert [f.exited("a", came_up=False) for _ in range(2)] == [1, 2] and not f.exhausted("a")
+    assert f.exited("a", came_up=True) == 0  # it came up: the count starts again
+    assert [f.exited("a", came_up=False) for _ in range(3)] == [1, 2, 3] and f.exhausted("a")
+    assert not f.exhausted("b")
+    assert f.reason("a", 3, None) == "a died 3 times before its READY line; last error: (no output)"
+
+
+def test_a_process_failing_at_start_stops_the_run_with_its_last_error(tmp_path):
+    p = _write(tmp_path, f"[[process]]\nname = 'bad'\ncommand = {FAILING}\nrestart = 'always'\n"
+                         f"[[process]]\nname = 'after'\ncommand = {STAYS_UP}\n")
+    sup = Supervisor(load_process_list(p), tmp_path / "run", out=open("/dev/null", "w"))
+    t0 = time.monotonic()
+    sup.start_all()  # returns: it does not loop on the failing process
+    try:
+        assert sup.failure == ("bad died 3 times before its READY line; last error: "
+                               "12:00:00 bad ERROR bad: cannot start: checkpoint not found: /nonexistent.pt")
+        assert sup.stop_event.is_set() and sup.procs["bad"].restarts == 2
+        assert sup.procs["after"].popen is None, "nothing after it was started"
+        log = (tmp_path / "run" / "supervisor.log").read_text()
+        assert log.count("bad: died (exit 2) before its READY line; last output: 12:00:00 bad ERROR bad: cannot "
+                         "start: checkpoint not found: /nonexistent.pt | bye") == 3
+        assert "not ready within" not in log
+        assert time.monotonic() - t0 < 30
+    finally:
+        sup.stop_all()
+
+
+def test_launch_exits_non_zero_when_a_process_keeps_failing_at_start(tmp_path, children):
+    port = free_port()
+    p = _write(tmp_path, "[[process]]\nname = 'router'\ncommand = ['{python}', '-m', 'nodes', 'router']\n"
+                         f"[[process]]\nname = 'bad'\ncommand = {FAILING}\nrestart = 'always'\n")
+    # no --duration: without the rule this would restart 'bad' forever
+    c = children([sys.executable, "-m", "nodes", "launch", "--processes", str(p), "--port", str(port),
+                  "--run-dir", str(tmp_path / "runs")])
+    assert c.popen.wait(60) == 1, "\n".join(c.lines)
+    c.stop()
+    assert c.lines[-1] == ("error: bad died 3 times before its READY line; last error: "
+                           "12:00:00 bad ERROR bad: cannot start: checkpoint not found: /nonexistent.pt")
+    run_dir = next((tmp_path / "runs").iterdir())
+    assert c.lines[-1] in (run_dir / "summary.txt").read_text()
+    assert re.search(r"^bad\s+-\s+2\s+2\s+bad.log$", (run_dir / "summary.txt").read_text(), re.M)
+
+
+def test_a_requested_variant_failing_at_start_is_given_up_alone(tmp_path):
+    p = _write(tmp_path, f"[[process]]\nname = 'gnss'\ndevice = 'gnss'\nrestart = 'always'\nmock = {STAYS_UP}\n"
+                         f"real = {FAILING}\n")
+    sup = Supervisor(load_process_list(p), tmp_path / "run", out=open("/dev/null", "w"))
+    sup.start_all()
+    try:
+        rep = sup.control({"op": "start", "device": "gnss", "variant": "real"})
+        assert rep["ok"] and rep["name"] == "gnss-real-2"
+        state = lambda: {r["name"]: r["state"] for r in sup.control({"op": "list"})["processes"]}
+        _wait(lambda: state()["gnss-real-2"] == "failed", sup=sup)
+        assert state()["gnss"] == "running" and sup.failure is None and not sup.stop_event.is_set()
+        assert "gnss-real-2 died 3 times before its READY line; last error: 12:00:00 bad ERROR" in \
+            (tmp_path / "run" / "supervisor.log").read_text()
+    finally:
+        sup.stop_all()
+
+
+def test_world_file_reaches_every_process_of_the_simulated_world(tmp_path):
+    import argparse
+
+    from drivers_mock.world import WorldError
+    from nodes.localization import load_route
+
+    bad = tmp_path / "town.json"
+    bad.write_text('{"routes": [')
+    specs = load_process_list(REPO / "deploy" / "processes.toml", variables={"world": str(bad)})
+    uses_world = {s.name for s in specs if any(a == "--world-seed" for a in s.command)}
+    assert {"whill", "gnss", "imu", "camera", "localization", "safety"} <= uses_world
+    for s in specs:
+        if s.name in uses_world:
+            assert s.command[s.command.index("--world") + 1] == str(bad), s.name
+    # the localization node reads it too (it used to take only --world-seed), and names the file when it is bad
+    args = argparse.Namespace(route_file=None, sim_route="test_01", world_seed=0, world=str(bad))
+    with pytest.raises(WorldError, match=f"{bad}: not valid JSON"):
+        load_route(args)

@@ -67,6 +67,7 @@ device = "camera"
 keys = ["camera.rgbd"]
 restart = "always"
 mock = {mock('camera')}
+replay = ['{py}', '-m', 'nodes', 'replay', '{{recording}}', '--stand-in', 'camera', '--loop']
 [[process]]
 name = "localization"
 command = ['{py}', '-m', 'nodes.localization', '--sim-route', 'test_01']
@@ -106,7 +107,7 @@ def test_camera_swap_mock_to_stand_in_and_back(tmp_path, children, camera_record
 
     driving(120)
     reports = []
-    for to, extra in (("replay", ["--file", str(camera_recording), "--driver-args=--loop"]), ("mock", [])):
+    for to, extra in (("replay", ["--file", str(camera_recording)]), ("mock", [])):
         sw = children([sys.executable, "-m", "nodes", "swap", "camera", "--to", to, "-e", ep, "--timeout", "60",
                        *extra])
         assert sw.popen.wait(120) == 0, "\n".join(sw.lines)
