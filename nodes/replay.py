@@ -40,6 +40,7 @@ import msgpack
 from nodes import keys as K
 from nodes.shell import install_stop_handlers
 from nodes.mcap_io import MESSAGE_ENCODING, Channel, ReadResult, iter_file, list_channels, match_key
+from nodes.recording_check import mcap_problem
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -269,6 +270,20 @@ class Replayer:
 
 
 # -- the command -----------------------------------------------------------------------------------------------------
+def unplayable(path: Path, channels: dict[int, Channel], res: ReadResult) -> str | None:
+    """Why a file (its magic bytes already checked) has nothing deepipc can play, naming the file, or None."""
+    ours = [c for c in channels.values() if c.message_encoding == MESSAGE_ENCODING]
+    if ours:
+        return None
+    if res.truncated and not channels:
+        return f"{path}: not a readable MCAP recording ({res.reason or 'cut short'}; no channel before that)"
+    if not channels:
+        return f"{path}: an MCAP file with no channels (nothing was recorded)"
+    found = sorted({f"{c.topic} ({c.message_encoding or 'no encoding'})" for c in channels.values()})
+    return (f"{path}: no {MESSAGE_ENCODING} channel (this is not a deepipc recording; it has "
+            f"{', '.join(found[:5])}{' ...' if len(found) > 5 else ''})")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from nodes.bus import add_bus_args
 
@@ -307,23 +322,31 @@ def run(args: argparse.Namespace) -> int:
     init_logging("error")
     paths = [Path(f) for f in args.files]
     for pth in paths:
-        if not pth.is_file():
-            print(f"error: no such file: {pth}", file=sys.stderr)
+        problem = mcap_problem(pth)
+        if problem:
+            print(f"error: {pth}: {problem}", file=sys.stderr)
             return 2
     try:
         per_file = []
         for pth in paths:
             channels, res = list_channels(pth)
+            problem = unplayable(pth, channels, res)
+            if problem:
+                print(f"error: {problem}", file=sys.stderr)
+                return 2
             per_file.append(plan_routes(channels, keys=args.keys, exclude=args.exclude, stand_in=args.stand_in,
                                         prefix=args.prefix, vehicle=args.vehicle, gen=args.gen, stamps=args.stamps))
         replayer = Replayer(paths, per_file, rate=args.rate, start_s=args.start, until_s=args.until, loop=args.loop,
                             duration_s=args.duration)
-    except ValueError as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     routes = {r.out_key: r for rs in per_file for r in rs.values()}
     if not routes:
-        print("error: nothing to play (no deepipc channel selected)", file=sys.stderr)
+        chosen = [f"{o} {', '.join(v)}" for o, v in (("--keys", args.keys), ("--exclude", args.exclude),
+                                                    ("--stand-in", args.stand_in)) if v]
+        print(f"error: nothing to play: {' '.join(chosen) or 'the selection'} matches none of the deepipc channels "
+              f"of {', '.join(map(str, paths))}", file=sys.stderr)
         return 2
     stop = threading.Event()
     install_stop_handlers(stop)
@@ -366,7 +389,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="deepipc replay", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="deepipc replay", description=__doc__.split("\n\n")[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 

@@ -312,11 +312,30 @@ def test_replay_reads_a_file_cut_short(children, router, session, tmp_path):
     sub.undeclare()
 
 
-def test_replay_cli_errors(tmp_path):
+def test_replay_cli_errors(tmp_path, capsys):
+    """Each refusal names the file and what is wrong with it (exit 2, nothing published)."""
     from nodes.replay import main
 
-    assert main([str(tmp_path / "missing.mcap")]) == 2
+    def error(argv) -> str:
+        assert main([*argv, "-e", "tcp/127.0.0.1:1"]) == 2
+        return capsys.readouterr().err.strip()
+
+    missing, empty, garbage, cut = (tmp_path / n for n in ("missing.mcap", "empty.mcap", "garbage.mcap", "cut.mcap"))
+    empty.write_bytes(b"")
+    garbage.write_bytes(np.random.default_rng(0).bytes(4096))
     path = tmp_path / "x.mcap"
     write_log(path, duration_s=0.1, names={"gnss.fix": 10}, status_nodes=())
-    assert main([str(path), "--keys", "camera.rgbd", "-e", "tcp/127.0.0.1:1"]) == 2  # nothing selected
-    assert main([str(path), "--keys", "bogus", "-e", "tcp/127.0.0.1:1"]) == 2
+    cut.write_bytes(path.read_bytes()[:12])  # the magic bytes and a few more: no channel survived
+    assert error([str(missing)]) == f"error: {missing}: no such file"
+    assert error([str(empty)]) == f"error: {empty}: empty file (0 bytes)"
+    assert error([str(garbage)]) == f"error: {garbage}: not an MCAP file (it does not start with the MCAP magic bytes)"
+    assert error([str(cut)]).startswith(f"error: {cut}: not a readable MCAP recording (")
+    assert error([str(path), "--keys", "camera.rgbd"]) == (
+        f"error: nothing to play: --keys camera.rgbd matches none of the deepipc channels of {path}")
+    assert "bogus" in error([str(path), "--keys", "bogus"])
+    foreign = tmp_path / "foreign.mcap"
+    w = McapWriter(foreign)
+    w.add_message(w.add_channel("/tf", "json", w.add_schema("tf", "jsonschema", b"{}")), 1, 1, 0, b"{}")
+    w.close()
+    assert error([str(foreign)]) == (f"error: {foreign}: no deepipc-msgpack channel (this is not a deepipc "
+                                     "recording; it has /tf (json))")
