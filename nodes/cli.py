@@ -133,6 +133,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# The project's "this input is bad" errors: each names the file or option and what is wrong with it, so a
+# subcommand that lets one through prints that one line (exit 2) instead of a traceback. Looked up only in modules
+# already imported (``deepipc hz`` does not import torch to check for a checkpoint error); anything else is a bug
+# and keeps its traceback.
+INPUT_ERRORS = ("deepipc.checkpoint:CheckpointError", "deepipc.dataset:DatasetError", "drivers_mock.world:WorldError",
+                "nodes.supervisor:ProcessListError", "nodes.bus:BusError", "drivers.link:PortError")
+
+
+def input_error(e: BaseException) -> str | None:
+    """The one-line message for an input error, or None for anything else."""
+    for name in INPUT_ERRORS:
+        mod, cls = name.split(":")
+        t = getattr(sys.modules.get(mod), cls, None)
+        if t is not None and isinstance(e, t):
+            return str(e)
+    if isinstance(e, (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)) and e.filename:
+        return f"{e.filename}: {e.strerror}"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
@@ -148,6 +168,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(getattr(importlib.import_module(mod), fn)(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except Exception as e:
+        msg = input_error(e)
+        if msg is None:
+            raise
+        print(f"error: deepipc {args.command}: {msg}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

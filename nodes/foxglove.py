@@ -391,9 +391,12 @@ def run(args: argparse.Namespace) -> int:
         print("error: give the input recording(s) and the output file", file=sys.stderr)
         return 2
     inputs, output = [Path(p) for p in args.paths[:-1]], Path(args.paths[-1])
+    from nodes.recording_check import mcap_problem
+
     for p in inputs:
-        if not p.is_file():
-            print(f"error: no such file: {p}", file=sys.stderr)
+        problem = mcap_problem(p)
+        if problem:
+            print(f"error: {p}: {problem}", file=sys.stderr)
             return 2
     if output.resolve() in {p.resolve() for p in inputs}:
         print("error: the output would overwrite an input", file=sys.stderr)

@@ -125,3 +125,40 @@ def test_node_and_driver_commands_refuse_abbreviations(capsys):
         with pytest.raises(SystemExit) as e:
             mod.main(argv)
         assert e.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err
+
+
+def test_an_input_error_that_reaches_the_command_line_is_one_line_not_a_traceback(monkeypatch, capsys, tmp_path):
+    """A subcommand that lets a named input error through (a bad checkpoint, world or port) exits 2 with it."""
+    import nodes.inspect
+    from drivers_mock.world import WorldError
+
+    def bad(_args):
+        raise WorldError(f"{tmp_path}/town.json: not valid JSON")
+
+    monkeypatch.setattr(nodes.inspect, "run_nodes", bad)
+    assert main(["nodes"]) == 2
+    assert capsys.readouterr().err.strip() == f"error: deepipc nodes: {tmp_path}/town.json: not valid JSON"
+
+    def missing(_args):
+        open(tmp_path / "nope.pt", "rb")
+
+    monkeypatch.setattr(nodes.inspect, "run_nodes", missing)
+    assert main(["nodes"]) == 2
+    assert capsys.readouterr().err.strip() == f"error: deepipc nodes: {tmp_path}/nope.pt: No such file or directory"
+
+    def bug(_args):
+        raise ZeroDivisionError("a bug keeps its traceback")
+
+    monkeypatch.setattr(nodes.inspect, "run_nodes", bug)
+    with pytest.raises(ZeroDivisionError):
+        main(["nodes"])
+
+
+def test_export_foxglove_refuses_a_file_that_is_not_mcap(tmp_path, capsys):
+    empty, garbage, out = tmp_path / "empty.mcap", tmp_path / "garbage.mcap", tmp_path / "out.mcap"
+    empty.write_bytes(b"")
+    garbage.write_bytes(b"\x00garbage" * 100)
+    assert main(["export-foxglove", str(empty), str(out)]) == 2
+    assert capsys.readouterr().err.strip() == f"error: {empty}: empty file (0 bytes)"
+    assert main(["export-foxglove", str(garbage), str(out)]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err and not out.exists()
