@@ -109,7 +109,7 @@ def test_every_subcommand_refuses_abbreviated_and_unknown_options(capsys):
     assert checked > 100
     with pytest.raises(SystemExit) as e:
         main(["launch", "--dur", "5"])
-    assert e.value.code == 2 and "unrecognized arguments: --dur" in capsys.readouterr().err
+    assert e.value.code == 2 and "deepipc launch: error: unrecognized arguments: --dur 5" in capsys.readouterr().err
 
 
 def test_launch_takes_world_as_a_file_not_as_world_seed():

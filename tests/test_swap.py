@@ -19,7 +19,8 @@ def test_swap_replaces_the_driver_make_before_break(tmp_path, children):
         "[[process]]\nname = 'router'\ncommand = ['{python}', '-m', 'nodes', 'router']\n"
         "[[process]]\nname = 'gnss'\ndevice = 'gnss'\nkeys = ['gnss.fix']\nrestart = 'always'\n"
         f"mock = ['{{python}}', '{PROCS / 'toy_gnss.py'}', '--label', 'mock']\n"
-        f"real = ['{{python}}', '{PROCS / 'toy_gnss.py'}', '--label', 'real']\n")
+        f"real = ['{{python}}', '{PROCS / 'toy_gnss.py'}', '--label', 'real']\n"
+        "replay = ['{python}', '-m', 'nodes', 'replay', '{recording}', '--stand-in', 'gnss', '--loop']\n")
     launch = children([sys.executable, "-m", "nodes", "launch", "--processes", str(plist), "--port", str(port),
                        "--run-dir", str(tmp_path / "runs")])
     launch.wait_for(r"gnss: ready")
@@ -38,6 +39,13 @@ def test_swap_replaces_the_driver_make_before_break(tmp_path, children):
     bad = children([sys.executable, "-m", "nodes", "swap", "lidar", "--to", "real", "-e", ep])
     assert bad.popen.wait(30) == 1
     assert any("no device 'lidar'" in line for line in bad.lines)
+    # a stand-in's recording is checked by the launcher before anything starts
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not a recording" * 10)
+    bad = children([sys.executable, "-m", "nodes", "swap", "gnss", "--to", "replay", "--file", str(garbage), "-e", ep])
+    assert bad.popen.wait(30) == 1
+    assert bad.lines[-1] == (f"error: launcher refused start: start: recording {garbage}: not an MCAP file (it does "
+                             "not start with the MCAP magic bytes)"), bad.lines
     launch.stop(timeout=20)
     assert launch.popen.returncode == 0
     leftover = [p for p in psutil.process_iter(["cmdline"]) if "toy_gnss.py" in " ".join(p.info["cmdline"] or [])
