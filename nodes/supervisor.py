@@ -416,6 +416,13 @@ class Supervisor:
 
     def _start_variant(self, a: StartVariant) -> str:
         base = next(p.spec for p in self.procs.values() if p.spec.device == a.device and p.declared)
+        # A slot holds its driver and at most one replacement being swapped in: repeated requests cannot pile up
+        # processes.
+        live = [p.spec.name for p in self.procs.values()
+                if p.spec.device == a.device and self._state(p) in ("running", "starting", "restarting")]
+        if len(live) >= 2:
+            raise ProcessListError(f"device {a.device!r} already has {', '.join(live)}: a swap is under way; "
+                                   f"stop one first")
         if a.variant == "replay":
             # The list's template; the checked recording path fills its {recording} argument, as one argument.
             cmd = [a.recording if c == RECORDING else c for c in base.variants["replay"]]

@@ -84,7 +84,7 @@ class KeyWatch:
             return [t for t, _, _ in self.arrivals.get(name, [])]
 
 
-LIVE_STATES = ("running", "starting")
+LIVE_STATES = ("running", "starting", "restarting")  # an old driver in any of them is stopped after the swap
 
 
 def swap(session, device: str, to: str, *, vehicle: str | None = None, prefix: str = K.PREFIX,

@@ -140,9 +140,11 @@ def test_launch_sigterm_stops_everything(tmp_path, children):
 def test_the_start_failure_rule_counts_failed_starts_in_a_row():
     f = StartFailures(limit=3)
     assert [f.exited("a", came_up=False) for _ in range(2)] == [1, 2] and not f.exhausted("a")
-    assert f.exited("a", came_up=True) == 0  # it came up: the count starts again
-    assert [f.exited("a", came_up=False) for _ in range(3)] == [1, 2, 3] and f.exhausted("a")
-    assert not f.exhausted("b")
+    assert [f.exited("b", came_up=False) for _ in range(3)] == [1, 2, 3] and f.exhausted("b")
+    # once up in this run, a process is restarted however its restarts end (fail-operational)
+    assert f.exited("a", came_up=True) == 0
+    assert [f.exited("a", came_up=False) for _ in range(5)] == [0] * 5 and not f.exhausted("a")
+    assert not f.exhausted("c")
     assert f.reason("a", 3, None) == "a died 3 times before its READY line; last error: (no output)"
 
 
@@ -195,6 +197,10 @@ def test_a_requested_variant_failing_at_start_is_given_up_alone(tmp_path):
         assert state()["gnss"] == "running" and sup.failure is None and not sup.stop_event.is_set()
         assert "gnss-real-2 died 3 times before its READY line; last error: 12:00:00 bad ERROR" in \
             (tmp_path / "run" / "supervisor.log").read_text()
+        # one replacement at a time per slot: requests cannot pile up processes
+        assert sup.control({"op": "start", "device": "gnss", "variant": "mock"})["ok"]
+        rep = sup.control({"op": "start", "device": "gnss", "variant": "mock"})
+        assert not rep["ok"] and "already has gnss, gnss-mock-2: a swap is under way" in rep["error"]
     finally:
         sup.stop_all()
 
