@@ -109,7 +109,7 @@ def test_launch_duration_runs_and_summarises(tmp_path, children):
                          f"[[process]]\nname = 'toyplant'\ncommand = ['{{python}}', '{PROCS / 'toy_plant.py'}']\n")
     c = children([sys.executable, "-m", "nodes", "launch", "--processes", str(p), "--duration", "8",
                   "--port", str(port), "--run-dir", str(tmp_path / "runs")])
-    assert c.popen.wait(40) == 0
+    assert c.popen.wait(120) == 0  # a ceiling for a loaded machine (starting Python processes there took ~30 s)
     out = "\n".join(c.lines)
     assert re.search(r"ipc/v1/whill0/sensor/whill/state\s+(19|20|21)\.\d+\s+20", out), out
     assert re.search(r"toyplant\s+running", out), out
