@@ -201,6 +201,10 @@ def test_a_requested_variant_failing_at_start_is_given_up_alone(tmp_path):
         assert sup.control({"op": "start", "device": "gnss", "variant": "mock"})["ok"]
         rep = sup.control({"op": "start", "device": "gnss", "variant": "mock"})
         assert not rep["ok"] and "already has gnss, gnss-mock-2: a swap is under way" in rep["error"]
+        # once the old one is asked to stop, the next swap may start (a stopping process does not hold the slot)
+        assert sup.control({"op": "stop", "name": "gnss"})["ok"]
+        rep = sup.control({"op": "start", "device": "gnss", "variant": "mock"})
+        assert rep["ok"] and rep["name"] == "gnss-mock-3", rep
     finally:
         sup.stop_all()
 
