@@ -73,6 +73,8 @@ def _launch(p):
     g.add_argument("--route", default=None, help="route name of the simulated world (default: the list's)")
     g.add_argument("--condition", default=None, choices=("noon", "evening"))
     g.add_argument("--world-seed", default=None, help="world seed of the simulated town")
+    g.add_argument("--world", metavar="FILE", default=None,
+                   help="a world file (JSON) instead of the town of --world-seed")
     g.add_argument("--checkpoint", default=None, help="model checkpoint for the inference node")
     g.add_argument("--summary-json", default=None, help="also write the drive summary here")
 
@@ -115,12 +117,15 @@ PLUGINS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes")
+    # allow_abbrev=False here and in every subcommand: argparse would take --world for --world-seed, or --dur for
+    # --duration; an option is spelled out or refused.
+    p = argparse.ArgumentParser(
+        prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes", allow_abbrev=False)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, builder, _) in COMMANDS.items():
-        builder(sub.add_parser(name, help=help_, description=help_))
+        builder(sub.add_parser(name, help=help_, description=help_, allow_abbrev=False))
     for name, (help_, module) in PLUGINS.items():
-        sp = sub.add_parser(name, help=help_, description=help_)
+        sp = sub.add_parser(name, help=help_, description=help_, allow_abbrev=False)
         try:
             importlib.import_module(module).add_arguments(sp)
         except ImportError as e:
@@ -128,9 +133,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# The project's "this input is bad" errors: each names the file or option and what is wrong with it, so a
+# subcommand that lets one through prints that one line (exit 2) instead of a traceback. Looked up only in modules
+# already imported (``deepipc hz`` does not import torch to check for a checkpoint error); anything else is a bug
+# and keeps its traceback.
+INPUT_ERRORS = ("deepipc.checkpoint:CheckpointError", "deepipc.dataset:DatasetError", "drivers_mock.world:WorldError",
+                "nodes.supervisor:ProcessListError", "nodes.bus:BusError", "drivers.link:PortError")
+
+
+def input_error(e: BaseException) -> str | None:
+    """The one-line message for an input error, or None for anything else."""
+    for name in INPUT_ERRORS:
+        mod, cls = name.split(":")
+        t = getattr(sys.modules.get(mod), cls, None)
+        if t is not None and isinstance(e, t):
+            return str(e)
+    if isinstance(e, (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)) and e.filename:
+        return f"{e.filename}: {e.strerror}"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # refused by the subcommand's own parser, so the message names it: "deepipc launch: error: ..."
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        sub.choices[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "_unavailable", None):
         print(f"error: {args._unavailable}", file=sys.stderr)
         return 2
@@ -143,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(getattr(importlib.import_module(mod), fn)(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except Exception as e:
+        msg = input_error(e)
+        if msg is None:
+            raise
+        print(f"error: deepipc {args.command}: {msg}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
