@@ -4,7 +4,11 @@ Every consumer keeps one ``InputMonitor`` per input. Times are nanoseconds on th
 (injected: the simulated clock in lockstep and replay tests). The monitor answers:
 
 * alive    -- the last message is younger than the key's staleness budget;
-* rate_ok  -- the rate measured over a sliding window is at least the key's minimum rate;
+* rate_ok  -- the rate measured over a sliding window is at least the key's minimum rate;  after the publisher
+  (re)started -- the first message, a new generation, or the first message after a gap longer than the staleness
+  budget (a restarted router) -- the window only holds what arrived since, so the rate is judged on those
+  arrivals once they span a few periods instead of waiting for a full window of the new publisher (or, worse,
+  averaging its arrivals with the gap and calling a healthy restarted publisher too slow for a whole window);
 * valid    -- the last message decoded, passed validation and carried ``valid = true``;
 
 and ``ok = alive and rate_ok and valid``, with ``reason`` naming what failed. During the startup grace period an
@@ -50,9 +54,15 @@ class InputMonitor:
         # Long enough to hold a few periods of the nominal rate, so one late message does not flap the state.
         period = 1.0 / spec.rate_hz if spec.rate_hz > 0 else 1.0
         self.window_ns = int((window_s or max(2.0, 5 * period)) * NS)
+        # A run of arrivals is judged once it spans this much: 3 periods, so one late message right after a
+        # restart does not flap the state (the staleness budget covers the time before).
+        self.min_span_ns = min(self.window_ns, int(3 * period * NS))
+        # A gap this long ends a run of arrivals: the input was stale (or, without a budget, a whole window).
+        self.gap_ns = int(spec.stale_s * NS) if spec.stale_s is not None else self.window_ns
         self._times: deque[int] = deque()
         self.last_ns: int | None = None
         self.first_ns: int | None = None
+        self.run_ns: int | None = None  # first arrival of the current run (start, restart, after a gap)
         self.valid = False
         self.invalid_reason = "nothing received"
         self.generation: int | None = None
@@ -64,6 +74,10 @@ class InputMonitor:
         proves the publisher is alive, but makes the input invalid). Returns True when the publisher's
         generation changed (not on the first message)."""
         self.received += 1
+        changed = gen is not None and self.generation is not None and gen != self.generation
+        if self.last_ns is None or changed or recv_ns - self.last_ns > self.gap_ns:
+            self.run_ns = recv_ns
+            self._times.clear()
         self.last_ns = recv_ns
         if self.first_ns is None:
             self.first_ns = recv_ns
@@ -76,15 +90,19 @@ class InputMonitor:
             return False
         self.valid = bool(valid)
         self.invalid_reason = "" if valid else "publisher marked it invalid"
-        changed = gen is not None and self.generation is not None and gen != self.generation
         if gen is not None:
             self.generation = gen
         return changed
 
     def rate_hz(self, now_ns: int) -> float | None:
-        """Messages per second over the window ending now; None until a full window has been observed."""
-        if self.first_ns is None or now_ns - self.first_ns < self.window_ns:
+        """Messages per second over the window ending now. A run younger than a window (see the module doc) is
+        measured over its own span, arrivals / time since its first one, once that spans ``min_span_ns``; None
+        before (nothing to judge yet: staleness is what protects then)."""
+        if self.run_ns is None:
             return None
+        span = now_ns - self.run_ns
+        if span < self.window_ns:
+            return None if span < self.min_span_ns else len(self._times) / (span / NS)
         # arrival times are in order: skip the old ones at the left instead of scanning all (runs every step)
         times, k = self._times, 0
         while k < len(times) and now_ns - times[k] > self.window_ns:

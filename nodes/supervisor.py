@@ -148,13 +148,19 @@ def _pdeathsig() -> None:
         pass
 
 
+# The first restart comes 0.1 s after a death (one poll of the main loop: a killed node is back driving within
+# ~3 s, and waiting longer only adds to the time the vehicle stands), doubling to BACKOFF_MAX_S for one that keeps
+# crashing.
+BACKOFF_FIRST_S = 0.1
+
+
 @dataclass
 class Proc:
     spec: ProcessSpec
     popen: subprocess.Popen | None = None
     started_mono: float = 0.0
     restarts: int = 0
-    backoff_s: float = 0.5
+    backoff_s: float = BACKOFF_FIRST_S
     next_start: float | None = None
     last_rc: int | None = None
     ready: threading.Event = field(default_factory=threading.Event)
@@ -233,7 +239,7 @@ class Supervisor:
             self.log(f"{s.name}: exited with {rc}; not restarting (policy {s.restart})")
             return
         if p.started_mono and time.monotonic() - p.started_mono > self.STABLE_S:
-            p.backoff_s = 0.5
+            p.backoff_s = BACKOFF_FIRST_S
         p.next_start = time.monotonic() + p.backoff_s
         self.log(f"{s.name}: exited with {rc}; restarting in {p.backoff_s:.1f} s")
         p.backoff_s = min(self.BACKOFF_MAX_S, p.backoff_s * 2)

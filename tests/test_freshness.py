@@ -62,3 +62,49 @@ def test_set_failures_name_the_input():
     fs["gnss"].observe(S, True, gen=1)
     assert fs.failures(S) == ["imu: never received"]
     assert not fs.all_ok(S)
+
+
+def _feed(m, t0, period_ns, n, gen=1):
+    t = t0
+    for _ in range(n):
+        m.observe(t, True, gen=gen)
+        t += period_ns
+    return t - period_ns
+
+
+def test_restarted_publisher_is_judged_on_its_own_arrivals():
+    # A 4 Hz plan (min 2.4 Hz, 2 s window) whose publisher is killed and restarted 5 s later: it is at rate
+    # again after 3 periods, not after a whole window with the gap in it.
+    m = InputMonitor(K.spec("plan.prediction"), start_ns=0)
+    t = _feed(m, S, S // 4, 20, gen=1)
+    assert m.status(t).ok
+    t0 = t + 5 * S
+    assert m.observe(t0, True, gen=2) is True
+    assert m.status(t0).ok and m.status(t0).rate_hz is None  # one arrival: nothing to judge yet
+    t = _feed(m, t0, S // 4, 4, gen=2)
+    st = m.status(t)
+    assert st.ok and st.rate_ok and st.rate_hz >= 4.0, st
+
+
+def test_gap_without_a_new_generation_starts_a_new_run():
+    # A restarted router: the same publisher, silent for 3 s, then at full rate again.
+    m = InputMonitor(K.spec("camera.rgbd"), start_ns=0)
+    t = _feed(m, S, S // 10, 30)
+    t0 = t + 3 * S
+    t = _feed(m, t0, S // 10, 4)
+    assert m.status(t).ok, m.status(t)
+
+
+def test_restarted_publisher_that_stays_slow_is_caught():
+    # The camera comes back at 4.8 Hz (alive: 0.21 s < 0.35 s, but below its 6 Hz minimum).
+    m = InputMonitor(K.spec("camera.rgbd"), start_ns=0)
+    t = _feed(m, S, S // 10, 30, gen=1)
+    t0 = t + 4 * S
+    period = int(S / 4.8)
+    t = t0
+    for k in range(20):
+        m.observe(t, True, gen=2)
+        if t - t0 >= 1.2 * S:
+            st = m.status(t)  # right at an arrival, where the estimate is highest
+            assert st.alive and not st.rate_ok and "rate" in st.reason, (k, st)
+        t += period

@@ -76,7 +76,7 @@ def test_crashed_process_restarts_with_backoff(tmp_path):
     sup.stop_all()
     log = (tmp_path / "run" / "supervisor.log").read_text()
     delays = [float(x) for x in re.findall(r"restarting in ([\d.]+) s", log)]
-    assert delays[:3] == [0.5, 1.0, 2.0]  # exponential back-off
+    assert delays[:3] == [0.1, 0.2, 0.4]  # exponential back-off from BACKOFF_FIRST_S
     assert "exited with 3" in log
     assert (tmp_path / "run" / "crasher.log").read_text().count("READY crasher") >= 3
 

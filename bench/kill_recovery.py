@@ -1,0 +1,286 @@
+"""Recovery after ``kill -9``: how long the vehicle stands still when one process of the pipeline dies.
+
+Starts the whole pipeline with ``deepipc launch`` (``deploy/processes.toml``, DeepIPC driving) on a free port,
+waits until the WHILL is driving on DeepIPC's commands, then kills each process in turn with SIGKILL (the
+supervisor restarts it) and watches ``whill.state`` and ``control.cmd`` on the bus like the WHILL driver does:
+
+* kill -> stop     = until the WHILL applies throttle 0 or the actuator commands throttle 0 (``-`` when the
+  vehicle never stopped, e.g. for the monitor);
+* kill -> driving  = until the WHILL applies a non-zero throttle from ``control.cmd`` again and keeps doing so
+  (0 when it never stopped);
+* kill -> ready    = until the restarted process printed its READY line (from the supervisor's log).
+
+For the router itself the bus is down while it restarts, so its stop is the first ``whill.state`` seen after
+the bus came back (an upper bound; the WHILL drops a command 200 ms after it arrived, whatever the bus does).
+
+    .venv/bin/python bench/kill_recovery.py [--kills 3] [--processes router,inference] [--route test_01] [--json]
+
+With ``--json`` the last line is one JSON object: per process the kills, their medians and every single kill.
+The same harness (:class:`KillDrill`) runs in ``tests/test_kill_recovery.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from nodes import keys as K  # noqa: E402
+from nodes.bus import BusArgs, init_logging, open_session  # noqa: E402
+from nodes.codec import MessageError, decode  # noqa: E402
+
+NS = 1_000_000_000
+# Every process of the process list with DeepIPC driving, in the order they are killed.
+PROCESSES = ("router", "whill", "gnss", "imu", "camera", "localization", "inference", "actuator", "safety",
+             "monitor")
+DRIVING, STOPPED, OTHER = "driving", "stopped", "other"
+_STARTED = re.compile(r" supervisor (\S+): started pid (\d+)")
+_READY = re.compile(r" supervisor (\S+): ready after")
+
+
+@dataclass
+class Kill:
+    process: str
+    pid: int
+    stop_s: float | None  # kill -> throttle 0 (None: it never stopped)
+    driving_s: float | None  # kill -> driving again (None: not within the timeout)
+    restart_pid: int | None
+    note: str = ""
+
+
+@dataclass
+class Sample:
+    mono_ns: int
+    what: str  # DRIVING / STOPPED / OTHER
+    key: str  # "whill" or "cmd"
+
+
+@dataclass
+class _Log:
+    pids: dict[str, int] = field(default_factory=dict)
+    starts: dict[str, int] = field(default_factory=dict)
+
+
+class KillDrill:
+    """A launched pipeline, a bus watcher of what the WHILL applies, and SIGKILL on request."""
+
+    def __init__(self, run_dir: Path, *, port: int | None = None, route: str | None = None,
+                 extra_args: tuple[str, ...] = (), settle_s: float = 1.5, out=sys.stdout):
+        self.port = port or _free_port()
+        self.root = Path(run_dir)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.settle_ns = int(settle_s * NS)
+        self.out = out
+        argv = [sys.executable, "-m", "nodes", "launch", "--port", str(self.port), "--run-dir", str(self.root)]
+        if route:
+            argv += ["--route", route]
+        argv += list(extra_args)
+        self._launch_log = open(self.root / "launch.out", "ab")
+        self.launch = subprocess.Popen(argv, cwd=REPO, stdout=self._launch_log, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, start_new_session=True)
+        self.samples: list[Sample] = []
+        self.lock = threading.Lock()
+        self.session = None
+        self._subs = []
+
+    # -- the bus watcher -----------------------------------------------------------------------------------------
+    def connect(self, timeout_s: float = 60.0) -> None:
+        init_logging("error")
+        self.session = open_session(BusArgs(connect=[f"tcp/127.0.0.1:{self.port}"], connect_timeout_s=timeout_s))
+        self._subs = [self.session.declare_subscriber(K.key("whill.state"), self._on("whill")),
+                      self.session.declare_subscriber(K.key("control.cmd"), self._on("cmd"))]
+
+    def _on(self, key: str):
+        def cb(sample) -> None:
+            now = time.monotonic_ns()
+            att = sample.attachment
+            try:
+                m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            except MessageError:
+                return
+            if key == "whill":
+                th, src = float(m["applied_throttle"]), m["applied_source"]
+                what = STOPPED if th <= 0.0 else DRIVING if src == "cmd" else OTHER
+            else:  # the actuator's command: only its stops count (driving is what the WHILL applies)
+                what = STOPPED if float(m["throttle"]) <= 0.0 else OTHER
+            with self.lock:
+                self.samples.append(Sample(now, what, key))
+        return cb
+
+    def driving_since(self) -> int | None:
+        """Start of the current unbroken stretch of driving (the WHILL on DeepIPC's non-zero throttle)."""
+        with self.lock:
+            since = None
+            for s in reversed(self.samples):
+                if s.key == "whill" and s.what == DRIVING:
+                    since = s.mono_ns
+                elif s.what == STOPPED or (s.key == "whill" and s.what == OTHER):
+                    break
+            if since is not None and time.monotonic_ns() - self._last_whill_ns() > NS // 5:
+                return None  # no whill.state lately: not known to be driving
+            return since
+
+    def _last_whill_ns(self) -> int:
+        return next((s.mono_ns for s in reversed(self.samples) if s.key == "whill"), 0)
+
+    def wait_driving(self, timeout_s: float, settle_ns: int | None = None) -> int | None:
+        """Waits until the WHILL has been driving for ``settle_ns``; returns when that stretch began."""
+        settle = self.settle_ns if settle_ns is None else settle_ns
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if self.launch.poll() is not None:
+                raise RuntimeError(f"the launcher exited ({self.launch.returncode}); see {self.root}")
+            since = self.driving_since()
+            if since is not None and time.monotonic_ns() - since >= settle:
+                return since
+            time.sleep(0.02)
+        return None
+
+    # -- the supervisor's log ------------------------------------------------------------------------------------
+    def _supervisor_log(self) -> _Log:
+        logs = sorted(self.root.glob("*/supervisor.log"))
+        out = _Log()
+        if not logs:
+            return out
+        for line in logs[-1].read_text(errors="replace").splitlines():
+            m = _STARTED.search(line)
+            if m:
+                out.pids[m.group(1)] = int(m.group(2))
+                out.starts[m.group(1)] = out.starts.get(m.group(1), 0) + 1
+        return out
+
+    def pid(self, name: str) -> int:
+        pid = self._supervisor_log().pids.get(name)
+        if pid is None:
+            raise RuntimeError(f"{name} was not started by the launcher (see {self.root})")
+        return pid
+
+    # -- one kill ------------------------------------------------------------------------------------------------
+    def kill(self, name: str, timeout_s: float = 30.0) -> Kill:
+        """SIGKILL ``name`` while driving; waits until it drives again (or ``timeout_s``)."""
+        pid = self.pid(name)
+        t_kill = time.monotonic_ns()
+        os.kill(pid, signal.SIGKILL)
+        t_end = t_kill + int(timeout_s * NS)
+        restart_pid, driving = None, None
+        while time.monotonic_ns() < t_end:
+            if restart_pid is None:
+                new = self._supervisor_log().pids.get(name)
+                restart_pid = new if new is not None and new != pid else None
+            since = self.driving_since()
+            # Done once the process is back and the vehicle has driven for settle_s since (or never stopped).
+            if restart_pid is not None and since is not None and time.monotonic_ns() - max(since, t_kill) >= \
+                    self.settle_ns:
+                driving = max(0, since - t_kill)
+                break
+            time.sleep(0.02)
+        with self.lock:
+            stop = next((s.mono_ns for s in self.samples if s.mono_ns > t_kill and s.what == STOPPED), None)
+        return Kill(name, pid, None if stop is None else (stop - t_kill) / NS,
+                    None if driving is None else driving / NS, restart_pid,
+                    "" if driving is not None else f"not driving within {timeout_s:g} s")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        if self.session is not None:
+            self.session.close()
+        if self.launch.poll() is None:
+            os.killpg(self.launch.pid, signal.SIGTERM)
+            try:
+                self.launch.wait(timeout=40)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.launch.pid, signal.SIGKILL)
+                self.launch.wait()
+        self._launch_log.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def _median(v: list[float | None]) -> float | None:
+    v = [x for x in v if x is not None]
+    return statistics.median(v) if v else None
+
+
+def table(kills: list[Kill], order: tuple[str, ...]) -> tuple[str, dict]:
+    rows = ["process       kills  kill->stop s (median)  kill->driving s (median, max)  not recovered"]
+    res = {}
+    for name in order:
+        ks = [k for k in kills if k.process == name]
+        if not ks:
+            continue
+        stops = [k.stop_s for k in ks]
+        drives = [k.driving_s for k in ks]
+        failed = sum(d is None for d in drives)
+        worst = None if failed else max(drives)
+        res[name] = {"kills": len(ks), "stop_s_median": _median(stops), "driving_s_median": _median(drives),
+                     "driving_s_max": worst, "not_recovered": failed, "each": [asdict(k) for k in ks]}
+        rows.append(f"{name:<13} {len(ks):>5}  {_fmt(_median(stops)):>21}  "
+                    f"{_fmt(_median(drives)):>15}, {_fmt(worst):>6}         {failed:>13}")
+    return "\n".join(rows), res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--processes", default=",".join(PROCESSES), help="comma-separated, killed in this order")
+    ap.add_argument("--kills", type=int, default=1, help="kills per process (rounds over the list; default 1)")
+    ap.add_argument("--route", default=None, help="route to drive (default: the process list's)")
+    ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for driving after a kill")
+    ap.add_argument("--settle", type=float, default=1.5, help="seconds of driving that count as driving again")
+    ap.add_argument("--run-dir", default=None, help="launcher run folder (default: a new temporary one)")
+    ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="passed to deepipc launch")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    order = tuple(p.strip() for p in args.processes.split(",") if p.strip())
+    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="kill-recovery-"))
+    extra = tuple(x for s in args.set for x in ("--set", s))
+    drill = KillDrill(run_dir, route=args.route, extra_args=extra, settle_s=args.settle)
+    kills: list[Kill] = []
+    try:
+        drill.connect()
+        print(f"pipeline on port {drill.port}, logs in {run_dir}; waiting for DeepIPC to drive", flush=True)
+        if drill.wait_driving(300) is None:
+            print("the vehicle did not start driving within 300 s", file=sys.stderr)
+            return 1
+        for _ in range(args.kills):
+            for name in order:
+                if drill.wait_driving(args.timeout) is None:
+                    print(f"not driving before killing {name}; skipped", flush=True)
+                    continue
+                k = drill.kill(name, args.timeout)
+                kills.append(k)
+                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s"
+                      + (f"  ({k.note})" if k.note else ""), flush=True)
+    finally:
+        drill.close()
+    text, res = table(kills, order)
+    print(text)
+    if args.json:
+        print(json.dumps({"processes": res, "run_dir": str(run_dir)}))
+    return 0 if all(k.driving_s is not None for k in kills) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
