@@ -114,13 +114,17 @@ PLUGINS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command`` given, only that plugin's module is imported for its arguments (a plugin's
+    module may import torch, ~2-6 s here: ``deepipc router`` restarted by the launcher must not wait for that)."""
     p = argparse.ArgumentParser(prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, builder, _) in COMMANDS.items():
         builder(sub.add_parser(name, help=help_, description=help_))
     for name, (help_, module) in PLUGINS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
+        if command is not None and command != name:
+            continue  # not the one that runs: its help line is enough
         try:
             importlib.import_module(module).add_arguments(sp)
         except ImportError as e:
@@ -130,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv[0] if argv and not argv[0].startswith("-") else None).parse_args(argv)
     if getattr(args, "_unavailable", None):
         print(f"error: {args._unavailable}", file=sys.stderr)
         return 2
