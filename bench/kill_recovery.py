@@ -49,7 +49,9 @@ PROCESSES = ("router", "whill", "gnss", "imu", "camera", "localization", "infere
              "monitor")
 DRIVING, STOPPED, OTHER = "driving", "stopped", "other"
 _STARTED = re.compile(r" supervisor (\S+): started pid (\d+)")
-_READY = re.compile(r" supervisor (\S+): ready after")
+# The launcher's start sequence is over once every process was waited for (ready or not); until then it does not
+# restart anything, so no kill may come before.
+_WAITED = re.compile(r" supervisor (\S+): (?:ready after|not ready within)")
 
 
 @dataclass
@@ -73,6 +75,7 @@ class Sample:
 class _Log:
     pids: dict[str, int] = field(default_factory=dict)
     starts: dict[str, int] = field(default_factory=dict)
+    waited: set[str] = field(default_factory=set)
 
 
 class KillDrill:
@@ -145,7 +148,7 @@ class KillDrill:
             if self.launch.poll() is not None:
                 raise RuntimeError(f"the launcher exited ({self.launch.returncode}); see {self.root}")
             since = self.driving_since()
-            if since is not None and time.monotonic_ns() - since >= settle:
+            if since is not None and time.monotonic_ns() - since >= settle and self.started_all():
                 return since
             time.sleep(0.02)
         return None
@@ -161,7 +164,24 @@ class KillDrill:
             if m:
                 out.pids[m.group(1)] = int(m.group(2))
                 out.starts[m.group(1)] = out.starts.get(m.group(1), 0) + 1
+            m = _WAITED.search(line)
+            if m:
+                out.waited.add(m.group(1))
         return out
+
+    def started_all(self) -> bool:
+        """True once the launcher has started every process of its list and waited for each."""
+        names = self.process_names()
+        return bool(names) and names <= self._supervisor_log().waited
+
+    def process_names(self) -> set[str]:
+        lists = sorted(self.root.glob("*/processes.json"))
+        if not lists:
+            return set()
+        try:
+            return {p["name"] for p in json.loads(lists[-1].read_text())}
+        except (json.JSONDecodeError, KeyError, TypeError):
+            return set()  # being written
 
     def pid(self, name: str) -> int:
         pid = self._supervisor_log().pids.get(name)
