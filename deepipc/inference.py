@@ -18,6 +18,11 @@ environment (it must be set before torch is imported, i.e. by the launcher), and
 (``num_threads=1``). OpenVINO did not show the effect (~18-22 ms on the same loaded machine), and the ONNX Runtime
 backend disables its spinning.
 
+Start-up: ``Predictor.load`` with a fast backend imports no torch when the checkpoint file was loaded before with
+this code (:mod:`deepipc.prepared` records its export): it starts the runtime on the cached graphs, ~1 s here instead
+of ~4-6 s, which is most of what a restarted inference node stands still for. ``predictor.model`` (the PyTorch
+network) is then loaded from the checkpoint on first use only.
+
 ``Predictor.untrained(config)`` builds a randomly initialised predictor for pipeline smoke runs; every
 :class:`Prediction` it returns has ``untrained=True`` and a ``warning`` string, so nothing downstream can mistake
 it for a real model.
@@ -31,17 +36,20 @@ import time
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
-from .backends import EagerBackend, InferenceBackend, RawOutputs, create_backend
-from .bev import BEVProjection
-from .checkpoint import TrainingMetadata, load_checkpoint
+from . import prepared as prepared_cache
+from .bev_cells import bev_cell_index, bev_occupancy
 from .config import DeepIPCConfig, get_config
 from .control import ControlConfig, ControlDecision, DeepIPCController, PolicyWeights
-from .model import DeepIPC
 from .observation import FramePreprocessor, NetworkInputs, Observation
+from .runtime import InferenceBackend, OnnxRuntimeBackend, OpenVinoBackend, RawOutputs, resolve_backend_name
+
+if TYPE_CHECKING:  # torch-backed types, imported where they are used (see "Start-up" above)
+    from .checkpoint import TrainingMetadata
+    from .model import DeepIPC
 
 log = logging.getLogger(__name__)
 
@@ -81,18 +89,19 @@ class Prediction:
     warning: str | None = None
     # For the lazily computed BEV map.
     _point_cloud: np.ndarray | None = field(default=None, repr=False)
-    _bev_projection: BEVProjection | None = field(default=None, repr=False)
+    _bev_grid: DeepIPCConfig | None = field(default=None, repr=False)
 
     @cached_property
     def bev_occupancy(self) -> np.ndarray:
         """(C, Hb, Wb) bool: class c seen in cell (row, col). Recomputed from the class map and point cloud with
-        the network's own projection (the same code as inside the graph), on first access only."""
-        if self._point_cloud is None or self._bev_projection is None:
+        the network's projection (NumPy, bit-identical to :class:`~deepipc.bev.BEVProjection`), on first access
+        only."""
+        if self._point_cloud is None or self._bev_grid is None:
             raise ValueError("this prediction carries no point cloud to build the BEV map from")
-        with torch.inference_mode():
-            bev = self._bev_projection(torch.from_numpy(self.seg_class_map.astype(np.int64))[None],
-                                       torch.from_numpy(self._point_cloud).permute(0, 3, 1, 2))
-        return bev[0].numpy() > 0.5
+        c = self._bev_grid
+        cells = bev_cell_index(self._point_cloud[0], c.bev_height, c.bev_width, c.bev_lateral_range_m,
+                               c.bev_forward_range_m)
+        return bev_occupancy(self.seg_class_map, cells, c.num_classes, c.bev_height, c.bev_width)
 
     @cached_property
     def bev_class_map(self) -> np.ndarray:
@@ -132,23 +141,49 @@ class Predictor:
         'openvino' or 'fast' (OpenVINO if installed, else ONNX Runtime). ``num_threads`` limits the backend's
         threads (for 'eager' it sets torch's global thread count). ``precision``: 'bf16' or 'fp32' for OpenVINO
         (default bf16 where the CPU supports it)."""
+        import torch
+
+        from .backends import create_backend
+
         if num_threads and backend == "eager":
             torch.set_num_threads(int(num_threads))
-        self.model = model.eval()
-        self.config: DeepIPCConfig = model.config
+        self._model = model.eval()
+        self._setup(model.config, control_config, policy_weights, untrained, source,
+                    metadata.to_dict() if metadata is not None else {}, policy_weights_origin)
+        self._metadata = metadata
+        self.backend: InferenceBackend = create_backend(backend, self._model, cache_dir=cache_dir,
+                                                        num_threads=num_threads, precision=precision,
+                                                        warmup_runs=warmup_runs)
+        if untrained:
+            log.warning("%s (config %r, backend %s)", UNTRAINED_WARNING, self.config.name, self.backend.name)
+
+    def _setup(self, config: DeepIPCConfig, control_config: ControlConfig | None,
+               policy_weights: PolicyWeights | None, untrained: bool, source: str | None,
+               metadata: dict[str, Any], policy_weights_origin: str | None) -> None:
+        self.config: DeepIPCConfig = config
         self.untrained_weights = untrained
         self.source = source
-        self.metadata = metadata or TrainingMetadata()
+        self._metadata_dict = metadata
         self.policy_weights_origin = policy_weights_origin or ("caller" if policy_weights else "default 0.5")
         self.preprocessor = FramePreprocessor(self.config)
         self.controller = DeepIPCController(control_config, policy_weights)
-        self.backend: InferenceBackend = create_backend(backend, self.model, cache_dir=cache_dir,
-                                                        num_threads=num_threads, precision=precision,
-                                                        warmup_runs=warmup_runs)
-        self._bev_projection = BEVProjection(self.config.num_classes, self.config.bev_height, self.config.bev_width,
-                                             self.config.bev_lateral_range_m, self.config.bev_forward_range_m)
-        if untrained:
-            log.warning("%s (config %r, backend %s)", UNTRAINED_WARNING, self.config.name, self.backend.name)
+
+    @property
+    def model(self) -> DeepIPC:
+        """The PyTorch network. A predictor started from a prepared entry loads it from its checkpoint now."""
+        if self._model is None:
+            from .checkpoint import load_checkpoint
+
+            self._model = load_checkpoint(self.source, expected_config=self.config).model.eval()
+        return self._model
+
+    @property
+    def metadata(self) -> TrainingMetadata:
+        if self._metadata is None:
+            from .checkpoint import TrainingMetadata
+
+            self._metadata = TrainingMetadata.from_dict(self._metadata_dict)
+        return self._metadata
 
     @classmethod
     def load(cls, path: str | os.PathLike, backend: str = "eager", *, expected_config: DeepIPCConfig | None = None,
@@ -157,18 +192,63 @@ class Predictor:
         """Load a checkpoint (see :mod:`deepipc.checkpoint`; errors name what is wrong). The policy betas come from
         ``policy_weights`` if given, else from the checkpoint's metadata (stored betas or MGN loss weights), else
         0.5."""
+        path = Path(path)
+        name = resolve_backend_name(backend)
+        sha = None
+        if name != "eager":  # a fast backend: the checkpoint's export may be cached, then no torch is needed
+            sha = prepared_cache.file_sha256(path) if path.is_file() else None
+            entry = prepared_cache.lookup(path, kwargs.get("cache_dir"), sha) if sha else None
+            if entry is not None and (expected_config is None or entry.config == expected_config):
+                return cls._from_prepared(entry, name, control_config=control_config,
+                                          policy_weights=policy_weights, **kwargs)
+        from .checkpoint import load_checkpoint
+
         ckpt = load_checkpoint(path, expected_config=expected_config)
         weights, origin = (policy_weights, "caller") if policy_weights is not None else \
             ckpt.metadata.resolved_policy_weights()
         log.info("loaded %s (config %r, epoch %s); policy betas from %s: %s", path, ckpt.config.name,
                  ckpt.metadata.epoch, origin, weights)
-        return cls(ckpt.model, backend, control_config=control_config, policy_weights=weights,
-                   source=str(Path(path)), metadata=ckpt.metadata, policy_weights_origin=origin, **kwargs)
+        predictor = cls(ckpt.model, backend, control_config=control_config, policy_weights=weights,
+                        source=str(path), metadata=ckpt.metadata, policy_weights_origin=origin, **kwargs)
+        graphs = getattr(predictor.backend, "graphs", None)
+        if sha is not None and graphs is not None:
+            stored, stored_origin = ckpt.metadata.resolved_policy_weights()  # the checkpoint's, not a caller's
+            prepared_cache.save(path, sha, ckpt.config, graphs, stored, stored_origin, ckpt.metadata.to_dict(),
+                                kwargs.get("cache_dir"))
+        return predictor
+
+    @classmethod
+    def _from_prepared(cls, entry: prepared_cache.PreparedModel, backend: str, *,
+                       control_config: ControlConfig | None = None, policy_weights: PolicyWeights | None = None,
+                       cache_dir: str | os.PathLike | None = None, num_threads: int | None = None,
+                       precision: str | None = None, warmup_runs: int = 3) -> "Predictor":
+        """A predictor on the cached export of a checkpoint (see "Start-up" in the module doc): no torch."""
+        self = cls.__new__(cls)
+        weights, origin = (policy_weights, "caller") if policy_weights is not None else \
+            (entry.policy_weights, entry.policy_weights_origin)
+        self._model = None
+        self._metadata = None
+        self._setup(entry.config, control_config, weights, False, str(entry.checkpoint), entry.metadata, origin)
+        if backend == "onnxruntime":
+            if precision not in (None, "fp32"):
+                raise ValueError("the onnxruntime backend runs fp32 only")
+            self.backend = OnnxRuntimeBackend(entry.graphs, entry.config, num_threads)
+        else:
+            self.backend = OpenVinoBackend(entry.graphs, entry.config, num_threads, precision)
+        self.backend.warmup(warmup_runs)
+        log.info("loaded %s from its prepared export %s (config %r, epoch %s); policy betas from %s: %s",
+                 entry.checkpoint, entry.graphs.directory.name, entry.config.name, entry.metadata.get("epoch"),
+                 origin, weights)
+        return self
 
     @classmethod
     def untrained(cls, config: str | DeepIPCConfig = "tiny", backend: str = "eager", *, seed: int = 0,
                   **kwargs) -> "Predictor":
         """A randomly initialised predictor (seeded) for smoke runs; its predictions are flagged untrained."""
+        import torch
+
+        from .model import DeepIPC
+
         config = get_config(config) if isinstance(config, str) else config
         with torch.random.fork_rng():
             torch.manual_seed(seed)
@@ -190,6 +270,8 @@ class Predictor:
         """Run this predictor's backend and the eager reference on ``observations`` and report the worst
         deviation. Use it at startup (e.g. on a few recorded frames) to check a fast backend on *your* weights:
         bf16 error depends on the weights, so no fixed tolerance holds for every model."""
+        from .backends import EagerBackend
+
         reference = self.backend if isinstance(self.backend, EagerBackend) else EagerBackend(self.model)
         wp = st = th = seg = 0.0
         frames = 0
@@ -232,5 +314,5 @@ class Predictor:
             untrained=self.untrained_weights,
             warning=UNTRAINED_WARNING if self.untrained_weights else None,
             _point_cloud=inputs.point_cloud,
-            _bev_projection=self._bev_projection,
+            _bev_grid=self.config,
         )

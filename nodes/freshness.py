@@ -54,9 +54,10 @@ class InputMonitor:
         # Long enough to hold a few periods of the nominal rate, so one late message does not flap the state.
         period = 1.0 / spec.rate_hz if spec.rate_hz > 0 else 1.0
         self.window_ns = int((window_s or max(2.0, 5 * period)) * NS)
-        # A run of arrivals is judged once it spans this much: 3 periods, so one late message right after a
-        # restart does not flap the state (the staleness budget covers the time before).
-        self.min_span_ns = min(self.window_ns, int(3 * period * NS))
+        # A run of arrivals is judged once it spans this much: 1 s and at least 3 periods, so the first messages
+        # of a (re)started publisher, or one late message among them, do not flap the state (the staleness
+        # budget is what protects before).
+        self.min_span_ns = min(self.window_ns, int(max(1.0, 3 * period) * NS))
         # A gap this long ends a run of arrivals: the input was stale (or, without a budget, a whole window).
         self.gap_ns = int(spec.stale_s * NS) if spec.stale_s is not None else self.window_ns
         self._times: deque[int] = deque()

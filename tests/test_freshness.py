@@ -73,8 +73,8 @@ def _feed(m, t0, period_ns, n, gen=1):
 
 
 def test_restarted_publisher_is_judged_on_its_own_arrivals():
-    # A 4 Hz plan (min 2.4 Hz, 2 s window) whose publisher is killed and restarted 5 s later: it is at rate
-    # again after 3 periods, not after a whole window with the gap in it.
+    # A 4 Hz plan (min 2.4 Hz, 2 s window) whose publisher is killed and restarted 5 s later: its rate is judged
+    # on its own arrivals after 1 s, not on a window with the gap in it (0.5 Hz, for a whole window).
     m = InputMonitor(K.spec("plan.prediction"), start_ns=0)
     t = _feed(m, S, S // 4, 20, gen=1)
     assert m.status(t).ok
@@ -82,6 +82,8 @@ def test_restarted_publisher_is_judged_on_its_own_arrivals():
     assert m.observe(t0, True, gen=2) is True
     assert m.status(t0).ok and m.status(t0).rate_hz is None  # one arrival: nothing to judge yet
     t = _feed(m, t0, S // 4, 4, gen=2)
+    assert m.status(t).ok and m.status(t).rate_hz is None
+    t = _feed(m, t + S // 4, S // 4, 1, gen=2)
     st = m.status(t)
     assert st.ok and st.rate_ok and st.rate_hz >= 4.0, st
 

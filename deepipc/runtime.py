@@ -1,0 +1,277 @@
+"""Running an exported DeepIPC on a CPU runtime (ONNX Runtime, OpenVINO) with NumPy only: no torch here.
+
+:mod:`deepipc.backends` exports the model's two graphs to ONNX (that needs torch) and caches them; this module
+only runs such an export. A process that finds its export in the cache (:mod:`deepipc.prepared`) therefore
+starts without importing torch, which alone takes 2-6 s on a small loaded CPU: most of the time a restarted
+inference node used to stand still.
+
+An export directory holds ``perception.onnx``, ``driving.onnx``, ``config.json`` and ``files.json`` (size and
+SHA-256 of each graph, written before the directory is moved into place): :meth:`ExportedGraphs.check` finds a
+truncated or altered graph before a runtime tries to parse it. OpenVINO keeps its compiled blobs in the export's
+``openvino-cache/`` (``CACHE_DIR``): a blob it cannot load makes the cache be cleared and the graphs compiled
+again, never a failed start.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bev_cells import bev_cell_index
+from .config import DeepIPCConfig
+from .observation import NetworkInputs
+
+log = logging.getLogger(__name__)
+# Bump EXPORT_VERSION when the exported graph modules (deepipc.backends) or the export layout change
+# (4: files.json); it is part of every cache key.
+EXPORT_VERSION = "deepipc-export-4"
+ONNX_OPSET = 17
+BACKENDS = ("eager", "onnxruntime", "openvino")
+FAST_BACKEND_PREFERENCE = ("openvino", "onnxruntime")
+GRAPH_FILES = ("perception.onnx", "driving.onnx")
+FILES_RECORD = "files.json"
+
+
+def default_cache_dir() -> Path:
+    """Where exports and prepared entries are cached: ``$DEEPIPC_CACHE_DIR`` or ``~/.cache/deepipc``."""
+    env = os.environ.get("DEEPIPC_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "deepipc"
+
+
+class CacheEntryError(ValueError):
+    """A cached export is incomplete, truncated or altered (the message says which file and how)."""
+
+
+@dataclass
+class RawOutputs:
+    """What a backend returns for one frame (owned copies, safe to keep)."""
+
+    seg_class: np.ndarray  # (H, W) uint8
+    waypoints: np.ndarray  # (N, 2) float32
+    mlp_steering: float
+    mlp_throttle: float
+
+
+class InferenceBackend(ABC):
+    name: str
+    precision: str
+
+    @abstractmethod
+    def run(self, inputs: NetworkInputs) -> RawOutputs:
+        ...
+
+    def bev_cells(self, inputs: NetworkInputs) -> np.ndarray:
+        """(1, H, W) int32 BEV cell of each pixel, the exported perception graph's second input (the config's grid,
+        as the model's :class:`~deepipc.bev.BEVProjection` uses it)."""
+        c = self.config
+        return bev_cell_index(inputs.point_cloud, c.bev_height, c.bev_width, c.bev_lateral_range_m,
+                              c.bev_forward_range_m)
+
+    def warmup(self, runs: int = 3) -> None:
+        """Run on blank inputs so lazy initialisation and first-run slowness happen before serving."""
+        c = self.config
+        blank = NetworkInputs(
+            rgb=np.zeros((1, c.input_height, c.input_width, 3), np.uint8),
+            point_cloud=np.zeros((1, c.input_height, c.input_width, 3), np.float32),
+            route_points=np.zeros((1, 2, 2), np.float32),
+            wheel_speeds=np.zeros((1, 2), np.float32),
+        )
+        for _ in range(runs):
+            self.run(blank)
+
+
+def _raw_outputs(seg_class: np.ndarray, waypoints: np.ndarray, controls: np.ndarray) -> RawOutputs:
+    return RawOutputs(
+        seg_class=np.array(seg_class[0], dtype=np.uint8, copy=True),
+        waypoints=np.array(waypoints[0], dtype=np.float32, copy=True),
+        mlp_steering=float(controls[0, 0]),
+        mlp_throttle=float(controls[0, 1]),
+    )
+
+
+@dataclass(frozen=True)
+class ExportedGraphs:
+    directory: Path
+    perception: Path
+    driving: Path
+
+    @classmethod
+    def at(cls, directory: Path) -> "ExportedGraphs":
+        d = Path(directory)
+        return cls(d, d / "perception.onnx", d / "driving.onnx")
+
+    def complete(self) -> bool:
+        return self.perception.is_file() and self.driving.is_file()
+
+    def check(self) -> None:
+        """Raises :class:`CacheEntryError` unless both graphs are there with the size and SHA-256 recorded when
+        they were written."""
+        record = self.directory / FILES_RECORD
+        try:
+            expected = json.loads(record.read_text())
+        except FileNotFoundError:
+            raise CacheEntryError(f"{record} is missing (an export from before files were recorded, or cut "
+                                  f"short)") from None
+        except (OSError, ValueError) as e:
+            raise CacheEntryError(f"{record} is unreadable: {e}") from None
+        for name in GRAPH_FILES:
+            path, want = self.directory / name, expected.get(name) if isinstance(expected, dict) else None
+            if not isinstance(want, dict) or "size" not in want or "sha256" not in want:
+                raise CacheEntryError(f"{record} has no entry for {name}")
+            if not path.is_file():
+                raise CacheEntryError(f"{path} is missing")
+            size = path.stat().st_size
+            if size != want["size"]:
+                raise CacheEntryError(f"{path} has {size} bytes, {want['size']} were written (truncated?)")
+            if file_sha256(path) != want["sha256"]:
+                raise CacheEntryError(f"{path} does not match the SHA-256 recorded when it was written")
+
+
+def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                return h.hexdigest()
+            h.update(b)
+
+
+def record_files(directory: Path) -> None:
+    """Writes ``files.json`` (size, SHA-256) for the graphs of an export directory still being assembled."""
+    d = Path(directory)
+    (d / FILES_RECORD).write_text(json.dumps(
+        {n: {"size": (d / n).stat().st_size, "sha256": file_sha256(d / n)} for n in GRAPH_FILES}, indent=1))
+
+
+class OnnxRuntimeBackend(InferenceBackend):
+    """ONNX Runtime CPU, fp32 (~2x eager on the paper model)."""
+
+    name = "onnxruntime"
+    precision = "fp32"
+
+    def __init__(self, graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        self.config = config
+        self.graphs = graphs
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # No busy-waiting between ops: on a machine with other busy processes (a vehicle computer) spinning
+        # threads fight them for the cores; measured here with one core taken, lite's perception graph ran in
+        # 31 ms without spinning and 77 ms with it.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        if num_threads:
+            options.intra_op_num_threads = int(num_threads)
+        providers = ["CPUExecutionProvider"]
+        self.perception = ort.InferenceSession(str(self.graphs.perception), options, providers=providers)
+        self.driving = ort.InferenceSession(str(self.graphs.driving), options, providers=providers)
+
+    def run(self, inputs: NetworkInputs) -> RawOutputs:
+        seg_class, rgb_f, bev_f = self.perception.run(None, {"rgb": inputs.rgb,
+                                                             "bev_cells": self.bev_cells(inputs)})
+        waypoints, controls = self.driving.run(None, {"rgb_features": rgb_f, "bev_features": bev_f,
+                                                      "route_points": inputs.route_points,
+                                                      "wheel_speeds": inputs.wheel_speeds})
+        return _raw_outputs(seg_class, waypoints, controls)
+
+
+def openvino_available() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _import_openvino():
+    try:
+        import openvino as ov
+    except ImportError as exc:
+        raise ImportError(
+            "backend 'openvino' needs the optional openvino package (pip install openvino==2026.4.1); "
+            "use backend='onnxruntime' or 'eager' without it"
+        ) from exc
+    return ov
+
+
+class OpenVinoBackend(InferenceBackend):
+    """OpenVINO CPU. Perception in bf16 where the CPU has native bf16 (AMX / AVX-512 BF16), else fp32; the driving
+    graph always fp32. ``precision='fp32'`` forces fp32 everywhere.
+
+    Accuracy, max |openvino - eager| for the shipped ``lite`` checkpoint (``bench/inference.py --checkpoint
+    checkpoints/deepipc_lite.pt --frames runs/cache``, 40 recorded test frames and 4 synthetic ones): fp32 1.4e-6 m
+    on waypoints, no pixel changes class. bf16: waypoints 0.9 mm median and 1.5 cm worst on the recorded frames
+    (3 mm on the synthetic ones), MLP commands 5e-3, up to 0.2-0.4 % of the pixels change class. That comes from
+    the segmentation argmax flipping at class boundaries, which moves a few BEV cells: with bf16 up to the logits
+    and fp32 after them, as many pixels flip, so a precise segmentation head alone would not help. (On 40 frames of
+    test_02 and test_05, moving the BEV cells to NumPy took bf16 from 2.6 cm worst / 5.3 mm median to 5.8 / 0.9 mm:
+    most of the old deviation was OpenVINO's cell rounding, see :func:`deepipc.bev.bev_cell_index`.) Check your
+    own checkpoint with ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``."""
+
+    name = "openvino"
+
+    def __init__(self, graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int | None = None,
+                 precision: str | None = None) -> None:
+        ov = _import_openvino()
+        self.config = config
+        self.graphs = graphs
+        core = ov.Core()
+        capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        if precision is None:
+            precision = "bf16" if "BF16" in capabilities else "fp32"
+        if precision not in ("bf16", "fp32"):
+            raise ValueError(f"openvino precision must be 'bf16' or 'fp32', got {precision!r}")
+        if precision == "bf16" and "BF16" not in capabilities:
+            raise ValueError(f"this CPU has no native bf16 (OpenVINO capabilities {capabilities}); use 'fp32'")
+        self.precision = precision
+        cache = self.graphs.directory / "openvino-cache"
+        common = {"PERFORMANCE_HINT": "LATENCY", "CACHE_DIR": str(cache)}
+        if num_threads:
+            common["INFERENCE_NUM_THREADS"] = int(num_threads)
+        ov_precision = {"bf16": "bf16", "fp32": "f32"}[precision]
+        try:
+            self._compile(core, common, ov_precision)
+        except RuntimeError as e:
+            # A compiled blob OpenVINO cannot load (cut short by a kill while it was written, another OpenVINO
+            # version's): compile from the graphs again, into a fresh cache.
+            log.warning("openvino: the compiled-model cache %s could not be used (%s); compiling again", cache,
+                        str(e).splitlines()[0] if str(e) else type(e).__name__)
+            shutil.rmtree(cache, ignore_errors=True)
+            self._compile(core, common, ov_precision)
+        self._perception_request = self.perception.create_infer_request()
+        self._driving_request = self.driving.create_infer_request()
+
+    def _compile(self, core, common: dict, ov_precision: str) -> None:
+        self.perception = core.compile_model(str(self.graphs.perception), "CPU",
+                                             {**common, "INFERENCE_PRECISION_HINT": ov_precision})
+        self.driving = core.compile_model(str(self.graphs.driving), "CPU",
+                                          {**common, "INFERENCE_PRECISION_HINT": "f32"})
+
+    def run(self, inputs: NetworkInputs) -> RawOutputs:
+        p = self._perception_request
+        p.infer({"rgb": inputs.rgb, "bev_cells": self.bev_cells(inputs)}, share_inputs=True)
+        d = self._driving_request
+        d.infer({"rgb_features": p.get_tensor("rgb_features").data, "bev_features": p.get_tensor("bev_features").data,
+                 "route_points": inputs.route_points, "wheel_speeds": inputs.wheel_speeds}, share_inputs=True)
+        return _raw_outputs(p.get_tensor("seg_class").data, d.get_tensor("waypoints").data,
+                            d.get_tensor("mlp_controls").data)
+
+
+def resolve_backend_name(name: str) -> str:
+    """'fast' picks OpenVINO if installed, else ONNX Runtime; 'onnx' is an alias of 'onnxruntime'."""
+    if name == "fast":
+        return "openvino" if openvino_available() else "onnxruntime"
+    if name == "onnx":
+        return "onnxruntime"
+    if name not in BACKENDS:
+        raise ValueError(f"unknown backend {name!r}; choose one of {BACKENDS + ('fast', 'onnx')}")
+    return name
