@@ -41,13 +41,14 @@ sys.path.insert(0, str(REPO))
 
 from nodes import keys as K  # noqa: E402
 from nodes.bus import BusArgs, init_logging, open_session  # noqa: E402
-from nodes.codec import MessageError, decode  # noqa: E402
+from nodes.codec import MessageError, decode, encode  # noqa: E402
 
 NS = 1_000_000_000
 # Every process of the process list with DeepIPC driving, in the order they are killed.
 PROCESSES = ("router", "whill", "gnss", "imu", "camera", "localization", "inference", "actuator", "safety",
              "monitor")
 DRIVING, STOPPED, OTHER = "driving", "stopped", "other"
+RATE_KEYS = ("camera.rgbd", "plan.prediction")  # measured after each recovery (the issue's slow router restart)
 _STARTED = re.compile(r" supervisor (\S+): started pid (\d+)")
 # The launcher's start sequence is over once every process was waited for (ready or not); until then it does not
 # restart anything, so no kill may come before.
@@ -62,6 +63,7 @@ class Kill:
     driving_s: float | None  # kill -> driving again (None: not within the timeout)
     restart_pid: int | None
     note: str = ""
+    rates_after: dict[str, float] = field(default_factory=dict)  # Hz over the settle time after driving again
 
 
 @dataclass
@@ -96,9 +98,11 @@ class KillDrill:
         self.launch = subprocess.Popen(argv, cwd=REPO, stdout=self._launch_log, stderr=subprocess.STDOUT,
                                        stdin=subprocess.DEVNULL, start_new_session=True)
         self.samples: list[Sample] = []
+        self.arrivals: dict[str, list[int]] = {}
         self.lock = threading.Lock()
         self.session = None
         self._subs = []
+        self._launcher_up = False
 
     # -- the bus watcher -----------------------------------------------------------------------------------------
     def connect(self, timeout_s: float = 60.0) -> None:
@@ -106,6 +110,19 @@ class KillDrill:
         self.session = open_session(BusArgs(connect=[f"tcp/127.0.0.1:{self.port}"], connect_timeout_s=timeout_s))
         self._subs = [self.session.declare_subscriber(K.key("whill.state"), self._on("whill")),
                       self.session.declare_subscriber(K.key("control.cmd"), self._on("cmd"))]
+        for name in RATE_KEYS:  # arrivals only (no decoding): is everything back at full rate after a kill?
+            self._subs.append(self.session.declare_subscriber(K.key(name), self._count(name)))
+
+    def _count(self, name: str):
+        times = self.arrivals.setdefault(name, [])
+
+        def cb(_sample) -> None:
+            times.append(time.monotonic_ns())
+        return cb
+
+    def rate_hz(self, name: str, t0_ns: int, t1_ns: int) -> float:
+        n = sum(1 for t in list(self.arrivals.get(name, [])) if t0_ns <= t < t1_ns)
+        return n / ((t1_ns - t0_ns) / NS) if t1_ns > t0_ns else float("nan")
 
     def _on(self, key: str):
         def cb(sample) -> None:
@@ -170,9 +187,19 @@ class KillDrill:
         return out
 
     def started_all(self) -> bool:
-        """True once the launcher has started every process of its list and waited for each."""
+        """True once the launcher has started every process of its list, waited for each and answers on the bus
+        (its ``launch.control`` queryable is declared after the start sequence, when it begins to restart)."""
+        if self._launcher_up:
+            return True
         names = self.process_names()
-        return bool(names) and names <= self._supervisor_log().waited
+        if not names or not names <= self._supervisor_log().waited:
+            return False
+        payload, _ = encode("LaunchRequest", {"op": "list"}, seq=0, stamp_ns=time.time_ns(), source="kill-drill",
+                            gen=0)
+        for reply in self.session.get(K.key("launch.control"), payload=payload, timeout=1.0):
+            if reply.ok is not None:
+                self._launcher_up = True
+        return self._launcher_up
 
     def process_names(self) -> set[str]:
         lists = sorted(self.root.glob("*/processes.json"))
@@ -210,9 +237,11 @@ class KillDrill:
             time.sleep(0.02)
         with self.lock:
             stop = next((s.mono_ns for s in self.samples if s.mono_ns > t_kill and s.what == STOPPED), None)
+        now = time.monotonic_ns()
+        rates = {n: round(self.rate_hz(n, now - self.settle_ns, now), 1) for n in RATE_KEYS}
         return Kill(name, pid, None if stop is None else (stop - t_kill) / NS,
                     None if driving is None else driving / NS, restart_pid,
-                    "" if driving is not None else f"not driving within {timeout_s:g} s")
+                    "" if driving is not None else f"not driving within {timeout_s:g} s", rates)
 
     def close(self) -> None:
         for s in self._subs:
@@ -291,7 +320,8 @@ def main() -> int:
                     continue
                 k = drill.kill(name, args.timeout)
                 kills.append(k)
-                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s"
+                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  then "
+                      + ", ".join(f"{n} {v:g} Hz" for n, v in k.rates_after.items())
                       + (f"  ({k.note})" if k.note else ""), flush=True)
     finally:
         drill.close()

@@ -6,7 +6,8 @@ Why these defaults (measured with eclipse-zenoh 1.10.2, see DESIGN.md):
   talking to whatever else is on the network. Here every process is a *client* of one router on
   ``tcp/127.0.0.1:7447`` unless told otherwise, and multicast scouting is off.
 * Reconnect after a router restart follows 1/2/4 s back-off by default; we retry every 50 ms doubling up to
-  500 ms, so a restarted router is rejoined within ~1 s.
+  200 ms, so a restarted router (the launcher brings it back in ~0.5 s) is rejoined within 0.2 s of it listening:
+  a retry is one loopback TCP connect, nothing next to the traffic it restores.
 * A frozen process is noticed when its lease expires (default 10 s); lease 1000 ms with 4 keep-alives per lease
   makes that ~1 s at a cost of 4 tiny messages per second per link.
 * A client's ``open()`` fails at once when no router is up; we wait ``connect_timeout_s`` (default 10 s, so a
@@ -33,7 +34,7 @@ ENDPOINT_ENV = "DEEPIPC_ZENOH_ENDPOINT"  # lets a launcher move the whole system
 SHM_POOL_BYTES = 48 * 1024 * 1024
 LEASE_MS = 1000
 KEEP_ALIVE = 4
-RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+RETRY = {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}
 
 
 class BusError(RuntimeError):

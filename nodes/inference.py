@@ -145,8 +145,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
 def build_predictor(args: argparse.Namespace):
     from deepipc.inference import Predictor
 
-    # "auto" = let the backend choose; a precision the backend cannot run is refused by deepipc.backends
-    kw = {"num_threads": args.threads, "precision": None if args.precision == "auto" else args.precision}
+    # "auto" = let the backend choose; a precision the backend cannot run is refused by deepipc.backends.
+    # One warm-up run: it takes the runtime's first-run cost out of the first plan; more only delay a restarted
+    # node (each ~0.1-0.2 s here), and the first real frames warm the rest.
+    kw = {"num_threads": args.threads, "precision": None if args.precision == "auto" else args.precision,
+          "warmup_runs": 1}
 
     args.checkpoint = args.checkpoint or None  # the process list passes "" for "the shipped one"
     if args.untrained and args.checkpoint:

@@ -1,0 +1,66 @@
+"""kill -9 during a drive: the vehicle stops, the launcher restarts the process, and DeepIPC drives again within
+3 s, with no human in the loop.
+
+One launch of the real process list (``deploy/processes.toml``, DeepIPC driving test_01 with the shipped
+checkpoint), then each process in turn is killed with SIGKILL while the WHILL is driving on DeepIPC's commands
+(``bench/kill_recovery.py``'s harness watches ``whill.state`` and ``control.cmd`` like the WHILL driver does).
+The default run kills the three whose recovery used to be slowest or least sure: the inference node (model
+reload), the actuator (the gate itself) and the router (every link at once); the other processes of the list are
+``slow`` (``deploy/test.sh -m slow tests/test_kill_recovery.py``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+import pytest
+
+from conftest import REPO
+
+RECOVERY_LIMIT_S = 3.0  # the requirement: driving again in under 3 s after any single process dies
+DEFAULT = ("inference", "actuator", "router")
+SLOW = ("whill", "gnss", "imu", "camera", "localization", "safety", "monitor")
+
+
+def _harness():
+    spec = importlib.util.spec_from_file_location("kill_recovery", REPO / "bench" / "kill_recovery.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["kill_recovery"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def drill(tmp_path_factory):
+    kr = _harness()
+    d = kr.KillDrill(tmp_path_factory.mktemp("kill-runs"), settle_s=1.0)
+    try:
+        d.connect(timeout_s=60)
+        # first start: the launcher starts ten processes one after the other (and exports the model when
+        # the cache is cold); the deadline is for that, not for a recovery
+        assert d.wait_driving(240) is not None, f"DeepIPC never started driving; logs in {d.root}"
+        yield d
+    finally:
+        d.close()
+
+
+def test_the_list_is_the_one_killed():
+    """Every process of deploy/processes.toml that runs with DeepIPC driving is covered by a test below."""
+    from nodes.supervisor import load_process_list
+
+    names = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc")}
+    assert names == set(DEFAULT) | set(SLOW) == set(_harness().PROCESSES)
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize("name", [*DEFAULT, *(pytest.param(n, marks=pytest.mark.slow) for n in SLOW)])
+def test_kill_9_then_driving_again_within_3_s(drill, name):
+    assert drill.wait_driving(60) is not None, f"not driving before killing {name}; logs in {drill.root}"
+    k = drill.kill(name, timeout_s=20)
+    assert k.restart_pid is not None and k.restart_pid != k.pid, f"{name} was not restarted: {k}"
+    assert k.driving_s is not None, f"{name}: not driving 20 s after kill -9; logs in {drill.root}"
+    if name not in ("monitor", "safety"):  # the vehicle needs every other one: it must have been stopped
+        assert k.stop_s is not None and k.stop_s < k.driving_s, k
+    assert k.driving_s < RECOVERY_LIMIT_S, f"{name}: driving again {k.driving_s:.2f} s after kill -9; " \
+                                           f"logs in {drill.root}"
