@@ -64,6 +64,7 @@ class Kill:
     restart_pid: int | None
     note: str = ""
     rates_after: dict[str, float] = field(default_factory=dict)  # Hz over the settle time after driving again
+    rates_before: dict[str, float] = field(default_factory=dict)  # Hz over the settle time before the kill
 
 
 @dataclass
@@ -221,6 +222,7 @@ class KillDrill:
         """SIGKILL ``name`` while driving; waits until it drives again (or ``timeout_s``)."""
         pid = self.pid(name)
         t_kill = time.monotonic_ns()
+        before = {n: round(self.rate_hz(n, t_kill - self.settle_ns, t_kill), 1) for n in RATE_KEYS}
         os.kill(pid, signal.SIGKILL)
         t_end = t_kill + int(timeout_s * NS)
         restart_pid, driving = None, None
@@ -241,7 +243,7 @@ class KillDrill:
         rates = {n: round(self.rate_hz(n, now - self.settle_ns, now), 1) for n in RATE_KEYS}
         return Kill(name, pid, None if stop is None else (stop - t_kill) / NS,
                     None if driving is None else driving / NS, restart_pid,
-                    "" if driving is not None else f"not driving within {timeout_s:g} s", rates)
+                    "" if driving is not None else f"not driving within {timeout_s:g} s", rates, before)
 
     def close(self) -> None:
         for s in self._subs:
@@ -320,8 +322,8 @@ def main() -> int:
                     continue
                 k = drill.kill(name, args.timeout)
                 kills.append(k)
-                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  then "
-                      + ", ".join(f"{n} {v:g} Hz" for n, v in k.rates_after.items())
+                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  Hz before/"
+                      f"after: " + ", ".join(f"{n} {v:g}/{k.rates_after[n]:g}" for n, v in k.rates_before.items())
                       + (f"  ({k.note})" if k.note else ""), flush=True)
     finally:
         drill.close()
