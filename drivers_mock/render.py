@@ -18,13 +18,22 @@ How a frame is made (all numpy/OpenCV on one core, ~20 ms at 1280x720, see ``ben
 
 Noise comes from banks made once per renderer and sliced at random offsets per frame, so a frame costs no random
 number generation beyond a few offsets; frames are deterministic in (scene, pose, renderer seed, frame index).
+
+The fixed images (sky panorama, noise banks, texture atlas, detail texture: ~1-1.5 s to make on a loaded small CPU,
+most of a restarted mock camera's start) are cached under ``<cache dir>/render/`` in one ``.npz`` per (renderer
+seed, lighting, camera), keyed also by the source of the modules that make them, written atomically; a file that
+does not load, or holds other shapes, is made again.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
+import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -35,6 +44,7 @@ from drivers_mock.lighting import Lighting
 from drivers_mock.lighting import lighting as lighting_of
 from drivers_mock.raycast import View, paint, visible_pieces
 from drivers_mock.scene import Scene
+from drivers_mock.world import _atomic_write, default_cache_dir
 
 
 @dataclass(frozen=True)
@@ -131,6 +141,38 @@ def _periodic_noise(rng: np.random.Generator, h: int, w: int, size_y: float, siz
     return big / big.std()
 
 
+def _fixed_path(cache_dir, seed: int, light: Lighting, camera: CameraModel) -> Path:
+    """The cache file of a renderer's fixed images: keyed by its inputs and by the code that makes them."""
+    h = hashlib.sha256(repr((int(seed), light, camera)).encode())
+    for module in (__file__, MAT.__file__):
+        h.update(Path(module).read_bytes())
+    return Path(cache_dir or default_cache_dir()) / "render" / f"fixed-{h.hexdigest()[:32]}.npz"
+
+
+def _load_fixed(path: Path, shapes: dict) -> dict[str, np.ndarray] | None:
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in shapes}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # cut short or not ours: make it again
+        return None
+    for k, (shape, dtype) in shapes.items():
+        if out[k].dtype != dtype or (shape is not None and out[k].shape != shape):
+            return None
+    return out
+
+
+def _save_fixed(path: Path, images: dict[str, np.ndarray]) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
+        np.savez(buf, **images)
+        _atomic_write(path, buf.getvalue())
+    except OSError:
+        pass  # a read-only cache only costs the next start its speed
+
+
 class Renderer:
     def __init__(self, scene: Scene, light: Lighting | str = "noon", camera: CameraModel = ZED_HD720,
                  options: RenderOptions = RenderOptions(), seed: int = 0):
@@ -144,8 +186,6 @@ class Renderer:
         self.ground_bgr = scene.grid.colour(lighting_of(self.light.name), scene.cache_dir)
         self.ground_far = cv2.resize(self.ground_bgr, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
         self.labels_grid = scene.grid.labels
-        self.atlas = _atlas()
-        self.detail = _detail()
 
         v = np.arange(H, dtype=np.float64)
         t = (v - camera.cy) / camera.fy
@@ -168,24 +208,46 @@ class Renderer:
         self.rows_half = np.arange(H // 2, dtype=np.float32)[:, None]
         self.cols = np.arange(W, dtype=np.float32)
 
-        rng = np.random.default_rng(np.random.SeedSequence([seed, 0xCA3E]))
-        self._sky = self._sky_panorama(rng)
+        fixed = _load_fixed(_fixed_path(scene.cache_dir, seed, self.light, camera), self._fixed_shapes())
+        if fixed is None:
+            fixed = self._make_fixed(seed)
+            _save_fixed(_fixed_path(scene.cache_dir, seed, self.light, camera), fixed)
+        self.atlas, self.detail, self._sky = fixed["atlas"], fixed["detail"], fixed["sky"]
+        self._noise_pos, self._noise_neg = fixed["noise_pos"], fixed["noise_neg"]
+        self._depth_noise, self._dropout = fixed["depth_noise"], fixed["dropout"]
         self._gain = self._gain_map()
         # contrast below 1 lifts the blacks; a whole number of levels (OpenCV adds integer scalars to 8-bit images
         # ~50x faster than fractional ones)
         self._offset = float(round(128.0 * (1 - self.light.contrast) * self.light.exposure))
-        sig = self.light.noise_sigma
-        self._noise_pos = np.clip(rng.normal(0, sig, (H + PAD, W + PAD, 3)), 0, 255).astype(np.uint8)
-        self._noise_neg = np.clip(-rng.normal(0, sig, (H + PAD, W + PAD, 3)), 0, 255).astype(np.uint8)
-        smooth = cv2.GaussianBlur(rng.standard_normal((H // 2 + PAD, W // 2 + PAD)).astype(np.float32), (0, 0), 1.5)
-        self._depth_noise = (smooth / smooth.std()).astype(np.float32)
-        self._dropout = rng.random((H // 2 + PAD, W // 2 + PAD)).astype(np.float32)
         self._nan = np.full((H, W), np.nan, np.float32)
         self._posinf = np.full((H, W), np.inf, np.float32)
         self._neginf = np.full((H, W), -np.inf, np.float32)
         self.frames = 0
 
     # -- fixed images ------------------------------------------------------------------------------------------------
+    def _make_fixed(self, seed: int) -> dict[str, np.ndarray]:
+        """The images a renderer makes once (random ones from its seed, drawn in this order)."""
+        H, W = self.cam.height, self.cam.width
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0xCA3E]))
+        out = {"atlas": _atlas(), "detail": _detail(), "sky": self._sky_panorama(rng)}
+        sig = self.light.noise_sigma
+        out["noise_pos"] = np.clip(rng.normal(0, sig, (H + PAD, W + PAD, 3)), 0, 255).astype(np.uint8)
+        out["noise_neg"] = np.clip(-rng.normal(0, sig, (H + PAD, W + PAD, 3)), 0, 255).astype(np.uint8)
+        smooth = cv2.GaussianBlur(rng.standard_normal((H // 2 + PAD, W // 2 + PAD)).astype(np.float32), (0, 0), 1.5)
+        out["depth_noise"] = (smooth / smooth.std()).astype(np.float32)
+        out["dropout"] = rng.random((H // 2 + PAD, W // 2 + PAD)).astype(np.float32)
+        return out
+
+    def _fixed_shapes(self) -> dict[str, tuple[tuple[int, ...] | None, np.dtype]]:
+        """What each cached image must be (None: a shape only the maker knows, e.g. the atlas)."""
+        H, W = self.cam.height, self.cam.width
+        return {"atlas": (None, np.dtype(np.uint8)), "detail": (None, np.dtype(np.uint8)),
+                "sky": ((self.v0, int(round(2 * math.pi * self.cam.fx)) + W + 2, 3), np.dtype(np.uint8)),
+                "noise_pos": ((H + PAD, W + PAD, 3), np.dtype(np.uint8)),
+                "noise_neg": ((H + PAD, W + PAD, 3), np.dtype(np.uint8)),
+                "depth_noise": ((H // 2 + PAD, W // 2 + PAD), np.dtype(np.float32)),
+                "dropout": ((H // 2 + PAD, W // 2 + PAD), np.dtype(np.float32))}
+
     def _sky_panorama(self, rng) -> np.ndarray:
         """Sky above the horizon all around (bearing 0 at column 0), tiled once more so any slice is a view."""
         L, cam = self.light, self.cam
