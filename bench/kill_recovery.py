@@ -307,6 +307,10 @@ def main() -> int:
     order = tuple(p.strip() for p in args.processes.split(",") if p.strip())
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="kill-recovery-"))
     extra = tuple(x for s in args.set for x in ("--set", s))
+    def stop(signum, _frame):  # Ctrl-C or a TERM: still stop the pipeline and print what was measured
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
     drill = KillDrill(run_dir, route=args.route, extra_args=extra, settle_s=args.settle)
     kills: list[Kill] = []
     try:
@@ -325,6 +329,8 @@ def main() -> int:
                 print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  Hz before/"
                       f"after: " + ", ".join(f"{n} {v:g}/{k.rates_after[n]:g}" for n, v in k.rates_before.items())
                       + (f"  ({k.note})" if k.note else ""), flush=True)
+    except KeyboardInterrupt:
+        print("interrupted", flush=True)
     finally:
         drill.close()
     text, res = table(kills, order)

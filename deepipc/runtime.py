@@ -19,6 +19,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -186,13 +187,23 @@ class OnnxRuntimeBackend(InferenceBackend):
 
 def openvino_available() -> bool:
     try:
-        import openvino  # noqa: F401
+        _import_openvino()
     except ImportError:
         return False
     return True
 
 
 def _import_openvino():
+    """``import openvino``, without its model conversion tools: the package imports ``openvino.tools.ovc`` (for
+    ``convert_model``, which nothing here uses) inside a ``try: ... except ImportError``, and that alone took 0.5-2 s
+    of a restarted inference node's start on this loaded 2-core machine. A ``None`` in ``sys.modules`` makes that
+    optional import skip itself (Python's documented way to block one); it is removed afterwards, so a later
+    explicit ``import openvino.tools.ovc`` still works."""
+    if "openvino" in sys.modules and sys.modules["openvino"] is not None:
+        return sys.modules["openvino"]
+    block = "openvino.tools.ovc" not in sys.modules
+    if block:
+        sys.modules["openvino.tools.ovc"] = None
     try:
         import openvino as ov
     except ImportError as exc:
@@ -200,6 +211,9 @@ def _import_openvino():
             "backend 'openvino' needs the optional openvino package (pip install openvino==2026.4.1); "
             "use backend='onnxruntime' or 'eager' without it"
         ) from exc
+    finally:
+        if block and sys.modules.get("openvino.tools.ovc", 0) is None:
+            del sys.modules["openvino.tools.ovc"]
     return ov
 
 
