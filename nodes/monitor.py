@@ -10,6 +10,10 @@ and produces
 
 The core only composes frames and keeps counts (pure, clock injected); ``finish()`` writes the files. In a run
 of ``deploy/run_all.sh`` it is a process that writes into the run folder when it is stopped.
+
+Killed (``kill -9``: no chance to write), it would lose the drive so far; so while it runs it keeps its counts in
+``monitor-state.json`` in the run folder (atomically, once a second), a restart of the same run resumes from it,
+and a clean stop removes it. The video and the strip start again from the restart (frames are not kept on disk).
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from nodes.core import Core, Inputs, Out
 from nodes.files import write_json_atomic
 
 NS = 1_000_000_000
+STATE_FILE = "monitor-state.json"
+STATE_EVERY_TICKS = 4  # once a second at 4 Hz
 PANEL_H = 180  # height of each panel in the composed frame
 STRIP_FRAMES = 6
 
@@ -119,6 +125,8 @@ class DriveMonitorCore(Core):
         self.route: dict | None = None
         self.safety: dict | None = None
         self.writer = None  # set by the shell: a callable taking one BGR frame (the video)
+        self.persist = None  # set by the shell: a callable taking state() now and then (survives a kill -9)
+        self.earlier_s = 0.0  # drive time of earlier lives of this monitor in the same run (resume())
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         self.first_ns = self.first_ns if self.first_ns is not None else now_ns
@@ -138,6 +146,8 @@ class DriveMonitorCore(Core):
         if inp.latest.get("safety") is not None:
             self.safety = dict(inp.latest["safety"].fields)
         self.ticks += 1
+        if self.persist is not None and self.ticks % STATE_EVERY_TICKS == 0:
+            self.persist(self.state())
         if self.ticks % self.frame_every == 0 and (inp.latest.get("camera") is not None
                                                    or inp.latest.get("plan") is not None):
             self._frame(inp)
@@ -180,6 +190,27 @@ class DriveMonitorCore(Core):
                 f"{'arrived ' if r.get('arrived') else ''}distance {self.distance_m:.0f} m "
                 f"interventions {s.get('interventions', 0)} collisions {self.collisions}")
 
+    def state(self) -> dict:
+        """The counts a restarted monitor of the same run carries on from (see :meth:`resume`)."""
+        return {"distance_m": self.distance_m, "collisions": self.collisions,
+                "off_road_events": self.off_road_events, "drive_s": self._drive_s(),
+                "driver": self.driver, "condition": self.condition}
+
+    def resume(self, state: dict) -> None:
+        """Carries on from an earlier life's :meth:`state`; a state of another driver or condition is refused."""
+        if state.get("driver") != self.driver or state.get("condition") != self.condition:
+            raise ValueError(f"the saved monitor state is of another run (driver {state.get('driver')!r}, "
+                             f"condition {state.get('condition')!r})")
+        values = [float(state[k]) for k in ("distance_m", "drive_s")] + [int(state[k]) for k in
+                                                                           ("collisions", "off_road_events")]
+        if not all(math.isfinite(v) and v >= 0 for v in values):
+            raise ValueError(f"the saved monitor state has a negative or non-finite count: {state}")
+        self.distance_m, self.earlier_s = values[0], values[1]
+        self.collisions, self.off_road_events = int(values[2]), int(values[3])
+
+    def _drive_s(self) -> float:
+        return self.earlier_s + ((self.last_ns or 0) - (self.first_ns or 0)) / NS
+
     def summary(self) -> dict:
         r = self.route or {}
         s = self.safety or {}
@@ -190,7 +221,7 @@ class DriveMonitorCore(Core):
             "distance_m": round(self.distance_m, 2),
             "interventions": int(s.get("interventions", 0)), "intervention_s": round(float(s.get("intervention_s", 0.0)), 2),
             "collisions": self.collisions, "off_road_events": self.off_road_events,
-            "duration_s": round(((self.last_ns or 0) - (self.first_ns or 0)) / NS, 2),
+            "duration_s": round(self._drive_s(), 2),
             "driver": self.driver, "condition": self.condition,
             "safety_driver": self.safety is not None,
         }
@@ -242,7 +273,27 @@ def finish(core: DriveMonitorCore, out_dir: Path, sink: VideoSink | None = None)
     if sink is not None and sink.frames:
         summary["video"] = sink.path.name
     write_json_atomic(out_dir / "summary.json", summary)
+    (out_dir / STATE_FILE).unlink(missing_ok=True)  # a clean stop: the next monitor here starts a new drive
     return summary
+
+
+def load_state(core: DriveMonitorCore, out_dir: Path) -> bool:
+    """Resumes ``core`` from the state an earlier life left in ``out_dir``; False (logged) when there is none or
+    it cannot be used (unreadable, another run): the monitor then counts from zero."""
+    import json
+    import logging
+
+    path = out_dir / STATE_FILE
+    if not path.is_file():
+        return False
+    try:
+        core.resume(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        logging.getLogger(__name__).warning("monitor: not resuming from %s: %s", path, e)
+        return False
+    logging.getLogger(__name__).info("monitor: resumed the drive from %s (%.0f m, %.0f s so far)", path,
+                                     core.distance_m, core.earlier_s)
+    return True
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -265,6 +316,9 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         sink = None if args.no_video else VideoSink(out / "drive.mp4")
         core.writer = sink
+        if os.environ.get("DEEPIPC_RUN_DIR"):  # a launcher's run folder is one run: its state is ours to resume
+            load_state(core, out)
+            core.persist = lambda st: write_json_atomic(out / STATE_FILE, st)
         core.close = lambda: finish(core, out, sink)  # the shell calls close() when the node stops
         state["core"] = core
         return core

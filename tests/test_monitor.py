@@ -77,3 +77,44 @@ def test_strip_frames_spread_over_the_whole_drive():
     ticks = [tick for tick, _ in core.strip_pool]
     assert len(ticks) <= 48 and ticks[0] == 1 and ticks[-1] > 400  # the first frame and late ones are kept
     assert max(np.diff(ticks)) <= 2 * min(np.diff(ticks))  # evenly spread
+
+
+def _drive(core, r, t0_ns, poses, collide=()):
+    for i, x in enumerate(poses):
+        t = t0_ns + i * S // 4
+        r.receive("pose", *encode("SimPose", _pose(x, 0.0, collision=i in collide), seq=i, stamp_ns=t, source="t",
+                                  gen=1), t)
+        r.step(t)
+
+
+def test_a_killed_monitor_resumes_its_counts_and_a_clean_stop_clears_them(tmp_path):
+    from nodes.files import write_json_atomic
+    from nodes.monitor import STATE_FILE, load_state
+
+    first = DriveMonitorCore(driver="deepipc", condition="noon", video=False)
+    first.persist = lambda st: write_json_atomic(tmp_path / STATE_FILE, st)
+    _drive(first, CoreRunner(first, start_ns=0), 0, [float(x) for x in range(9)], collide=(2,))
+    # kill -9 here: nothing but the state file is left (it was last written on tick 8)
+    second = DriveMonitorCore(driver="deepipc", condition="noon", video=False)
+    assert load_state(second, tmp_path)
+    assert second.distance_m == 7.0 and second.collisions == 1 and second.earlier_s == 1.75
+    second.persist = lambda st: write_json_atomic(tmp_path / STATE_FILE, st)
+    _drive(second, CoreRunner(second, start_ns=0), 10 * S, [20.0, 21.0, 22.0])
+    s = finish(second, tmp_path)
+    assert s["distance_m"] == 9.0 and s["collisions"] == 1 and s["duration_s"] == 2.25
+    assert not (tmp_path / STATE_FILE).exists()  # stopped cleanly: a new drive starts from zero
+    assert not load_state(DriveMonitorCore(driver="deepipc", condition="noon", video=False), tmp_path)
+
+
+def test_a_saved_state_of_another_run_or_a_bad_file_is_not_resumed(tmp_path):
+    from nodes.monitor import STATE_FILE, load_state
+
+    (tmp_path / STATE_FILE).write_text(json.dumps({"distance_m": 5.0, "collisions": 0, "off_road_events": 0,
+                                                   "drive_s": 3.0, "driver": "expert", "condition": "noon"}))
+    core = DriveMonitorCore(driver="deepipc", condition="noon", video=False)
+    assert not load_state(core, tmp_path) and core.distance_m == 0.0
+    (tmp_path / STATE_FILE).write_text('{"distance_m": 5.0, "colli')
+    assert not load_state(core, tmp_path)
+    (tmp_path / STATE_FILE).write_text(json.dumps({"distance_m": float("nan"), "collisions": 0, "off_road_events": 0,
+                                                   "drive_s": 3.0, "driver": "deepipc", "condition": "noon"}))
+    assert not load_state(core, tmp_path) and core.distance_m == 0.0
