@@ -65,7 +65,7 @@ def compose_frame(rgb_bgr: np.ndarray | None, seg: np.ndarray | None, bev: np.nd
         img = _fit(_colour(bev), PANEL_H)
         img[img.sum(axis=2) == 0] = (40, 40, 40)  # empty cells grey, so black classes do not vanish
 
-        from deepipc.bev import metres_to_bev_cell  # (imports torch: only when drawing)
+        from deepipc.bev_cells import metres_to_bev_cell  # NumPy only (deepipc.bev would import torch)
 
         def draw(points, kind):
             if points is None:
