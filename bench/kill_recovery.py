@@ -85,11 +85,13 @@ class KillDrill:
     """A launched pipeline, a bus watcher of what the WHILL applies, and SIGKILL on request."""
 
     def __init__(self, run_dir: Path, *, port: int | None = None, route: str | None = None,
-                 extra_args: tuple[str, ...] = (), settle_s: float = 1.5, out=sys.stdout):
+                 extra_args: tuple[str, ...] = (), settle_s: float = 1.5, rate_keys: tuple[str, ...] = RATE_KEYS,
+                 out=sys.stdout):
         self.port = port or _free_port()
         self.root = Path(run_dir)
         self.root.mkdir(parents=True, exist_ok=True)
         self.settle_ns = int(settle_s * NS)
+        self.rate_keys = tuple(rate_keys)  # each is one more subscriber of that key (camera.rgbd: 6.5 MB frames)
         self.out = out
         argv = [sys.executable, "-m", "nodes", "launch", "--port", str(self.port), "--run-dir", str(self.root)]
         if route:
@@ -111,7 +113,7 @@ class KillDrill:
         self.session = open_session(BusArgs(connect=[f"tcp/127.0.0.1:{self.port}"], connect_timeout_s=timeout_s))
         self._subs = [self.session.declare_subscriber(K.key("whill.state"), self._on("whill")),
                       self.session.declare_subscriber(K.key("control.cmd"), self._on("cmd"))]
-        for name in RATE_KEYS:  # arrivals only (no decoding): is everything back at full rate after a kill?
+        for name in self.rate_keys:  # arrivals only (no decoding): is everything back at full rate after a kill?
             self._subs.append(self.session.declare_subscriber(K.key(name), self._count(name)))
 
     def _count(self, name: str):
@@ -222,7 +224,7 @@ class KillDrill:
         """SIGKILL ``name`` while driving; waits until it drives again (or ``timeout_s``)."""
         pid = self.pid(name)
         t_kill = time.monotonic_ns()
-        before = {n: round(self.rate_hz(n, t_kill - self.settle_ns, t_kill), 1) for n in RATE_KEYS}
+        before = {n: round(self.rate_hz(n, t_kill - self.settle_ns, t_kill), 1) for n in self.rate_keys}
         os.kill(pid, signal.SIGKILL)
         t_end = t_kill + int(timeout_s * NS)
         restart_pid, driving = None, None
@@ -240,7 +242,7 @@ class KillDrill:
         with self.lock:
             stop = next((s.mono_ns for s in self.samples if s.mono_ns > t_kill and s.what == STOPPED), None)
         now = time.monotonic_ns()
-        rates = {n: round(self.rate_hz(n, now - self.settle_ns, now), 1) for n in RATE_KEYS}
+        rates = {n: round(self.rate_hz(n, now - self.settle_ns, now), 1) for n in self.rate_keys}
         return Kill(name, pid, None if stop is None else (stop - t_kill) / NS,
                     None if driving is None else driving / NS, restart_pid,
                     "" if driving is not None else f"not driving within {timeout_s:g} s", rates, before)

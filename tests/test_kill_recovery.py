@@ -34,7 +34,8 @@ def _harness():
 @pytest.fixture(scope="module")
 def drill(tmp_path_factory):
     kr = _harness()
-    d = kr.KillDrill(tmp_path_factory.mktemp("kill-runs"), settle_s=1.0)
+    # no rate watching: a test subscriber of camera.rgbd would be one more consumer of 6.5 MB frames at 10 Hz
+    d = kr.KillDrill(tmp_path_factory.mktemp("kill-runs"), settle_s=1.0, rate_keys=())
     try:
         d.connect(timeout_s=60)
         # first start: the launcher starts ten processes one after the other (and exports the model when
