@@ -116,7 +116,9 @@ PLUGINS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command`` given, only that plugin's module is imported for its arguments (a plugin's
+    module may import torch, ~2-6 s here: ``deepipc router`` restarted by the launcher must not wait for that)."""
     # allow_abbrev=False here and in every subcommand: argparse would take --world for --world-seed, or --dur for
     # --duration; an option is spelled out or refused.
     p = argparse.ArgumentParser(
@@ -126,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
         builder(sub.add_parser(name, help=help_, description=help_, allow_abbrev=False))
     for name, (help_, module) in PLUGINS.items():
         sp = sub.add_parser(name, help=help_, description=help_, allow_abbrev=False)
+        if command is not None and command != name:
+            continue  # not the one that runs: its help line is enough
         try:
             importlib.import_module(module).add_arguments(sp)
         except ImportError as e:
@@ -155,7 +159,7 @@ def input_error(e: BaseException) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser()
+    parser = build_parser(argv[0] if argv and not argv[0].startswith("-") else None)
     args, extra = parser.parse_known_args(argv)
     if extra:  # refused by the subcommand's own parser, so the message names it: "deepipc launch: error: ..."
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
