@@ -18,12 +18,14 @@ Pure core; ``main`` is its process.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from dataclasses import dataclass
 
 from nodes.core import Core, Inputs, Out
 
 NS = 1_000_000_000
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -36,6 +38,8 @@ class ActuatorConfig:
     max_frame_age_s: float = 0.8
     engage_at_start: bool = False
     grace_s: float = 5.0
+    # Who the bus lets send control.engage (nodes.security.engage_authority), for the engage log line.
+    engage_authority: str = "unauthenticated bus: any client could have sent it"
 
     def __post_init__(self) -> None:
         if not 10.0 <= self.rate_hz <= 100.0:
@@ -85,6 +89,7 @@ class ActuatorCore(Core):
         for req in inp.new["engage"]:
             self.requested = bool(req["engage"])
             self.counters["engage_requests"] += 1
+            log.warning("%s", engage_log_line(req, self.cfg.engage_authority))
         reason = self._hold_reason(inp)
         filter_active = False
         plan = inp.latest.get("plan")
@@ -130,6 +135,14 @@ class ActuatorCore(Core):
             self.counters["plan_generation_changes"] += 1
 
 
+def engage_log_line(req, authority: str) -> str:
+    """One line per engage/disengage request: what, who says they sent it (header source, generation,
+    requester) and who the bus allows to send it (the transport identity, enforced by the router)."""
+    what = "ENGAGE" if bool(req["engage"]) else "DISENGAGE"
+    return (f"{what} request seq {req.seq}: source {req.source!r} gen {req.gen} requester "
+            f"{req.get('requester', '')!r}; sender identity: {authority}")
+
+
 def add_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("actuator")
     g.add_argument("--engage", action="store_true", help="engage autonomy at start (default: wait for a request)")
@@ -139,8 +152,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def build(args: argparse.Namespace) -> ActuatorCore:
+    from nodes.security import engage_authority
+
     return ActuatorCore(ActuatorConfig(max_throttle=args.max_throttle, max_steer_step=args.max_steer_step,
-                                       max_frame_age_s=args.max_frame_age, engage_at_start=args.engage))
+                                       max_frame_age_s=args.max_frame_age, engage_at_start=args.engage,
+                                       engage_authority=engage_authority(getattr(args, "secure", None))))
 
 
 def main(argv: list[str] | None = None) -> int:

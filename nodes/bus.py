@@ -49,12 +49,20 @@ class BusArgs:
     cfg: list[str] = field(default_factory=list)
     connect_timeout_s: float = 10.0
     shm: bool = True
+    # The secure mode (nodes.security): a certificate folder and the identity to connect with.
+    secure_dir: str | None = None
+    identity: str | None = None
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> "BusArgs":
+        from nodes.security import default_cert_dir, default_identity
+
         return cls(mode=ns.mode, connect=list(ns.connect or []), listen=list(ns.listen or []),
                    config=ns.config, cfg=list(ns.cfg or []),
-                   connect_timeout_s=getattr(ns, "connect_timeout", 10.0), shm=not getattr(ns, "no_shm", False))
+                   connect_timeout_s=getattr(ns, "connect_timeout", 10.0), shm=not getattr(ns, "no_shm", False),
+                   secure_dir=getattr(ns, "secure", None) or default_cert_dir(),
+                   identity=getattr(ns, "identity", None)
+                   or default_identity(getattr(ns, "default_identity", None) or "observer"))
 
 
 def add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -70,6 +78,12 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="seconds to wait for the router before giving up (default 10)")
     g.add_argument("--no-shm", action="store_true", help="disable shared memory transport")
+    g.add_argument("--secure", metavar="DIR", default=None,
+                   help="connect with mutual TLS using the certificates in DIR (deploy/make_certs.sh DIR; "
+                        "default $DEEPIPC_SECURE_DIR); endpoints default to tls/")
+    g.add_argument("--identity", metavar="NAME", default=None,
+                   help="the certificate (DIR/NAME.pem) to connect with (default $DEEPIPC_IDENTITY or the "
+                        "tool's own: observer, recorder, operator)")
 
 
 def default_endpoint() -> str:
@@ -124,12 +138,45 @@ def make_config(a: BusArgs | None = None):
             _insert(conf, "connect/endpoints", json.dumps(a.connect), "--connect")
         if a.listen:
             _insert(conf, "listen/endpoints", json.dumps(a.listen), "--listen")
+    if a.secure_dir:
+        _apply_secure(conf, a, mode)
     for item in a.cfg:
         if ":" not in item:
             raise BusError(f"--cfg {item!r}: expected KEY:VALUE, e.g. 'transport/link/tx/lease:2000'")
         k, v = item.split(":", 1)
         _insert(conf, k.strip(), v.strip(), f"--cfg {item!r}")
+    if a.secure_dir:
+        _check_secure(conf, mode)
     return conf
+
+
+def _apply_secure(conf, a: BusArgs, mode: str) -> None:
+    """Mutual TLS with this process's own certificate; default endpoints become tls/ (nodes.security)."""
+    from nodes.security import SecurityError, tls_section, to_tls
+
+    try:
+        tls = tls_section(a.secure_dir, a.identity or "observer", router=mode == "router")
+    except SecurityError as e:
+        raise BusError(str(e)) from None
+    _insert(conf, "transport/link/tls", json.dumps(tls), "--secure")
+    if not a.config:
+        if mode == "router" and not a.listen:
+            _insert(conf, "listen/endpoints", json.dumps([to_tls(default_endpoint())]), "--secure")
+        if mode != "router" and not a.connect:
+            _insert(conf, "connect/endpoints", json.dumps([to_tls(default_endpoint())]), "--secure")
+
+
+def _check_secure(conf, mode: str) -> None:
+    from nodes.security import SecurityError, check_secure_endpoints
+
+    for what in ("listen", "connect"):
+        eps = json.loads(conf.get_json(f"{what}/endpoints"))
+        if isinstance(eps, dict):
+            eps = eps.get(mode) or []
+        try:
+            check_secure_endpoints(list(eps or []), what)
+        except SecurityError as e:
+            raise BusError(str(e)) from None
 
 
 def open_session(a: BusArgs | None = None):

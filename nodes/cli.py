@@ -18,9 +18,12 @@ def _vehicle_args(p: argparse.ArgumentParser, any_ok: bool = False) -> None:
 
 
 def _router(p):
+    from nodes.router import add_acl_args
+
     add_bus_args(p)
     _vehicle_args(p)
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_acl_args(p)
 
 
 def _nodes(p):
@@ -75,6 +78,15 @@ def _launch(p):
     g.add_argument("--world-seed", default=None, help="world seed of the simulated town")
     g.add_argument("--checkpoint", default=None, help="model checkpoint for the inference node")
     g.add_argument("--summary-json", default=None, help="also write the drive summary here")
+    # The bus: the zenoh flags go to the launcher's router (-l: more listen endpoints beside the loopback one
+    # the processes use, -e: another host's router to connect to, -c/--cfg: its configuration).
+    add_bus_args(p)
+    s = p.add_argument_group("security")
+    s.add_argument("--insecure-loopback", action="store_true",
+                   help="allow real devices without --secure (bench work: the router listens on loopback only)")
+    s.add_argument("--peer-router", action="append", default=[], metavar="NAME[=ROLE+ROLE]",
+                   help="with --secure: another host's router identity and the roles it carries, e.g. "
+                        "router-compute=inference (repeatable)")
 
 
 def _run_keys(args) -> int:
@@ -114,15 +126,24 @@ PLUGINS: dict[str, tuple[str, str]] = {
 }
 
 
+# The identity a tool connects with in the secure mode unless --identity says otherwise (least privilege:
+# the read-only observer for everything that only reads).
+DEFAULT_IDENTITY = {"router": "router", "launch": "launcher", "record": "recorder", "swap": "operator",
+                    "replay": "operator"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="deepipc", description="DeepIPC end-to-end driving: tools and nodes")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, builder, _) in COMMANDS.items():
-        builder(sub.add_parser(name, help=help_, description=help_))
+        sp = sub.add_parser(name, help=help_, description=help_)
+        builder(sp)
+        sp.set_defaults(default_identity=DEFAULT_IDENTITY.get(name, "observer"))
     for name, (help_, module) in PLUGINS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
         try:
             importlib.import_module(module).add_arguments(sp)
+            sp.set_defaults(default_identity=DEFAULT_IDENTITY.get(name, "observer"))
         except ImportError as e:
             sp.set_defaults(_unavailable=f"{name} is not available: {e}")
     return p

@@ -10,10 +10,11 @@ import time
 from pathlib import Path
 
 from nodes import keys as K
-from nodes.bus import ENDPOINT_ENV, BusArgs, BusError, init_logging, open_session
+from nodes.bus import ENDPOINT_ENV, BusError, init_logging, open_session
 from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
 from nodes.files import write_json_atomic
+from nodes.security import LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
 REPO = Path(__file__).resolve().parent.parent
@@ -85,7 +86,6 @@ def _pairs(items: list[str] | None, what: str) -> dict[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING)
-    endpoint = f"tcp/127.0.0.1:{args.port}"
     try:
         variables = _pairs(args.set, "--set")
         for name in ("driver", "route", "condition", "world_seed", "checkpoint"):
@@ -98,9 +98,12 @@ def run(args: argparse.Namespace) -> int:
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
                                   profile=driver if driver is not None else _default_profile(args.processes))
-    except ProcessListError as e:
+        bus = LaunchBus(args, specs, args.processes)  # the secure mode, and the refusals of the insecure one
+    except (ProcessListError, SecurityError) as e:
         print(f"error: {e}")
         return 2
+    bus.apply(specs)
+    endpoint = bus.endpoint
     run_dir = Path(args.run_dir) / time.strftime("%Y%m%d-%H%M%S")
     n = 1
     while run_dir.exists():  # two launches in the same second get their own folders
@@ -120,7 +123,9 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    sup.log(f"run folder {run_dir}; bus {endpoint}; processes: "
+    for note in bus.notes:
+        sup.log(note)
+    sup.log(f"run folder {run_dir}; {bus.describe()}; processes: "
             + ", ".join(s.name + (f"({s.variant})" if s.device else "") for s in specs))
     watch = None
     try:
@@ -128,8 +133,7 @@ def run(args: argparse.Namespace) -> int:
         if not sup.stop_event.is_set():
             init_logging("error")
             try:
-                watch = BusWatch(open_session(BusArgs(connect=[endpoint], connect_timeout_s=5.0)), args.vehicle,
-                                 supervisor=sup)
+                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup)
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
         remaining = None if args.duration is None else max(0.0, args.duration - (time.monotonic() - sup.t0))

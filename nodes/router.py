@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
     a.mode = "router"
     try:
         conf = make_config(a)
-    except BusError as e:
+        acl_note = _apply_acl(conf, args, a)
+    except (BusError, ValueError) as e:
         log.error("router: %s", e)
         return 2
     stop = threading.Event()
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     token = session.liveliness().declare_token(K.liveliness_key("router", gen, args.vehicle, args.prefix))
     endpoints = json.loads(conf.get_json("listen/endpoints"))
     print(f"READY router {' '.join(endpoints) if isinstance(endpoints, list) else endpoints} "
-          f"zid={session.zid()}", flush=True)
+          f"zid={session.zid()}{acl_note}", flush=True)
     log.info("router listening on %s", endpoints)
     try:
         stop.wait()
@@ -56,3 +57,41 @@ def run(args: argparse.Namespace) -> int:
         session.close()
     log.info("router stopped")
     return 0
+
+
+def add_acl_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("access control (the secure mode)")
+    g.add_argument("--acl", metavar="FILE", default=None,
+                   help="the access_control section (JSON5) to enforce; with --secure and no --acl it is built "
+                        "from the process list and nodes/acl.py")
+    g.add_argument("--processes", default=None, help="the process list the ACL is built from "
+                                                     "(default deploy/processes.toml)")
+    g.add_argument("--peer-router", action="append", default=[], metavar="NAME[=ROLE+ROLE]",
+                   help="another router's identity this one exchanges with, and the roles it carries "
+                        "(e.g. router-compute=inference; a bare name carries every role); repeatable")
+    g.add_argument("--no-sim", action="store_true", help="leave the simulated world's roles out of the ACL")
+
+
+def _apply_acl(conf, args: argparse.Namespace, a: BusArgs) -> str:
+    """Puts the access control into the router's config; returns a note for the READY line."""
+    from pathlib import Path
+
+    from nodes import acl as A
+    from nodes.security import read_processes
+
+    if getattr(args, "acl", None):
+        text = Path(args.acl).read_text() if Path(args.acl).is_file() else None
+        if text is None:
+            raise BusError(f"--acl {args.acl}: file not found")
+        try:
+            conf.insert_json5("access_control", text)
+        except Exception as e:
+            raise BusError(f"--acl {args.acl}: not a valid access_control section: {e}") from None
+        return f" acl={args.acl}"
+    if not a.secure_dir:
+        return ""
+    sim = not getattr(args, "no_sim", False)
+    ids = A.identities_of(read_processes(getattr(args, "processes", None)), sim=sim)
+    section = A.router_acl(ids, args.vehicle, args.prefix, sim=sim, peers=getattr(args, "peer_router", []))
+    conf.insert_json5("access_control", json.dumps(section))
+    return f" acl=built({len(section['subjects'])} subjects)"

@@ -247,6 +247,7 @@ def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list
     """Parses the standard flags (Zenoh, node) and the node's own, builds the core, runs it until a signal."""
     p = argparse.ArgumentParser(prog=f"deepipc {name}", description=f"the {name} node")
     add_bus_args(p)
+    p.set_defaults(default_identity=name)  # the secure mode's identity of a node run by hand
     add_node_args(p, name)
     if add_args is not None:
         add_args(p)

@@ -1,0 +1,154 @@
+"""The access control built from the key table and the process list (nodes/acl.py): who may publish,
+subscribe and query what, checked on the generated rules; and the rules against the code, so the two cannot
+drift (every node core's inputs and outputs are within its role's grants)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO
+from nodes import acl as A
+from nodes import keys as K
+from nodes.security import read_processes
+
+V = K.DEFAULT_VEHICLE
+READERS = {"operator", "observer", "recorder", "monitor", "launcher"}
+
+
+@pytest.fixture(scope="module")
+def acl():
+    return A.router_acl(A.identities_of(read_processes()), V)
+
+
+@pytest.fixture(scope="module")
+def acl_real():
+    return A.router_acl(A.identities_of(read_processes(), sim=False), V, sim=False)
+
+
+def who(acl, message, flow, key):
+    idents = {n for s in acl["subjects"] for n in s["cert_common_names"]} | {"stranger"}
+    return {i for i in idents if A.allowed(acl, i, message, flow, key)}
+
+
+def test_only_the_actuator_drives_and_only_the_whill_applies(acl, acl_real):
+    cmd = K.key("control.cmd")
+    assert who(acl, "put", "ingress", cmd) == {"actuator"}
+    assert who(acl_real, "put", "ingress", cmd) == {"actuator"}
+    # Receivers: the WHILL driver, the readers, and in the simulated world the safety driver who watches it.
+    assert who(acl_real, "declare_subscriber", "ingress", cmd) == {"whill"} | READERS
+    assert who(acl, "declare_subscriber", "ingress", cmd) == {"whill", "safety"} | READERS
+    assert who(acl_real, "put", "egress", cmd) == {"whill"} | READERS
+
+
+def test_only_the_operator_engages_drives_by_hand_and_asks_the_launcher(acl, acl_real):
+    assert who(acl_real, "put", "ingress", K.key("control.engage")) == {"operator"}
+    assert who(acl, "put", "ingress", K.key("control.engage")) == {"operator"}
+    assert who(acl_real, "put", "ingress", K.key("control.manual")) == {"operator"}
+    assert who(acl, "put", "ingress", K.key("control.manual")) == {"operator", "expert", "safety"}
+    assert who(acl, "query", "ingress", K.key("launch.control")) == {"operator"}
+    assert who(acl, "declare_queryable", "ingress", K.key("launch.control")) == {"launcher"}
+    assert who(acl, "query", "egress", K.key("launch.control")) == {"launcher"}
+
+
+def test_sensor_keys_come_only_from_their_device(acl):
+    owner = {"camera.rgbd": "camera", "gnss.fix": "gnss", "imu.raw": "imu", "imu.heading": "imu",
+             "whill.state": "whill", "sim.pose": "whill", "sim.labels": "camera"}
+    for name, dev in owner.items():
+        assert who(acl, "put", "ingress", K.key(name)) == {dev}, name
+
+
+def test_readers_publish_nothing_but_their_heartbeat(acl):
+    for reader in ("observer", "recorder"):
+        for s in K.TABLE:
+            key = s.key(V, node="x") if s.placeholders else s.key(V)
+            assert not A.allowed(acl, reader, "put", "ingress", key), (reader, s.name)
+        assert A.allowed(acl, reader, "put", "ingress", K.key("node.status", node=reader))
+        assert not A.allowed(acl, reader, "put", "ingress", K.key("node.status", node="actuator"))
+        assert A.allowed(acl, reader, "declare_subscriber", "ingress", f"{K.PREFIX}/{V}/**")
+        assert not A.allowed(acl, reader, "query", "ingress", K.key("launch.control"))
+
+
+def test_an_unknown_name_gets_nothing(acl):
+    for s in K.TABLE:
+        key = s.key(V, node="x") if s.placeholders else s.key(V)
+        for m in ("put", "declare_subscriber", "query", "declare_queryable"):
+            assert not A.allowed(acl, "stranger", m, "ingress", key)
+
+
+def test_another_vehicle_is_not_granted(acl):
+    assert not A.allowed(acl, "actuator", "put", "ingress", K.key("control.cmd", "other"))
+
+
+def test_a_swapped_in_driver_keeps_its_device_identity(acl):
+    assert A.allowed(acl, "camera", "put", "ingress", K.key("node.status", node="camera-real-2"))
+    assert A.allowed(acl, "camera", "liveliness_token", "ingress",
+                     K.liveliness_key("camera-real-2", 5, V))
+    assert not A.allowed(acl, "camera", "liveliness_token", "ingress", K.liveliness_key("actuator", 5, V))
+
+
+def test_peer_router_carries_only_its_roles():
+    ids = A.identities_of([{"name": "actuator"}, {"name": "whill", "device": "whill"}])
+    acl = A.router_acl(ids, V, peers=["router-compute=inference"])
+    assert A.allowed(acl, "router-compute", "put", "ingress", K.key("plan.prediction"))
+    assert A.allowed(acl, "router-compute", "put", "egress", K.key("camera.rgbd"))
+    assert not A.allowed(acl, "router-compute", "put", "ingress", K.key("control.cmd"))
+    assert not A.allowed(acl, "router-compute", "put", "ingress", K.key("control.engage"))
+    with pytest.raises(A.AclError, match="unknown role"):
+        A.router_acl(ids, V, peers=["router-x=pilot"])
+
+
+def test_every_process_of_the_list_has_a_role():
+    ids = A.identities_of(read_processes())
+    assert {"whill", "camera", "gnss", "imu", "localization", "inference", "actuator", "monitor"} <= set(ids)
+    with pytest.raises(A.AclError, match="no grants"):
+        A.identities_of([{"name": "mystery"}])
+
+
+def test_rules_are_valid_for_zenoh(acl):
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("access_control", json.dumps(acl))  # zenoh checks the section's shape
+    ids = [r["id"] for r in acl["rules"]]
+    assert len(ids) == len(set(ids))
+    assert all(r["key_exprs"] for r in acl["rules"])
+
+
+# -- the rules against the code ------------------------------------------------------------------------------
+CORES = {  # module file -> role of the process that runs it
+    "drivers_mock/whill.py": "whill", "drivers/whill.py": "whill",
+    "drivers_mock/camera.py": "camera", "drivers/zed.py": "camera",
+    "drivers_mock/gnss.py": "gnss", "drivers/ublox.py": "gnss",
+    "drivers_mock/imu.py": "imu", "drivers/witmotion.py": "imu",
+    "nodes/localization.py": "localization", "nodes/inference.py": "inference", "nodes/actuator.py": "actuator",
+    "nodes/monitor.py": "monitor", "drivers_mock/expert.py": "expert", "drivers_mock/safety.py": "safety",
+}
+
+
+def _core_io(path: Path) -> tuple[set[str], set[str]]:
+    """The ``inputs`` and ``outputs`` class attributes of the core classes in a module (read, not imported)."""
+    ins, outs = set(), set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ClassDef):
+            for st in node.body:
+                if isinstance(st, ast.Assign) and len(st.targets) == 1 and isinstance(st.targets[0], ast.Name):
+                    if st.targets[0].id == "inputs":
+                        ins |= set(ast.literal_eval(st.value).values())
+                    elif st.targets[0].id == "outputs":
+                        outs |= set(ast.literal_eval(st.value))
+    return ins, outs
+
+
+@pytest.mark.parametrize("module", sorted(CORES))
+def test_core_io_is_within_its_roles_grants(module):
+    ins, outs = _core_io(REPO / module)
+    assert ins or outs, f"no core found in {module}"
+    g = A.GRANTS[CORES[module]]
+    assert outs <= set(g.publish), f"{module} publishes {outs - set(g.publish)} beyond the role's grants"
+    assert A.ALL in g.subscribe or ins <= set(g.subscribe), \
+        f"{module} subscribes {ins - set(g.subscribe)} beyond the role's grants"
