@@ -110,14 +110,12 @@ def _key_exprs(names, vehicle: str, prefix: str, what: str) -> list[str]:
 
 
 def _own_keys(node_names, vehicle: str, prefix: str) -> tuple[list[str], list[str]]:
-    """(status keys, liveliness keys) of the node names an identity may use: its own heartbeat and token."""
+    """(status keys, liveliness keys) an identity may use: its own heartbeat and token, under any node name
+    that contains its name (a mock calls itself mock_whill, a swapped-in replacement whill-real-2)."""
     status, alive = [], []
     for n in sorted(set(node_names)):
-        status.append(K.spec("node.status").key(vehicle, prefix, node=n))
-        alive.append(f"{prefix}/{vehicle}/alive/{n}/*")
-        # a swapped-in replacement is named <device>-<variant>-<n> by the launcher
-        status.append(f"{prefix}/{vehicle}/node/{n}-$*/status")
-        alive.append(f"{prefix}/{vehicle}/alive/{n}-$*/*")
+        status.append(f"{prefix}/{vehicle}/node/$*{n}$*/status")
+        alive.append(f"{prefix}/{vehicle}/alive/$*{n}$*/*")
     return status, alive
 
 

@@ -125,6 +125,8 @@ def make_config(a: BusArgs | None = None):
     if not a.config:
         if mode == "router":
             defaults["listen/endpoints"] = json.dumps(a.listen or [default_endpoint()])
+            if a.connect:  # another router to connect to (router-to-router across hosts)
+                defaults["connect/endpoints"] = json.dumps(a.connect)
         else:
             defaults["connect/endpoints"] = json.dumps(a.connect or [default_endpoint()])
             # A peer or client does not need to listen; by default it would open tcp/[::]:0 on all interfaces.

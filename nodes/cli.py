@@ -87,6 +87,9 @@ def _launch(p):
     s.add_argument("--peer-router", action="append", default=[], metavar="NAME[=ROLE+ROLE]",
                    help="with --secure: another host's router identity and the roles it carries, e.g. "
                         "router-compute=inference (repeatable)")
+    s.add_argument("--router-identity", default="router", metavar="NAME",
+                   help="with --secure: the certificate of this host's router (default router; e.g. "
+                        "router-compute on a second host)")
 
 
 def _run_keys(args) -> int:

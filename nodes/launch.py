@@ -34,6 +34,7 @@ class BusWatch:
         base = f"{prefix}/{K._vehicle(vehicle)}"
         self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
         self.queryable = None
+        self.refuse_real: str | None = None  # set on an unauthenticated bus: no swap to a real bridge
         if supervisor is not None:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
 
@@ -41,7 +42,10 @@ class BusWatch:
         """The launcher's control endpoint (deepipc swap): decode the request, act, reply."""
         try:
             req = decode(query.payload.to_bytes(), expect=("LaunchRequest", 1)).fields
-            rep = self.supervisor.control(req)
+            if self.refuse_real and req.get("op") == "start" and req.get("variant") == "real":
+                rep = {"ok": False, "error": self.refuse_real, "processes": self.supervisor.process_table()}
+            else:
+                rep = self.supervisor.control(req)
         except MessageError as e:
             rep = {"ok": False, "error": f"bad request: {e.reason}", "processes": []}
         self.control_seq += 1
@@ -134,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
             init_logging("error")
             try:
                 watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup)
+                watch.refuse_real = bus.refuse_real_swap()
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
         remaining = None if args.duration is None else max(0.0, args.duration - (time.monotonic() - sup.t0))

@@ -127,6 +127,25 @@ def engage_authority(secure_dir: str | None = None) -> str:
     return f"a certificate of role {' or '.join(roles)} (mutual TLS; the router's ACL admits no other)"
 
 
+def config_file_endpoints(path: str | Path) -> tuple[list[str], list[str]]:
+    """(listen, connect) endpoints of a router's Zenoh configuration file."""
+    import json
+
+    import zenoh
+
+    if not Path(path).is_file():
+        raise SecurityError(f"zenoh config file not found: {path}")
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except Exception as e:
+        raise SecurityError(f"zenoh config file {path} is not valid: {e}") from None
+    out = []
+    for what in ("listen", "connect"):
+        eps = json.loads(conf.get_json(f"{what}/endpoints"))
+        out.append(list((eps.get("router") if isinstance(eps, dict) else eps) or []))
+    return out[0], out[1]
+
+
 # -- the launcher ------------------------------------------------------------------------------------------------
 class LaunchBus:
     """How ``deepipc launch`` sets up the bus: the router's endpoints and flags, each child's identity, and the
@@ -141,9 +160,13 @@ class LaunchBus:
         self.real = real
         listen = list(getattr(args, "listen", None) or [])
         connect = list(getattr(args, "connect", None) or [])
+        if getattr(args, "config", None):  # the router's -c file: its endpoints count as if given as -l/-e
+            file_listen, file_connect = config_file_endpoints(args.config)
+            listen, connect = file_listen + listen, file_connect + connect
         if getattr(args, "mode", None) not in (None, "router"):
             raise SecurityError(f"launch: -m {args.mode}: the launcher's router is a router (-m router or none)")
         self.notes: list[str] = []
+        self.insecure_loopback = bool(getattr(args, "insecure_loopback", False))
         if self.secure_dir:
             if getattr(args, "insecure_loopback", False):
                 raise SecurityError("--secure and --insecure-loopback exclude each other")
@@ -155,7 +178,7 @@ class LaunchBus:
             if real and not getattr(args, "insecure_loopback", False):
                 raise SecurityError(insecure_real_refusal(real))
             outside = [e for e in listen if not is_loopback_endpoint(e)]
-            if outside and real:
+            if outside and (real or self.insecure_loopback):
                 raise SecurityError(f"--insecure-loopback: the router may listen on loopback only, not "
                                     f"{', '.join(outside)}; use --secure DIR to serve other hosts")
             if outside:
@@ -177,7 +200,8 @@ class LaunchBus:
             from nodes.acl import role_of
 
             roles = {str(e.get("name")): role_of(e) for e in read_processes(processes_path)}
-            self.router_args += ["--secure", self.secure_dir, "--identity", "router"]
+            router_id = getattr(args, "router_identity", None) or "router"
+            self.router_args += ["--secure", self.secure_dir, "--identity", router_id]
             if processes_path:
                 self.router_args += ["--processes", str(Path(processes_path).resolve())]
             for peer in getattr(args, "peer_router", None) or []:
@@ -186,7 +210,7 @@ class LaunchBus:
             if devices and all(s.variant == "real" for s in devices):
                 self.router_args.append("--no-sim")
             for s in specs:
-                self.identities[s.name] = "router" if s.name == "router" else roles.get(s.name, s.name)
+                self.identities[s.name] = router_id if s.name == "router" else roles.get(s.name, s.name)
             missing = []
             for ident in sorted(set(self.identities.values()) | {"launcher"}):
                 try:
@@ -204,6 +228,12 @@ class LaunchBus:
                 s.command = list(s.command) + self.router_args
             if self.secure_dir:
                 s.env = {**s.env, SECURE_DIR_ENV: self.secure_dir, IDENTITY_ENV: self.identities[s.name]}
+
+    def refuse_real_swap(self) -> str | None:
+        """Why a swap to a real bridge is refused on this bus (None: allowed)."""
+        if self.secure_dir or self.insecure_loopback:
+            return None
+        return insecure_real_refusal(["(swap to real)"])
 
     def watch_args(self):
         from nodes.bus import BusArgs

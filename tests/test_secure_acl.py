@@ -86,6 +86,7 @@ def test_a_swapped_in_driver_keeps_its_device_identity(acl):
     assert A.allowed(acl, "camera", "put", "ingress", K.key("node.status", node="camera-real-2"))
     assert A.allowed(acl, "camera", "liveliness_token", "ingress",
                      K.liveliness_key("camera-real-2", 5, V))
+    assert A.allowed(acl, "camera", "liveliness_token", "ingress", K.liveliness_key("mock_camera", 5, V))
     assert not A.allowed(acl, "camera", "liveliness_token", "ingress", K.liveliness_key("actuator", 5, V))
 
 
