@@ -120,7 +120,8 @@ def _own_keys(node_names, vehicle: str, prefix: str) -> tuple[list[str], list[st
 
 
 def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:
-    return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": sorted(set(key_exprs))}
+    return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow",
+            "key_exprs": sorted(set(key_exprs))}
 
 
 def grant_rules(rid: str, grants: list[Grant], node_names, vehicle: str, prefix: str) -> list[dict]:

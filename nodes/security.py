@@ -154,7 +154,8 @@ class LaunchBus:
     session (identity ``launcher``)."""
 
     def __init__(self, args, specs, processes_path=None):
-        self.secure_dir = str(Path(args.secure).resolve()) if getattr(args, "secure", None) else None
+        cert_dir = getattr(args, "secure", None) or default_cert_dir()
+        self.secure_dir = str(Path(cert_dir).resolve()) if cert_dir else None
         self.port = int(args.port)
         real = sorted(s.device for s in specs if s.device and s.variant == "real")
         self.real = real
@@ -228,6 +229,8 @@ class LaunchBus:
                 s.command = list(s.command) + self.router_args
             if self.secure_dir:
                 s.env = {**s.env, SECURE_DIR_ENV: self.secure_dir, IDENTITY_ENV: self.identities[s.name]}
+            else:  # a certificate folder in the user's environment must not turn children to TLS
+                s.env = {**s.env, SECURE_DIR_ENV: ""}
 
     def refuse_real_swap(self) -> str | None:
         """Why a swap to a real bridge is refused on this bus (None: allowed)."""

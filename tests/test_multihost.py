@@ -118,7 +118,7 @@ command = ['{py}', '-m', 'nodes', 'router']
 restart = "always"
 [[process]]
 name = "inference"
-command = ['{py}', '-m', 'nodes.inference', '--untrained', 'tiny', '--backend', 'eager']
+command = ['{py}', '-m', 'nodes.inference', '--checkpoint', '{REPO / "checkpoints" / "deepipc_lite.pt"}']
 ready_timeout_s = 240
 restart = "always"
 """
@@ -132,6 +132,7 @@ def _t(line: str) -> int:
     return int(line.split()[-1])
 
 
+@pytest.mark.slow  # two launchers and three hosts: ~1.5 min on a quiet 2-core machine, several when it is busy
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("secure", [False, True], ids=["tcp", "secure"])
 def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
@@ -167,6 +168,7 @@ def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
     monitor.wait_for(r"^READY", timeout=120)
     compute.wait_for(r"inference: ready", timeout=300)
     t_drive = _t(probe.wait_for(r"^DRIVING \d+", timeout=300).group(0))
+    before = int(probe.wait_for(r"^MOVED (3) \d+", timeout=120).group(1))  # it drives the route
 
     t_cut = time.monotonic_ns()
     hosts.link(False)
@@ -175,6 +177,8 @@ def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
     t_restore = time.monotonic_ns()
     hosts.link(True)
     t_resume = _t(probe.wait_for(r"^DRIVING \d+", timeout=120).group(0))
+    m = probe.wait_for(r"^MOVED (\d+) \d+", timeout=120)  # and moves again, with no human action
+    moved = int(m.group(1))
 
     rec.signal(2)  # SIGINT: the recorder closes its file and prints its summary
     assert rec.popen.wait(60) == 0, "\n".join(rec.lines[-20:])
@@ -182,10 +186,11 @@ def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
     stop_s, resume_s = (t_stop - t_cut) / NS, (t_resume - t_restore) / NS
     budget = K.spec("plan.prediction").stale_s
     vk = {k: v for k, v in summary["keys"].items() if K.match(k) and K.match(k).name in VEHICLE_KEYS}
-    print(f"multihost[{proto}]: drove after {(t_drive - t_cut) / NS:+.1f} s; cut -> stop {stop_s:.3f} s "
-          f"(plan budget {budget} s + one 50 ms cycle); restore -> driving {resume_s:.2f} s; recorder on the "
-          f"operator host: {sum(v['messages'] for v in vk.values())} messages of {len(vk)} vehicle keys, "
-          f"gaps {sum(v['seq_gaps'] for v in vk.values())}, drops {sum(v['drops'] for v in vk.values())}")
+    print(f"multihost[{proto}]: drove {before} m ({(t_cut - t_drive) / NS:.1f} s) before the cut; cut -> stop "
+          f"{stop_s:.3f} s (plan budget {budget} s + one 50 ms cycle); restore -> driving {resume_s:.2f} s, "
+          f"then at {moved} m; recorder on the operator host: {sum(v['messages'] for v in vk.values())} messages "
+          f"of {len(vk)} vehicle keys, gaps {sum(v['seq_gaps'] for v in vk.values())}, "
+          f"drops {sum(v['drops'] for v in vk.values())}")
     assert 0 < stop_s <= budget + 0.35, f"stopped {stop_s:.3f} s after the cut"
     assert resume_s < 60
     assert set(vk) == {K.key(n) for n in VEHICLE_KEYS}, sorted(vk)

@@ -153,3 +153,64 @@ def test_core_io_is_within_its_roles_grants(module):
     assert outs <= set(g.publish), f"{module} publishes {outs - set(g.publish)} beyond the role's grants"
     assert A.ALL in g.subscribe or ins <= set(g.subscribe), \
         f"{module} subscribes {ins - set(g.subscribe)} beyond the role's grants"
+
+
+def test_engage_requests_are_logged_with_source_and_identity(monkeypatch):
+    from nodes.actuator import engage_log_line
+    from nodes.codec import Message
+    from nodes.security import SECURE_DIR_ENV, engage_authority
+
+    req = Message("EngageRequest", 1, 4, 0, "operator-console", 9, True, {"engage": False, "requester": "alice"})
+    monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
+    line = engage_log_line(req, engage_authority(None))
+    assert line.startswith("DISENGAGE request seq 4: source 'operator-console' gen 9 requester 'alice'")
+    assert "unauthenticated bus" in line
+    secure = engage_log_line(req, engage_authority("/some/certs"))
+    assert "a certificate of role operator" in secure
+
+
+# -- the launcher's bus: secure mode, refusals -------------------------------------------------------------------
+def _launch_bus(tmp_path, *argv, real=()):
+    from nodes.cli import build_parser
+    from nodes.security import LaunchBus
+    from nodes.supervisor import ProcessSpec
+
+    args = build_parser().parse_args(["launch", "--port", "7500", *argv])
+    specs = [ProcessSpec("router", ["r"]), ProcessSpec("actuator", ["a"])] + [
+        ProcessSpec(d, [d], device=d, variant="real" if d in real else "mock") for d in ("whill", "camera")]
+    return LaunchBus(args, specs, None), specs
+
+
+def test_real_devices_need_the_secure_mode(tmp_path, monkeypatch):
+    from nodes.security import SECURE_DIR_ENV, SecurityError
+
+    monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
+    with pytest.raises(SecurityError, match=r"(?s)refusing to start real device bridge\(s\) camera.*make_certs"):
+        _launch_bus(tmp_path, real=("camera",))
+    bus, _ = _launch_bus(tmp_path, "--insecure-loopback", real=("camera",))
+    assert bus.endpoint == "tcp/127.0.0.1:7500" and bus.refuse_real_swap() is None
+    with pytest.raises(SecurityError, match="loopback only"):
+        _launch_bus(tmp_path, "--insecure-loopback", "-l", "tcp/192.168.1.5:7447", real=("camera",))
+    bus, specs = _launch_bus(tmp_path)  # simulated devices: loopback, and no swap to a real bridge
+    bus.apply(specs)
+    assert bus.router_args[:2] == ["-l", "tcp/127.0.0.1:7500"] and "refusing" in bus.refuse_real_swap()
+    assert specs[1].env[SECURE_DIR_ENV] == ""
+
+
+def test_secure_launch_gives_every_process_its_identity(tmp_path, monkeypatch):
+    from nodes.security import IDENTITY_ENV, SECURE_DIR_ENV, SecurityError
+    from secure_fixtures import make_certs
+
+    monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
+    with pytest.raises(SecurityError, match=r"no certificate for .*make_certs.sh"):
+        _launch_bus(tmp_path, "--secure", str(tmp_path / "none"))
+    certs = make_certs(tmp_path / "c", ("router", "actuator", "whill", "camera", "launcher"))
+    with pytest.raises(SecurityError, match="not TLS"):
+        _launch_bus(tmp_path, "--secure", str(certs), "-l", "tcp/0.0.0.0:7447")
+    bus, specs = _launch_bus(tmp_path, "--secure", str(certs), "-l", "tls/10.0.0.1:7447", real=("camera",))
+    bus.apply(specs)
+    assert bus.endpoint == "tls/127.0.0.1:7500"
+    assert {s.name: s.env[IDENTITY_ENV] for s in specs} == {"router": "router", "actuator": "actuator",
+                                                           "whill": "whill", "camera": "camera"}
+    assert "--secure" in specs[0].command and "tls/10.0.0.1:7447" in specs[0].command
+    assert bus.watch_args().identity == "launcher"

@@ -125,9 +125,11 @@ def forge(w: Witnesses, intruder, tag: str) -> dict:
     finally:
         for p in (cmd_pub, eng_pub, act, op):
             p.undeclare()
-    out = {"forged_sent": seq, "forged_cmd_applied": w.count("cmd", tag), "forged_engage_heard": w.count("engage", tag),
-           "authorised_cmd_heard": w.count("cmd", "actuator"), "authorised_engage_heard": w.count("engage", "operator"),
-           "query_replies": sum(1 for r in replies if r.ok is not None), "queries_reaching_launcher": w.count("query", tag)}
+    out = {"forged_sent": seq, "forged_cmd_applied": w.count("cmd", tag),
+           "forged_engage_heard": w.count("engage", tag), "authorised_cmd_heard": w.count("cmd", "actuator"),
+           "authorised_engage_heard": w.count("engage", "operator"),
+           "query_replies": sum(1 for r in replies if r.ok is not None),
+           "queries_reaching_launcher": w.count("query", tag)}
     print(f"{tag}: {out}")
     return out
 

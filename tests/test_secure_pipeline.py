@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, free_port
+from conftest import free_port
 from nodes import keys as K
 from nodes.codec import decode, encode
 from secure_fixtures import make_certs, secure_session
@@ -84,11 +84,6 @@ def test_real_device_without_secure_is_refused(tmp_path, children):
     out = "\n".join(c.lines)
     assert "refusing to start real device bridge(s) whill" in out and "deploy/make_certs.sh" in out
     assert "--insecure-loopback" in out
-    c2 = children([sys.executable, "-m", "nodes", "launch", "--processes", str(procs), "--device", "whill=real",
-                   "--insecure-loopback", "-l", "tcp/0.0.0.0:0", "--port", str(free_port()),
-                   "--run-dir", str(tmp_path / "runs")])
-    assert c2.popen.wait(120) == 2
-    assert "loopback only" in "\n".join(c2.lines)
 
 
 @pytest.mark.timeout(900)  # the whole pipeline starts (tiny model): ~40 s quiet, minutes on a loaded 2-core box

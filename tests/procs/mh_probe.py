@@ -1,13 +1,16 @@
 """Watches the vehicle host for the multi-host test: prints a line when the actuator starts or stops driving on
-plans (control.cmd with plan_seq >= 0, or < 0) and when the inference process's liveliness token comes or goes,
-each with the monotonic time in ns (the same clock in every network namespace of the machine).
+plans (control.cmd with plan_seq >= 0, or < 0), when the inference process's liveliness token comes or goes, and
+each whole metre the simulated vehicle has travelled, each with the monotonic time in ns (the same clock in every
+network namespace of the machine).
 
-    python tests/procs/mh_probe.py [zenoh flags]   ->  READY probe / DRIVING <ns> / STOPPED <ns> / INFERENCE up|down <ns>
+    python tests/procs/mh_probe.py [zenoh flags]
+    ->  READY probe / DRIVING <ns> / STOPPED <ns> / INFERENCE up|down <ns> / MOVED <metres> <ns>
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -27,7 +30,7 @@ def main() -> int:
     a = p.parse_args()
     init_logging("error")
     s = open_session(BusArgs.from_namespace(a))
-    state = {"driving": None}
+    state = {"driving": None, "xy": None, "dist": 0.0, "metres": 0}
     lock = threading.Lock()
 
     def on_cmd(sample):
@@ -42,7 +45,19 @@ def main() -> int:
             up = str(sample.kind).endswith("PUT")
             print(f"INFERENCE {'up' if up else 'down'} {time.monotonic_ns()}", flush=True)
 
+    def on_pose(sample):
+        m = decode(sample.payload.to_bytes())
+        xy = (m["x_m"], m["y_m"])
+        with lock:
+            if state["xy"] is not None:
+                state["dist"] += math.dist(xy, state["xy"])
+            state["xy"] = xy
+            if int(state["dist"]) > state["metres"]:
+                state["metres"] = int(state["dist"])
+                print(f"MOVED {state['metres']} {time.monotonic_ns()}", flush=True)
+
     sub = s.declare_subscriber(K.key("control.cmd"), on_cmd)
+    psub = s.declare_subscriber(K.key("sim.pose"), on_pose)
     lsub = s.liveliness().declare_subscriber(K.liveliness_pattern(), on_token, history=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -50,6 +65,7 @@ def main() -> int:
     print("READY probe", flush=True)
     stop.wait()
     sub.undeclare()
+    psub.undeclare()
     lsub.undeclare()
     s.close()
     return 0
