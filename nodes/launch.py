@@ -16,11 +16,12 @@ import time
 from pathlib import Path
 
 from nodes import keys as K
-from nodes.bus import ENDPOINT_ENV, BusArgs, BusError, init_logging, open_session
+from nodes.bus import ENDPOINT_ENV, BusError, init_logging, open_session
 from nodes import messages as M
 from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
 from nodes.files import write_json_atomic
+from nodes.security import LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
 REPO = Path(__file__).resolve().parent.parent
@@ -40,6 +41,7 @@ class BusWatch:
         base = f"{prefix}/{K._vehicle(vehicle)}"
         self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
         self.queryable = None
+        self.refuse_real: str | None = None  # set on an unauthenticated bus: no swap to a real bridge
         if supervisor is not None:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
 
@@ -51,7 +53,10 @@ class BusWatch:
             if query.payload is None:
                 raise MessageError("no payload (a LaunchRequest was expected)")
             req = decode(query.payload.to_bytes(), expect=(spec.msg_type, spec.version)).fields
-            rep = self.supervisor.control(req)
+            if self.refuse_real and req.get("op") == "start" and req.get("variant") == "real":
+                rep = {"ok": False, "error": self.refuse_real, "processes": self.supervisor.process_table()}
+            else:
+                rep = self.supervisor.control(req)
         except MessageError as e:
             self.supervisor.log(f"control request refused: bad request: {e.reason}")
             rep = {"ok": False, "error": f"bad request: {e.reason}", "processes": []}
@@ -97,7 +102,6 @@ def _pairs(items: list[str] | None, what: str) -> dict[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING)
-    endpoint = f"tcp/127.0.0.1:{args.port}"
     try:
         variables = _pairs(args.set, "--set")
         for name in ("driver", "route", "condition", "world_seed", "world", "checkpoint"):
@@ -114,9 +118,12 @@ def run(args: argparse.Namespace) -> int:
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
                                   profile=driver if driver is not None else _default_profile(args.processes))
-    except ProcessListError as e:
+        bus = LaunchBus(args, specs, args.processes)  # the secure mode, and the refusals of the insecure one
+    except (ProcessListError, SecurityError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    bus.apply(specs)
+    endpoint = bus.endpoint
     run_dir = Path(args.run_dir) / time.strftime("%Y%m%d-%H%M%S")
     n = 1
     while run_dir.exists():  # two launches in the same second get their own folders
@@ -134,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    sup.log(f"run folder {run_dir}; bus {endpoint}; processes: "
+    for note in bus.notes:
+        sup.log(note)
+    sup.log(f"run folder {run_dir}; {bus.describe()}; processes: "
             + ", ".join(s.name + (f"({s.variant})" if s.device else "") for s in specs))
     watch = None
     try:
@@ -142,8 +151,8 @@ def run(args: argparse.Namespace) -> int:
         if not sup.stop_event.is_set():
             init_logging("error")
             try:
-                watch = BusWatch(open_session(BusArgs(connect=[endpoint], connect_timeout_s=5.0)), args.vehicle,
-                                 supervisor=sup)
+                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup)
+                watch.refuse_real = bus.refuse_real_swap()
                 sup.log(f"control endpoint up on {K.key('launch.control', args.vehicle)}")
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
