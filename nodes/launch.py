@@ -24,7 +24,8 @@ DEFAULT_PROCESSES = REPO / "deploy" / "processes.toml"
 class BusWatch:
     """Counts every key of one vehicle and keeps the latest heartbeat of each node, for the summary."""
 
-    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None):
+    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None,
+                 refuse_real: str | None = None):
         self.meter = RateMeter(window_s=3.0)
         self.statuses: dict[str, dict] = {}
         self.lock = threading.Lock()
@@ -34,7 +35,7 @@ class BusWatch:
         base = f"{prefix}/{K._vehicle(vehicle)}"
         self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
         self.queryable = None
-        self.refuse_real: str | None = None  # set on an unauthenticated bus: no swap to a real bridge
+        self.refuse_real = refuse_real  # on an unauthenticated bus: why a swap to a real bridge is refused
         if supervisor is not None:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
 
@@ -137,8 +138,8 @@ def run(args: argparse.Namespace) -> int:
         if not sup.stop_event.is_set():
             init_logging("error")
             try:
-                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup)
-                watch.refuse_real = bus.refuse_real_swap()
+                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup,
+                                 refuse_real=bus.refuse_real_swap())
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
         remaining = None if args.duration is None else max(0.0, args.duration - (time.monotonic() - sup.t0))

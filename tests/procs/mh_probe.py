@@ -4,7 +4,8 @@ each whole metre the simulated vehicle has travelled, each with the monotonic ti
 network namespace of the machine).
 
     python tests/procs/mh_probe.py [zenoh flags]
-    ->  READY probe / DRIVING <ns> / STOPPED <ns> / INFERENCE up|down <ns> / MOVED <metres> <ns>
+    ->  READY probe / DRIVING <ns> / STOPPED <ns> / DRIVEN <commands on plans so far> <ns> (every 40) /
+        INFERENCE up|down <ns> / MOVED <metres> <ns>
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def main() -> int:
     a = p.parse_args()
     init_logging("error")
     s = open_session(BusArgs.from_namespace(a))
-    state = {"driving": None, "xy": None, "dist": 0.0, "metres": 0}
+    state = {"driving": None, "xy": None, "dist": 0.0, "metres": 0, "driven": 0}
     lock = threading.Lock()
 
     def on_cmd(sample):
@@ -39,6 +40,10 @@ def main() -> int:
             if driving != state["driving"]:
                 state["driving"] = driving
                 print(f"{'DRIVING' if driving else 'STOPPED'} {time.monotonic_ns()}", flush=True)
+            if driving:
+                state["driven"] += 1
+                if state["driven"] % 40 == 0:
+                    print(f"DRIVEN {state['driven']} {time.monotonic_ns()}", flush=True)
 
     def on_token(sample):
         if K.parse_liveliness(str(sample.key_expr)) and "/alive/inference/" in str(sample.key_expr):
