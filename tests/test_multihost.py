@@ -178,7 +178,12 @@ def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
     probe.wait_for(r"^INFERENCE down", timeout=30)  # the vehicle's router has dropped the compute router
     t_restore = time.monotonic_ns()
     hosts.link(True)
-    t_resume = _t(probe.wait_for(r"^DRIVING \d+", timeout=120).group(0))
+    try:
+        t_resume = _t(probe.wait_for(r"^DRIVING \d+", timeout=120).group(0))
+    except AssertionError as e:  # say where the chain broke: the inference's inputs, the actuator's plan
+        tails = [f"--- {p.parent.name}/{p.name}:\n" + "\n".join(p.read_text(errors="replace").splitlines()[-8:])
+                 for p in sorted((tmp_path / "runs").glob("*/*.log")) if p.stem in ("inference", "actuator")]
+        raise AssertionError(f"{e}\n" + "\n".join(tails)) from None
     moved = max([int(x.split()[1]) for x in probe.lines if x.startswith("MOVED ")] or [0])
 
     rec.signal(2)  # SIGINT: the recorder closes its file and prints its summary
