@@ -31,7 +31,8 @@ DEFAULT_PROCESSES = REPO / "deploy" / "processes.toml"
 class BusWatch:
     """Counts every key of one vehicle and keeps the latest heartbeat of each node, for the summary."""
 
-    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None):
+    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None,
+                 refuse_real: str | None = None):
         self.meter = RateMeter(window_s=3.0)
         self.statuses: dict[str, dict] = {}
         self.lock = threading.Lock()
@@ -41,7 +42,7 @@ class BusWatch:
         base = f"{prefix}/{K._vehicle(vehicle)}"
         self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
         self.queryable = None
-        self.refuse_real: str | None = None  # set on an unauthenticated bus: no swap to a real bridge
+        self.refuse_real = refuse_real  # on an unauthenticated bus: why a swap to a real bridge is refused
         if supervisor is not None:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
 
@@ -54,6 +55,7 @@ class BusWatch:
                 raise MessageError("no payload (a LaunchRequest was expected)")
             req = decode(query.payload.to_bytes(), expect=(spec.msg_type, spec.version)).fields
             if self.refuse_real and req.get("op") == "start" and req.get("variant") == "real":
+                self.supervisor.log(f"control request refused: {self.refuse_real}")
                 rep = {"ok": False, "error": self.refuse_real, "processes": self.supervisor.process_table()}
             else:
                 rep = self.supervisor.control(req)
@@ -151,8 +153,8 @@ def run(args: argparse.Namespace) -> int:
         if not sup.stop_event.is_set():
             init_logging("error")
             try:
-                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup)
-                watch.refuse_real = bus.refuse_real_swap()
+                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup,
+                                 refuse_real=bus.refuse_real_swap())
                 sup.log(f"control endpoint up on {K.key('launch.control', args.vehicle)}")
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")
