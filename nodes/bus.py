@@ -27,13 +27,15 @@ import os
 import threading
 from dataclasses import dataclass, field
 
-from nodes.keys import Qos
+from nodes.keys import MAX_SAMPLE_BYTES, Qos
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENDPOINT_ENV = "DEEPIPC_ZENOH_ENDPOINT"  # lets a launcher move the whole system to another port
 SHM_POOL_BYTES = 48 * 1024 * 1024
 LEASE_MS = 1000
 KEEP_ALIVE = 4
+# The largest sample of the key table (a camera frame: payload plus msgpack part) and room for Zenoh's framing.
+RX_MAX_MESSAGE_BYTES = MAX_SAMPLE_BYTES + (1 << 20)
 RETRY = {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}
 
 
@@ -122,6 +124,9 @@ def make_config(a: BusArgs | None = None):
         "transport/link/tx/keep_alive": str(KEEP_ALIVE),
         "transport/shared_memory/enabled": "true" if a.shm else "false",
         "transport/shared_memory/transport_optimization/pool_size": str(SHM_POOL_BYTES),
+        # Zenoh reassembles a message of up to 1 GiB before any callback can refuse it: a forged sample far
+        # above the largest key's limit is refused by the transport (the router, for every client) instead.
+        "transport/link/rx/max_message_size": str(RX_MAX_MESSAGE_BYTES),
     }
     if not a.config:
         if mode == "router":

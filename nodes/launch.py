@@ -54,7 +54,8 @@ class BusWatch:
             if query.payload is None:
                 raise MessageError("no payload (a LaunchRequest was expected)")
             req = decode(query.payload.to_bytes(), expect=(spec.msg_type, spec.version)).fields
-            if self.refuse_real and req.get("op") == "start" and req.get("variant") == "real":
+            if self.refuse_real and req.get("op") == "start" and req.get("variant") == "real" and \
+                    self._declares_real(req.get("device")):  # an undeclared variant gets the supervisor's refusal
                 self.supervisor.log(f"control request refused: {self.refuse_real}")
                 rep = {"ok": False, "error": self.refuse_real, "processes": self.supervisor.process_table()}
             else:
@@ -67,6 +68,9 @@ class BusWatch:
                             gen=0, version=M.schema("LaunchReply").version)
         query.reply(query.key_expr, payload)
 
+    def _declares_real(self, device) -> bool:
+        return any(p.spec.device == device and "real" in p.spec.variants for p in list(self.supervisor.procs.values()))
+
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
         now = time.monotonic_ns()
@@ -74,7 +78,7 @@ class BusWatch:
             self.meter.add(key, now, len(sample.payload))
         if "/node/" in key and key.endswith("/status"):
             try:
-                m = decode(sample.payload.to_bytes())
+                m = decode(sample.payload.to_bytes(), key=K.spec("node.status"))  # the key's type and limits
             except MessageError:
                 return
             with self.lock:

@@ -500,7 +500,10 @@ class Supervisor:
             lines.append("")
             lines.append(f"{'node':<14} {'state':<10} inputs not ok / note")
             for n, st in sorted(statuses.items()):
-                bad = [f"{k}: {v.get('reason')}" for k, v in st.get("inputs", {}).items() if not v.get("ok")]
+                # A heartbeat's inputs map is whatever its publisher sent: read it defensively.
+                inputs = st.get("inputs") if isinstance(st.get("inputs"), dict) else {}
+                bad = [f"{k}: {v.get('reason')}" for k, v in inputs.items()
+                       if isinstance(v, dict) and not v.get("ok")]
                 lines.append(f"{n:<14} {st.get('state', '?'):<10} {'; '.join(bad) or st.get('note', '')}"[:160])
         if rates:
             lines.append("")

@@ -60,7 +60,7 @@ class KeyWatch:
             att = sample.attachment
             t = time.monotonic()
             try:
-                m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+                m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes(), key=K.spec(name))
             except MessageError:
                 return
             with self.lock:

@@ -16,6 +16,7 @@ import sys
 import time
 
 import pytest
+import zenoh
 
 import crafted
 from nodes import keys as K
@@ -89,7 +90,10 @@ def test_no_process_dies_of_any_crafted_message_on_any_key(children, router, ses
     before = {name: {i: latest[name]["counters"].get(f"rejected.{i}", 0) for i in inputs[name]} for name in procs}
 
     keys = [s for s in K.TABLE if not s.placeholders and s.name != "launch.control"]
-    pubs = {s.name: session.declare_publisher(s.key(VEH)) for s in keys}
+    # Blocking congestion control: the default drops a sample when the test's own send queue is full (a loaded
+    # machine), and a case lost before it left this process would never be counted by any node.
+    pubs = {s.name: session.declare_publisher(s.key(VEH), congestion_control=zenoh.CongestionControl.BLOCK)
+            for s in keys}
     cases = sorted(crafted.CASES)
     built = {(c, s.name): crafted.build(c, s.msg_type, s.version) for c in cases for s in keys}
 

@@ -21,8 +21,9 @@ def test_swap_replaces_the_driver_make_before_break(tmp_path, children):
         f"mock = ['{{python}}', '{PROCS / 'toy_gnss.py'}', '--label', 'mock']\n"
         f"real = ['{{python}}', '{PROCS / 'toy_gnss.py'}', '--label', 'real']\n"
         "replay = ['{python}', '-m', 'nodes', 'replay', '{recording}', '--stand-in', 'gnss', '--loop']\n")
+    # --insecure-loopback: the toy's "real" variant is no device, and bench work may swap one in without certificates
     launch = children([sys.executable, "-m", "nodes", "launch", "--processes", str(plist), "--port", str(port),
-                       "--run-dir", str(tmp_path / "runs")])
+                       "--run-dir", str(tmp_path / "runs"), "--insecure-loopback"])
     launch.wait_for(r"gnss: ready")
     sw = children([sys.executable, "-m", "nodes", "swap", "gnss", "--to", "real", "-e", ep, "--timeout", "20"])
     assert sw.popen.wait(60) == 0, "\n".join(sw.lines)
