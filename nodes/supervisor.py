@@ -60,6 +60,9 @@ class ProcessSpec:
     env: dict[str, str] = field(default_factory=dict)
     keys: tuple[str, ...] = ()  # key-table names a device publishes (what a swap waits for)
     variants: dict[str, list[str]] = field(default_factory=dict)  # every variant's command, for swaps
+    # Added to the process's niceness (0-19): what only watches (the monitor's pictures, the simulated humans)
+    # yields the CPU to the driving path, so a restarted inference node is not starved on a small computer.
+    nice: int = 0
 
 
 def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str, ...] = ()) -> list[str]:
@@ -151,8 +154,11 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         for k in keys:
             if k not in K.BY_NAME:
                 raise ProcessListError(f"{where}: unknown key {k!r} (see `deepipc keys`)")
+        nice = e.get("nice", 0)
+        if type(nice) is not int or not 0 <= nice <= 19:
+            raise ProcessListError(f"{where}: nice must be an integer from 0 to 19, got {nice!r}")
         out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
-                               float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants))
+                               float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants, nice))
     if devices:
         raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
                                f"(known: {', '.join(sorted(seen_devices))})")
@@ -171,6 +177,16 @@ def _pdeathsig() -> None:
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+
+
+def _child_setup(nice: int):
+    """The child's pre-exec step: the parent-death signal, then its niceness (raising it needs no privilege)."""
+    def setup() -> None:
+        _pdeathsig()
+        if nice:
+            os.nice(nice)
+
+    return setup
 
 
 # The first restart comes 0.1 s after a death (one poll of the main loop: a killed node is back driving within
@@ -240,7 +256,7 @@ class Supervisor:
         try:
             p.popen = subprocess.Popen(s.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                        stdin=subprocess.DEVNULL, env={**self.env, **s.env},
-                                       start_new_session=True, preexec_fn=_pdeathsig)
+                                       start_new_session=True, preexec_fn=_child_setup(s.nice))
         except OSError as e:
             logf.write(f"--- cannot start: {e}\n".encode())
             logf.close()
@@ -442,7 +458,7 @@ class Supervisor:
         if a.variant != "replay":
             cmd += ["--name", name]
         spec = ProcessSpec(name, cmd, a.device, a.variant, base.restart, False, base.ready_timeout_s,
-                           dict(base.env), base.keys, base.variants)
+                           dict(base.env), base.keys, base.variants, base.nice)
         p = Proc(spec, declared=False)
         self.procs[name] = p
         self._start(p)
