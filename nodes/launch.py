@@ -31,8 +31,7 @@ DEFAULT_PROCESSES = REPO / "deploy" / "processes.toml"
 class BusWatch:
     """Counts every key of one vehicle and keeps the latest heartbeat of each node, for the summary."""
 
-    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None,
-                 refuse_real: str | None = None):
+    def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None):
         self.meter = RateMeter(window_s=3.0)
         self.statuses: dict[str, dict] = {}
         self.lock = threading.Lock()
@@ -42,7 +41,6 @@ class BusWatch:
         base = f"{prefix}/{K._vehicle(vehicle)}"
         self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
         self.queryable = None
-        self.refuse_real = refuse_real  # on an unauthenticated bus: why a swap to a real bridge is refused
         if supervisor is not None:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
 
@@ -54,12 +52,7 @@ class BusWatch:
             if query.payload is None:
                 raise MessageError("no payload (a LaunchRequest was expected)")
             req = decode(query.payload.to_bytes(), expect=(spec.msg_type, spec.version)).fields
-            if self.refuse_real and req.get("op") == "start" and req.get("variant") == "real" and \
-                    self._declares_real(req.get("device")):  # an undeclared variant gets the supervisor's refusal
-                self.supervisor.log(f"control request refused: {self.refuse_real}")
-                rep = {"ok": False, "error": self.refuse_real, "processes": self.supervisor.process_table()}
-            else:
-                rep = self.supervisor.control(req)
+            rep = self.supervisor.control(req)
         except MessageError as e:
             self.supervisor.log(f"control request refused: bad request: {e.reason}")
             rep = {"ok": False, "error": f"bad request: {e.reason}", "processes": []}
@@ -67,9 +60,6 @@ class BusWatch:
         payload, _ = encode("LaunchReply", rep, seq=self.control_seq, stamp_ns=time.time_ns(), source="launcher",
                             gen=0, version=M.schema("LaunchReply").version)
         query.reply(query.key_expr, payload)
-
-    def _declares_real(self, device) -> bool:
-        return any(p.spec.device == device and "real" in p.spec.variants for p in list(self.supervisor.procs.values()))
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
@@ -149,6 +139,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     for note in bus.notes:
         sup.log(note)
+    refusal = bus.refuse_real_swap()  # on an unauthenticated bus, no swap may start a real bridge
+    if refusal:
+        sup.refused_variants["real"] = refusal
     sup.log(f"run folder {run_dir}; {bus.describe()}; processes: "
             + ", ".join(s.name + (f"({s.variant})" if s.device else "") for s in specs))
     watch = None
@@ -157,8 +150,7 @@ def run(args: argparse.Namespace) -> int:
         if not sup.stop_event.is_set():
             init_logging("error")
             try:
-                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup,
-                                 refuse_real=bus.refuse_real_swap())
+                watch = BusWatch(open_session(bus.watch_args()), args.vehicle, supervisor=sup)
                 sup.log(f"control endpoint up on {K.key('launch.control', args.vehicle)}")
             except BusError as e:
                 sup.log(f"bus watcher not started: {e}")

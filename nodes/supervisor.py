@@ -236,6 +236,9 @@ class Supervisor:
         self.t0 = time.monotonic()
         self.start_failures = start_failures or StartFailures()
         self.failure: str | None = None  # why the run was stopped (a process that cannot start); None: it was not
+        # variant -> why a start request may not run it in this launch (a real bridge on an unauthenticated bus),
+        # checked after the request itself, so an undeclared variant still gets the list's refusal
+        self.refused_variants: dict[str, str] = {}
         (self.run_dir / "processes.json").write_text(json.dumps(
             [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
               "restart": s.restart} for s in specs], indent=1))
@@ -426,6 +429,8 @@ class Supervisor:
             self._poll()  # exits noticed first, so that the states in the reply are current
             try:
                 action = check_request(req, variants=self.declared_variants(), processes=tuple(self.procs))
+                if isinstance(action, StartVariant) and action.variant in self.refused_variants:
+                    raise RequestRefused(self.refused_variants[action.variant])
                 if isinstance(action, StartVariant):
                     name = self._start_variant(action)
                     return {"ok": True, "error": "", "name": name, "processes": self.process_table()}

@@ -209,6 +209,25 @@ def test_a_requested_variant_failing_at_start_is_given_up_alone(tmp_path):
         sup.stop_all()
 
 
+def test_a_refused_variant_is_not_started_and_an_undeclared_one_gets_the_lists_refusal(tmp_path):
+    """The launcher on an unauthenticated bus refuses a swap to a real bridge (nodes/launch.py sets the reason)."""
+    p = _write(tmp_path, f"[[process]]\nname = 'gnss'\ndevice = 'gnss'\nmock = {STAYS_UP}\nreal = {STAYS_UP}\n"
+                         f"[[process]]\nname = 'imu'\ndevice = 'imu'\nmock = {STAYS_UP}\n")
+    sup = Supervisor(load_process_list(p), tmp_path / "run", out=open("/dev/null", "w"))
+    sup.refused_variants["real"] = "no real bridge on an unauthenticated bus"
+    sup.start_all()
+    try:
+        rep = sup.control({"op": "start", "device": "gnss", "variant": "real"})
+        assert not rep["ok"] and rep["error"] == "no real bridge on an unauthenticated bus"
+        assert [r["name"] for r in rep["processes"]] == ["gnss", "imu"]  # nothing was started
+        rep = sup.control({"op": "start", "device": "imu", "variant": "real"})
+        assert not rep["ok"] and "device 'imu' has no 'real' variant" in rep["error"]
+        assert "control request refused: no real bridge on an unauthenticated bus" in \
+            (tmp_path / "run" / "supervisor.log").read_text()
+    finally:
+        sup.stop_all()
+
+
 def test_world_file_reaches_every_process_of_the_simulated_world(tmp_path):
     import argparse
 
