@@ -213,8 +213,7 @@ class CoreRunner:
         if arrival:
             mon.observe(recv_ns, False, error=reason)
         else:  # a message already counted as an arrival when it was accepted
-            mon.rejected += 1
-            mon.valid, mon.invalid_reason = False, f"rejected: {reason}"
+            mon.reject(reason)
         self._log(logging.WARNING, ("reject", name, reason), recv_ns,
                   f"{self.core.name}: rejected a message on {name}: {reason}")
 

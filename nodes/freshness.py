@@ -86,14 +86,19 @@ class InputMonitor:
         while self._times and recv_ns - self._times[0] > self.window_ns:
             self._times.popleft()
         if error is not None:
-            self.rejected += 1
-            self.valid, self.invalid_reason = False, f"rejected: {error}"
+            self.reject(error)
             return False
         self.valid = bool(valid)
         self.invalid_reason = "" if valid else "publisher marked it invalid"
         if gen is not None:
             self.generation = gen
         return changed
+
+    def reject(self, error: str) -> None:
+        """Makes the input invalid for a rejected message, until a good one arrives. ``observe(error=...)`` calls
+        it for an arrival; called alone it rejects a message already recorded as one (a step failed on it)."""
+        self.rejected += 1
+        self.valid, self.invalid_reason = False, f"rejected: {error}"
 
     def rate_hz(self, now_ns: int) -> float | None:
         """Messages per second over the window ending now. A run younger than a window (see the module doc) is
