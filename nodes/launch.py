@@ -21,11 +21,9 @@ from nodes import messages as M
 from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
 from nodes.files import write_json_atomic
-from nodes.security import LaunchBus, SecurityError
+from nodes.security import DEFAULT_PROCESSES, LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
-REPO = Path(__file__).resolve().parent.parent
-DEFAULT_PROCESSES = REPO / "deploy" / "processes.toml"
 
 
 class BusWatch:
