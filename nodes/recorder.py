@@ -114,8 +114,8 @@ class Recorder:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._mono0 = time.monotonic_ns()
-        self._wall0 = time.time_ns()
+        self._clock_lock = threading.Lock()
+        self._last_clock = 0
         self.files: list[Path] = []
         self.file_index = -1
         self._w: McapWriter | None = None
@@ -129,8 +129,13 @@ class Recorder:
         self.closed_bytes = 0  # bytes of the files closed so far (they may be moved away afterwards)
 
     def clock(self) -> int:
-        """Wall-clock ns, monotonic within a recording (NTP steps do not reorder log times)."""
-        return self._wall0 + (time.monotonic_ns() - self._mono0)
+        """Wall-clock ns, never going back within a recording: an NTP step back holds it instead of reordering log
+        times. It follows the wall clock itself, not one anchored once on the monotonic clock: that one drifts from
+        the wall clock by the NTP slew (0.2 ms within a test here), so a sample was logged before the capture stamp
+        its publisher took from the wall clock."""
+        with self._clock_lock:
+            self._last_clock = max(time.time_ns(), self._last_clock)
+            return self._last_clock
 
     # -- the callback side ---------------------------------------------------------------------------------------
     def offer(self, key: str, payload: bytes, attachment: bytes | None) -> bool:
