@@ -50,6 +50,9 @@ PROCESSES = ("router", "whill", "gnss", "imu", "camera", "localization", "infere
 DRIVING, STOPPED, OTHER = "driving", "stopped", "other"
 RATE_KEYS = ("camera.rgbd", "plan.prediction")  # measured after each recovery (the issue's slow router restart)
 _STARTED = re.compile(r" supervisor (\S+): started pid (\d+)")
+# A process with a warm standby (nodes/standby.py): its standby is loading after "standby started" and after a
+# promotion, ready after "standby ready".
+_STANDBY = re.compile(r" supervisor (\S+): (standby started|standby ready|started pid \d+ \(its standby, promoted\))")
 # The launcher's start sequence is over once every process was waited for (ready or not); until then it does not
 # restart anything, so no kill may come before.
 _WAITED = re.compile(r" supervisor (\S+): (?:ready after|not ready within)")
@@ -79,6 +82,7 @@ class _Log:
     pids: dict[str, int] = field(default_factory=dict)
     starts: dict[str, int] = field(default_factory=dict)
     waited: set[str] = field(default_factory=set)
+    standby_ready: dict[str, bool] = field(default_factory=dict)  # only the processes that have standbys
 
 
 class KillDrill:
@@ -184,6 +188,9 @@ class KillDrill:
             if m:
                 out.pids[m.group(1)] = int(m.group(2))
                 out.starts[m.group(1)] = out.starts.get(m.group(1), 0) + 1
+            m = _STANDBY.search(line)
+            if m:
+                out.standby_ready[m.group(1)] = m.group(2) == "standby ready"
             m = _WAITED.search(line)
             if m:
                 out.waited.add(m.group(1))
@@ -220,8 +227,18 @@ class KillDrill:
         return pid
 
     # -- one kill ------------------------------------------------------------------------------------------------
+    def wait_standby(self, name: str, timeout_s: float = 60.0) -> float:
+        """For a process with a warm standby, waits until its standby is ready (a single death in a steady state,
+        not a second one while the last promotion's replacement still loads); returns the seconds waited."""
+        t0 = time.monotonic()
+        while self._supervisor_log().standby_ready.get(name) is False and time.monotonic() - t0 < timeout_s:
+            time.sleep(0.05)
+        return time.monotonic() - t0
+
     def kill(self, name: str, timeout_s: float = 30.0) -> Kill:
-        """SIGKILL ``name`` while driving; waits until it drives again (or ``timeout_s``)."""
+        """SIGKILL ``name`` while driving (once its standby, if it has one, is ready); waits until it drives
+        again (or ``timeout_s``)."""
+        self.wait_standby(name)
         pid = self.pid(name)
         t_kill = time.monotonic_ns()
         before = {n: round(self.rate_hz(n, t_kill - self.settle_ns, t_kill), 1) for n in self.rate_keys}

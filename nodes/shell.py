@@ -15,7 +15,9 @@ What the shell does, and nothing more:
   that arrived for it rejects those messages and steps again without them. Only the node's own logic failing
   (a step that raises without new messages, or again without them) ``MAX_STEP_ERRORS`` times in a row ends
   the process, for the launcher to restart it;
-* stops cleanly on SIGINT/SIGTERM: undeclares, publishes a last ``stopping`` status, closes the session.
+* stops cleanly on SIGINT/SIGTERM: undeclares, publishes a last ``stopping`` status, closes the session;
+* started as a warm standby (``nodes/standby.py``), builds its core, then waits to be promoted before it opens
+  its session: its generation, liveliness token and READY line are those of the moment it takes over.
 
 ``node_main`` is the entry point every node and device module calls.
 """
@@ -38,6 +40,7 @@ from nodes import keys as K
 from nodes.bus import BusArgs, BusError, add_bus_args, init_logging, open_session, publisher_options
 from nodes.codec import encode
 from nodes.core import Core, CoreRunner, Encoded, _RateLimitedLog
+from nodes.standby import STANDBY_LINE, is_standby, wait_for_promotion
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -307,6 +310,16 @@ def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list
     except (ValueError, FileNotFoundError, KeyError) as e:
         log.error("%s: cannot start: %s", args.name, e)
         return 2
+    if is_standby():
+        # Built and waiting, with no session yet (nodes/standby.py): the launcher promotes it when the running
+        # copy dies.
+        print(f"{STANDBY_LINE} {args.name}", flush=True)
+        log.info("%s: standby: built, waiting to be promoted", args.name)
+        if not wait_for_promotion(stop):
+            log.info("%s: standby stopped without having run", args.name)
+            core.close()
+            return 0
+        log.info("%s: standby promoted", args.name)
     try:
         session = open_session(BusArgs.from_namespace(args))
     except BusError as e:

@@ -7,7 +7,9 @@ placeholder), its restart policy, and whether the others wait for its ``READY`` 
 * writes every process's output to ``<run dir>/<name>.log`` and its own to ``supervisor.log``;
 * starts each process in its own process group with a parent-death signal, so neither Ctrl-C races nor a
   killed supervisor leave orphans;
-* restarts a process that exits (per policy) with exponential back-off, reset after a stable period;
+* restarts a process that exits (per policy) with exponential back-off, reset after a stable period; for a
+  process with ``standby = true`` it keeps a warm copy loaded and waiting (``nodes/standby.py``) and promotes
+  it the moment the running one dies, so that the vehicle does not stand while a model or SciPy loads;
 * stops the run (non-zero exit, with the process's last error line) when a process of the list keeps dying before
   it comes up (``nodes/start_failures.py``), instead of restarting it forever;
 * answers control requests (``deepipc swap``): list, start a declared variant of a device, stop a process; a
@@ -33,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nodes.launch_request import RequestRefused, StartVariant, StopProcess, check_request
+from nodes.standby import PROMOTE, STANDBY_ENV, STANDBY_LINE
 from nodes.start_failures import StartFailures
 
 NS = 1_000_000_000
@@ -63,6 +66,9 @@ class ProcessSpec:
     # Added to the process's niceness (0-19): what only watches (the monitor's pictures, the simulated humans)
     # yields the CPU to the driving path, so a restarted inference node is not starved on a small computer.
     nice: int = 0
+    # Keep a warm standby (nodes/standby.py): only for a command or a device's mock, never a real bridge, which
+    # owns its port.
+    standby: bool = False
 
 
 def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str, ...] = ()) -> list[str]:
@@ -157,8 +163,12 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         nice = e.get("nice", 0)
         if type(nice) is not int or not 0 <= nice <= 19:
             raise ProcessListError(f"{where}: nice must be an integer from 0 to 19, got {nice!r}")
+        standby = e.get("standby", False)
+        if type(standby) is not bool:
+            raise ProcessListError(f"{where}: standby must be true or false, got {standby!r}")
         out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
-                               float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants, nice))
+                               float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants, nice,
+                               standby=standby and variant in (None, "mock")))
     if devices:
         raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
                                f"(known: {', '.join(sorted(seen_devices))})")
@@ -193,6 +203,58 @@ def _child_setup(nice: int):
 # ~3 s, and waiting longer only adds to the time the vehicle stands), doubling to BACKOFF_MAX_S for one that keeps
 # crashing.
 BACKOFF_FIRST_S = 0.1
+# A new standby is started this long after the last one was promoted (or after the start sequence): its loading
+# would compete for the CPU with the promoted process's first seconds and with the rest of the pipeline's start.
+STANDBY_DELAY_S = 5.0
+STANDBY_MAX_FAILURES = 3  # standbys that die before their STANDBY line, in a row, before the launcher stops trying
+# A standby loads at the lowest priority, so that its imports and model load take only what the driving pipeline
+# leaves of the CPU (on 2 cores a standby loading at normal priority dropped the plan rate under its minimum); on
+# promotion the launcher gives every thread of it the process's own priority back. Lowering a niceness needs
+# CAP_SYS_NICE (root, or `AmbientCapabilities=CAP_SYS_NICE` in a systemd unit): a launcher without it starts its
+# standbys at the process's own niceness instead and says so.
+STANDBY_NICE = 19
+_CAP_SYS_NICE = 23
+
+
+def can_lower_niceness() -> bool:
+    """True when this process may lower another's niceness (CAP_SYS_NICE in its effective set)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) >> _CAP_SYS_NICE & 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return False
+
+
+def set_niceness(pid: int, nice: int) -> int:
+    """Sets the niceness of every thread of ``pid`` (Linux keeps one per thread; a thread created meanwhile
+    inherits it from its creator, hence two passes). Returns how many threads were set."""
+    done: set[int] = set()
+    for _ in range(2):
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        except OSError:
+            tids = [pid]
+        for tid in tids:
+            if tid not in done:
+                try:
+                    os.setpriority(os.PRIO_PROCESS, tid, nice)
+                    done.add(tid)
+                except ProcessLookupError:
+                    pass  # a thread that ended
+    return len(done)
+
+
+@dataclass
+class Standby:
+    """A warm copy of a process: started, built, waiting on its stdin to be promoted."""
+    popen: subprocess.Popen
+    started_mono: float
+    ready: threading.Event = field(default_factory=threading.Event)  # its STANDBY line was seen
+    reader: threading.Thread | None = None
+    last_lines: list[str] = field(default_factory=list)
+    ready_logged: bool = False
 
 
 @dataclass
@@ -211,6 +273,9 @@ class Proc:
     gave_up: bool = False
     retiring_since: float | None = None  # asked to stop for good (a swap replaced it)
     declared: bool = True  # from the process list (False: started on request, e.g. by a swap)
+    standby: Standby | None = None
+    standby_next: float | None = None  # when to start the next standby (None: not scheduled)
+    standby_failures: int = 0  # standbys in a row that died before their STANDBY line
 
     def last_error_line(self) -> str | None:
         return self.last_error or next((ln for ln in reversed(self.last_lines) if ln.strip()), None)
@@ -239,6 +304,11 @@ class Supervisor:
         # variant -> why a start request may not run it in this launch (a real bridge on an unauthenticated bus),
         # checked after the request itself, so an undeclared variant still gets the list's refusal
         self.refused_variants: dict[str, str] = {}
+        self.own_nice = os.getpriority(os.PRIO_PROCESS, 0)
+        self.low_priority_standbys = can_lower_niceness()
+        if any(s.standby for s in specs) and not self.low_priority_standbys:
+            self.log("standbys load at their process's own priority: this launcher lacks CAP_SYS_NICE to give a "
+                     "promoted one its priority back (run it as root or grant it the capability)")
         (self.run_dir / "processes.json").write_text(json.dumps(
             [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
               "restart": s.restart} for s in specs], indent=1))
@@ -257,9 +327,7 @@ class Supervisor:
         p.last_lines, p.last_error = [], None
         p.started_mono = time.monotonic()
         try:
-            p.popen = subprocess.Popen(s.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, env={**self.env, **s.env},
-                                       start_new_session=True, preexec_fn=_child_setup(s.nice))
+            p.popen = self._spawn(s)
         except OSError as e:
             logf.write(f"--- cannot start: {e}\n".encode())
             logf.close()
@@ -274,18 +342,114 @@ class Supervisor:
         self.log(f"{s.name}: started pid {p.popen.pid}"
                  + (f" ({s.device}: {s.variant})" if s.device else "") + (f", restart #{p.restarts}" if p.restarts else ""))
 
+    def _spawn(self, s: ProcessSpec, standby: bool = False) -> subprocess.Popen:
+        env = {**self.env, **s.env}
+        env.pop(STANDBY_ENV, None)
+        if standby:
+            env[STANDBY_ENV] = "1"
+        nice = max(s.nice, STANDBY_NICE) if standby and self.low_priority_standbys else s.nice
+        return subprocess.Popen(s.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                stdin=subprocess.PIPE if standby else subprocess.DEVNULL, env=env,
+                                start_new_session=True, preexec_fn=_child_setup(nice))
+
     def _pump(self, p: Proc, popen: subprocess.Popen, logf) -> None:
-        """Copies the child's output to its log; notices its READY line."""
+        """Copies the child's output to its log; notices its READY line (and a standby's STANDBY line). A
+        standby's lines are its own until it is promoted, then they are the process's."""
         with logf:
             for raw in iter(popen.stdout.readline, b""):
                 logf.write(raw)
                 line = raw.decode(errors="replace").rstrip()
+                sb = p.standby
+                if sb is not None and sb.popen is popen:
+                    if line.startswith(STANDBY_LINE):
+                        sb.ready.set()
+                    sb.last_lines = (sb.last_lines + [line])[-5:]
+                    continue
+                if p.popen is not popen:
+                    continue  # a standby that went before it was promoted: its log only
                 if line.startswith("READY"):
                     p.ready.set()
                 if _ERROR_LINE.search(line):
                     p.last_error = line
                 p.last_lines = (p.last_lines + [line])[-5:]
             popen.stdout.close()
+
+    # -- the warm standby (nodes/standby.py) ---------------------------------------------------------------------
+    def _start_standby(self, p: Proc) -> None:
+        s = p.spec
+        p.standby_next = None
+        logf = open(self.run_dir / f"{s.name}.log", "ab", buffering=0)
+        logf.write(f"--- standby {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(s.command)}\n".encode())
+        try:
+            popen = self._spawn(s, standby=True)
+        except OSError as e:
+            logf.close()
+            self.log(f"{s.name}: cannot start its standby: {e}")
+            self._standby_failed(p)
+            return
+        sb = p.standby = Standby(popen, time.monotonic())
+        sb.reader = threading.Thread(target=self._pump, args=(p, popen, logf), daemon=True)
+        sb.reader.start()
+        self.log(f"{s.name}: standby started, pid {popen.pid}")
+
+    def _standby_failed(self, p: Proc) -> None:
+        p.standby_failures += 1
+        if p.standby_failures >= STANDBY_MAX_FAILURES:
+            self.log(f"{p.spec.name}: its standby died {p.standby_failures} times before it was ready; no more "
+                     f"standbys (a death restarts it cold)")
+            return
+        p.standby_next = time.monotonic() + STANDBY_DELAY_S
+
+    def _poll_standby(self, p: Proc, now: float) -> None:
+        sb = p.standby
+        if sb is not None and sb.popen.poll() is not None:
+            if sb.reader is not None:
+                sb.reader.join(timeout=1)
+            p.standby = None
+            was_ready = sb.ready.is_set()
+            tail = " | ".join(sb.last_lines[-2:])
+            self.log(f"{p.spec.name}: its standby died (exit {sb.popen.returncode})"
+                     + ("" if was_ready else " before it was ready") + (f"; last output: {tail}" if tail else ""))
+            if was_ready:
+                p.standby_failures = 0
+                p.standby_next = now + STANDBY_DELAY_S
+            else:
+                self._standby_failed(p)
+        elif sb is not None and sb.ready.is_set() and not sb.ready_logged:
+            sb.ready_logged = True
+            self.log(f"{p.spec.name}: standby ready after {now - sb.started_mono:.1f} s")
+        elif sb is None and p.standby_next is not None and now >= p.standby_next and p.popen is not None \
+                and p.retiring_since is None and not p.gave_up and not self.stop_event.is_set():
+            self._start_standby(p)
+
+    def _promote(self, p: Proc) -> bool:
+        """Makes ``p``'s ready standby its running process. False (and nothing changed) when it cannot."""
+        sb = p.standby
+        if sb is None or not sb.ready.is_set() or sb.popen.poll() is not None:
+            return False
+        p.ready.clear()
+        p.last_lines, p.last_error = [], None
+        prev = (p.popen, p.reader, p.started_mono)
+        # The process's own before the pipe is written, so that its READY line is noticed as the process's.
+        p.popen, p.reader, p.started_mono, p.standby = sb.popen, sb.reader, time.monotonic(), None
+        if self.low_priority_standbys and p.spec.nice < STANDBY_NICE:
+            try:
+                set_niceness(sb.popen.pid, min(19, self.own_nice + p.spec.nice))
+            except OSError as e:  # it runs on at the standby's priority: slow, but it runs
+                self.log(f"{p.spec.name}: cannot give the promoted standby its priority back: {e}")
+        try:
+            sb.popen.stdin.write(PROMOTE)
+            sb.popen.stdin.flush()
+        except (BrokenPipeError, OSError) as e:
+            p.popen, p.reader, p.started_mono = prev
+            p.standby = sb
+            self.log(f"{p.spec.name}: its standby cannot be promoted ({e})")
+            return False
+        p.next_start = None
+        p.restarts += 1
+        p.standby_next = time.monotonic() + STANDBY_DELAY_S
+        self.log(f"{p.spec.name}: started pid {sb.popen.pid} (its standby, promoted), restart #{p.restarts}")
+        return True
 
     def _schedule_restart(self, p: Proc) -> None:
         s = p.spec
@@ -334,6 +498,10 @@ class Supervisor:
             self._start(p)
             if p.spec.ready:
                 self._wait_up(p)
+        # The standbys load once the list is up, so they do not slow its start.
+        for p in self.procs.values():
+            if p.spec.standby:
+                p.standby_next = time.monotonic()
 
     def _wait_up(self, p: Proc) -> None:
         """Waits for ``p``'s READY line (through restarts: one that dies before it is noticed by ``poll``, which
@@ -381,10 +549,16 @@ class Supervisor:
                 tail = " | ".join(p.last_lines[-2:])
                 self.log(f"{p.spec.name}: died (exit {p.last_rc})" + ("" if came_up else " before its READY line")
                          + (f"; last output: {tail}" if tail else ""))
-                self._exited(p, p.last_rc, came_up)
+                # One that was up and would be restarted hands over to its warm standby; one that died before its
+                # READY line gets the cold restart that counts it as a start failure.
+                will_restart = not (p.spec.restart == "never" or (p.spec.restart == "on-failure" and p.last_rc == 0))
+                if not (came_up and will_restart and self._promote(p)):
+                    self._exited(p, p.last_rc, came_up)
             elif p.popen is None and p.next_start is not None and now >= p.next_start and not p.gave_up:
                 p.restarts += 1
                 self._start(p)
+            if p.spec.standby:
+                self._poll_standby(p, now)
 
     def run(self, duration_s: float | None = None) -> None:
         self.start_all()
@@ -411,7 +585,8 @@ class Supervisor:
         """What a control request may learn: names, variants, states and PIDs (never command lines)."""
         return [{"name": p.spec.name, "device": p.spec.device, "variant": p.spec.variant, "state": self._state(p),
                  "pid": p.popen.pid if p.popen is not None else None, "restarts": p.restarts,
-                 "keys": list(p.spec.keys)}
+                 "keys": list(p.spec.keys),
+                 "standby": None if p.standby is None else ("ready" if p.standby.ready.is_set() else "loading")}
                 for p in self.procs.values()]
 
     def declared_variants(self) -> dict[str, tuple[str, ...]]:
@@ -463,7 +638,7 @@ class Supervisor:
         if a.variant != "replay":
             cmd += ["--name", name]
         spec = ProcessSpec(name, cmd, a.device, a.variant, base.restart, False, base.ready_timeout_s,
-                           dict(base.env), base.keys, base.variants, base.nice)
+                           dict(base.env), base.keys, base.variants, base.nice)  # no standby: a swap's stand-in
         p = Proc(spec, declared=False)
         self.procs[name] = p
         self._start(p)
@@ -484,10 +659,26 @@ class Supervisor:
         p.retiring_since = time.monotonic()
         if p.popen is not None and p.popen.poll() is None:
             _signal_group(p.popen, signal.SIGTERM)
+        self._drop_standby(p)
         self.log(f"{name}: stopping for good (requested)")
+
+    def _drop_standby(self, p: Proc) -> None:
+        """Ends ``p``'s standby (it exits 0 on end of file without having run) and schedules no other."""
+        p.standby_next = None
+        sb, p.standby = p.standby, None
+        if sb is not None and sb.popen.poll() is None:
+            _signal_group(sb.popen, signal.SIGTERM)
+            try:
+                sb.popen.wait(self.STOP_GRACE_S)
+            except subprocess.TimeoutExpired:
+                _signal_group(sb.popen, signal.SIGKILL)
+                sb.popen.wait()
 
     def stop_all(self) -> None:
         self.stop_event.set()
+        with self.lock:
+            for p in self.procs.values():
+                self._drop_standby(p)
         running = [p for p in reversed(list(self.procs.values())) if p.popen is not None and p.popen.poll() is None]
         # Nodes first, then the router last, so nodes can publish their last status.
         nodes = [p for p in running if p.spec.name != "router"]

@@ -4,9 +4,10 @@
 One launch of the real process list (``deploy/processes.toml``, DeepIPC driving test_01 with the shipped
 checkpoint), then each process in turn is killed with SIGKILL while the WHILL is driving on DeepIPC's commands
 (``bench/kill_recovery.py``'s harness watches ``whill.state`` and ``control.cmd`` like the WHILL driver does).
-The default run kills the three whose recovery used to be slowest or least sure: the inference node (model
-reload), the actuator (the gate itself) and the router (every link at once); the other processes of the list are
-``slow`` (``deploy/test.sh -m slow tests/test_kill_recovery.py``).
+Every node the vehicle needs hands over to its warm standby (``nodes/standby.py``) instead of reloading a model,
+SciPy or the world; the router (every link at once) restarts cold. The default run kills each of them; the two
+that only watch (the simulated safety driver, the monitor) are ``slow``
+(``deploy/test.sh -m slow tests/test_kill_recovery.py``).
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ import pytest
 from conftest import REPO
 
 RECOVERY_LIMIT_S = 3.0  # the requirement: driving again in under 3 s after any single process dies
-DEFAULT = ("actuator", "router")
-# The inference node is among these until it recovers with margin: on a 2-core machine that also renders the
-# simulated camera it is back driving in 2.2-3.3 s (its restart competes for the CPU with the running pipeline),
-# so in the default run it would fail by chance. Run them with `deploy/test.sh tests/test_kill_recovery.py -m slow`.
-SLOW = ("inference", "whill", "gnss", "imu", "camera", "localization", "safety", "monitor")
+DEFAULT = ("inference", "imu", "camera", "localization", "gnss", "whill", "actuator", "router")
+SLOW = ("safety", "monitor")
+# Processes with a warm standby: the standby can take over within the staleness budgets of their outputs, so the
+# vehicle may not have had to stop.
+STANDBY = ("inference", "imu", "camera", "localization", "gnss", "whill", "actuator")
 
 
 def _harness():
@@ -67,7 +68,7 @@ def test_kill_9_then_driving_again_within_3_s(drill, name):
     k = drill.kill(name, timeout_s=20)
     assert k.restart_pid is not None and k.restart_pid != k.pid, f"{name} was not restarted: {k}"
     assert k.driving_s is not None, f"{name}: not driving 20 s after kill -9; logs in {drill.root}"
-    if name not in ("monitor", "safety"):  # the vehicle needs every other one: it must have been stopped
+    if name not in ("monitor", "safety", *STANDBY):  # the vehicle needs every other one: it must have stopped
         assert k.stop_s is not None and k.stop_s < k.driving_s, k
     assert k.driving_s < RECOVERY_LIMIT_S, f"{name}: driving again {k.driving_s:.2f} s after kill -9; " \
                                            f"logs in {drill.root}"
