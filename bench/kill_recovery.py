@@ -8,7 +8,10 @@ supervisor restarts it) and watches ``whill.state`` and ``control.cmd`` on the b
   vehicle never stopped, e.g. for the monitor);
 * kill -> driving  = until the WHILL applies a non-zero throttle from ``control.cmd`` again and keeps doing so
   (0 when it never stopped);
-* kill -> ready    = until the restarted process printed its READY line (from the supervisor's log).
+* kill -> ready    = until the restarted process printed its READY line (from the supervisor's log);
+* standby          = how many of the kills were taken over by the process's warm standby (``nodes/standby.py``);
+  a kill waits until the standby is ready (one death in a steady state, not a second one while the replacement
+  of the last is still loading).
 
 For the router itself the bus is down while it restarts, so its stop is the first ``whill.state`` seen after
 the bus came back (an upper bound; the WHILL drops a command 200 ms after it arrived, whatever the bus does).
@@ -68,6 +71,7 @@ class Kill:
     note: str = ""
     rates_after: dict[str, float] = field(default_factory=dict)  # Hz over the settle time after driving again
     rates_before: dict[str, float] = field(default_factory=dict)  # Hz over the settle time before the kill
+    standby: bool = False  # the replacement was its warm standby (not a cold restart)
 
 
 @dataclass
@@ -83,6 +87,7 @@ class _Log:
     starts: dict[str, int] = field(default_factory=dict)
     waited: set[str] = field(default_factory=set)
     standby_ready: dict[str, bool] = field(default_factory=dict)  # only the processes that have standbys
+    promoted: set[int] = field(default_factory=set)  # pids that were started as a standby and promoted
 
 
 class KillDrill:
@@ -191,6 +196,8 @@ class KillDrill:
             m = _STANDBY.search(line)
             if m:
                 out.standby_ready[m.group(1)] = m.group(2) == "standby ready"
+                if m.group(2).startswith("started pid"):
+                    out.promoted.add(int(m.group(2).split()[2]))
             m = _WAITED.search(line)
             if m:
                 out.waited.add(m.group(1))
@@ -262,7 +269,8 @@ class KillDrill:
         rates = {n: round(self.rate_hz(n, now - self.settle_ns, now), 1) for n in self.rate_keys}
         return Kill(name, pid, None if stop is None else (stop - t_kill) / NS,
                     None if driving is None else driving / NS, restart_pid,
-                    "" if driving is not None else f"not driving within {timeout_s:g} s", rates, before)
+                    "" if driving is not None else f"not driving within {timeout_s:g} s", rates, before,
+                    standby=restart_pid in self._supervisor_log().promoted)
 
     def close(self) -> None:
         for s in self._subs:
@@ -295,7 +303,7 @@ def _median(v: list[float | None]) -> float | None:
 
 
 def table(kills: list[Kill], order: tuple[str, ...]) -> tuple[str, dict]:
-    rows = ["process       kills  kill->stop s (median)  kill->driving s (median, max)  not recovered"]
+    rows = ["process       kills  kill->stop s (median)  kill->driving s (median, max)  not recovered  standby"]
     res = {}
     for name in order:
         ks = [k for k in kills if k.process == name]
@@ -305,10 +313,12 @@ def table(kills: list[Kill], order: tuple[str, ...]) -> tuple[str, dict]:
         drives = [k.driving_s for k in ks]
         failed = sum(d is None for d in drives)
         worst = None if failed else max(drives)
+        n_standby = sum(k.standby for k in ks)
         res[name] = {"kills": len(ks), "stop_s_median": _median(stops), "driving_s_median": _median(drives),
-                     "driving_s_max": worst, "not_recovered": failed, "each": [asdict(k) for k in ks]}
+                     "driving_s_max": worst, "not_recovered": failed, "by_standby": n_standby,
+                     "each": [asdict(k) for k in ks]}
         rows.append(f"{name:<13} {len(ks):>5}  {_fmt(_median(stops)):>21}  "
-                    f"{_fmt(_median(drives)):>15}, {_fmt(worst):>6}         {failed:>13}")
+                    f"{_fmt(_median(drives)):>15}, {_fmt(worst):>6}         {failed:>13}  {n_standby:>4}/{len(ks)}")
     return "\n".join(rows), res
 
 

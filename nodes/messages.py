@@ -240,7 +240,7 @@ SCHEMAS: tuple[Schema, ...] = (
     Schema("LaunchReply", 2, {
         "ok": f("bool"), "error": f("str", doc="why the request was refused ('' when ok)"),
         "name": opt("str", doc="start: the new process's name"),
-        "processes": f("list", doc="[{name, device, variant, state, pid, restarts, keys}]; no command lines"),
+        "processes": f("list", doc="[{name, device, variant, state, pid, restarts, keys, standby}]; no command lines"),
     }, doc="the launcher's answer"),
 )
 

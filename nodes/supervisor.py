@@ -357,16 +357,18 @@ class Supervisor:
         standby's lines are its own until it is promoted, then they are the process's."""
         with logf:
             for raw in iter(popen.stdout.readline, b""):
-                logf.write(raw)
                 line = raw.decode(errors="replace").rstrip()
-                sb = p.standby
-                if sb is not None and sb.popen is popen:
-                    if line.startswith(STANDBY_LINE):
-                        sb.ready.set()
-                    sb.last_lines = (sb.last_lines + [line])[-5:]
-                    continue
                 if p.popen is not popen:
-                    continue  # a standby that went before it was promoted: its log only
+                    # A standby (loading, waiting, or stopped without having run): the log is the process's, so
+                    # its lines are marked as the standby's.
+                    logf.write(b"[standby %d] " % popen.pid + raw)
+                    sb = p.standby
+                    if sb is not None and sb.popen is popen:
+                        if line.startswith(STANDBY_LINE):
+                            sb.ready.set()
+                        sb.last_lines = (sb.last_lines + [line])[-5:]
+                    continue
+                logf.write(raw)
                 if line.startswith("READY"):
                     p.ready.set()
                 if _ERROR_LINE.search(line):
@@ -415,12 +417,24 @@ class Supervisor:
                 p.standby_next = now + STANDBY_DELAY_S
             else:
                 self._standby_failed(p)
+        elif sb is not None and not sb.ready.is_set() and now - sb.started_mono > 2 * p.spec.ready_timeout_s:
+            # Loading at the lowest priority takes longer than a start, but one that never gets ready must not
+            # hold back the others' (they load one at a time): its death is counted as a failed standby.
+            self.log(f"{p.spec.name}: its standby is not ready after {now - sb.started_mono:.0f} s; killing it")
+            _signal_group(sb.popen, signal.SIGKILL)
         elif sb is not None and sb.ready.is_set() and not sb.ready_logged:
             sb.ready_logged = True
             self.log(f"{p.spec.name}: standby ready after {now - sb.started_mono:.1f} s")
         elif sb is None and p.standby_next is not None and now >= p.standby_next and p.popen is not None \
-                and p.retiring_since is None and not p.gave_up and not self.stop_event.is_set():
+                and p.retiring_since is None and not p.gave_up and not self.stop_event.is_set() \
+                and not self._standby_loading():
             self._start_standby(p)
+
+    def _standby_loading(self) -> bool:
+        """True while a standby is loading: they load one at a time, so that however the CPU is shared (all of
+        them due at once after the start sequence; no CAP_SYS_NICE for the low priority) the pipeline keeps
+        all but one core's worth of it."""
+        return any(q.standby is not None and not q.standby.ready.is_set() for q in self.procs.values())
 
     def _promote(self, p: Proc) -> bool:
         """Makes ``p``'s ready standby its running process. False (and nothing changed) when it cannot."""

@@ -114,7 +114,7 @@ def test_launch_request_with_an_argv_is_refused_over_the_bus(tmp_path, children)
         # names, variants, states and PIDs; no command lines
         assert [(p["name"], p["variant"], p["state"]) for p in rep["processes"]] == [
             ("router", None, "running"), ("gnss", "mock", "running")]
-        assert all(set(p) == {"name", "device", "variant", "state", "pid", "restarts", "keys"}
+        assert all(set(p) == {"name", "device", "variant", "state", "pid", "restarts", "keys", "standby"}
                    and isinstance(p["pid"], int) for p in rep["processes"])
         assert str(PROCS) not in repr(rep)
     finally:

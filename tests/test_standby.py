@@ -220,3 +220,12 @@ def test_a_standby_node_exits_cleanly_when_the_launcher_goes(router):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "STANDBY mock_imu" in out.stdout and "READY" not in out.stdout
     assert "standby stopped without having run" in out.stdout
+
+
+def test_a_standby_that_never_gets_ready_is_killed_and_counted(sup_of, tmp_path):
+    sup = sup_of(_list(tmp_path, extra="ready_timeout_s = 0.2\n", args=", '--standby-build-s', '60'"))
+    sup.start_all()
+    p = sup.procs["toy"]
+    _until(lambda: p.standby_failures == 1, sup)
+    assert "its standby is not ready after" in (sup.run_dir / "supervisor.log").read_text()
+    assert p.popen.poll() is None and sup.failure is None
