@@ -12,6 +12,15 @@ Why these defaults (measured with eclipse-zenoh 1.10.2, see DESIGN.md):
   makes that ~1 s at a cost of 4 tiny messages per second per link.
 * A client's ``open()`` fails at once when no router is up; we wait ``connect_timeout_s`` (default 10 s, so a
   launcher can start router and nodes together) and then fail with an error that says which endpoint was tried.
+* A message that must not be dropped (congestion control BLOCK: commands, sensor data) waits for room in a full
+  link queue at most one keep-alive interval (250 ms), not Zenoh's 5 s, and then the link is closed as
+  unresponsive. The wait holds the thread that routes it, so in a router a link that stopped draining (a cable
+  pulled, the other host frozen: its queue fills before its lease expires) held every routing thread and stalled
+  the whole router, local traffic included (measured: a cut vehicle-compute link stalled the vehicle's router for
+  5.0 s, the actuator's local inputs went stale, and the operator's recorder lost every message of those 5 s, on
+  every vehicle key). A stall longer than the lease is also past the lease timers of the router's healthy links,
+  which then race the data waiting on those links (the likely way it was lost). Zenoh's own flush timeout already
+  gives up on a link after the same 250 ms.
 * The shared-memory pool is raised from 16 MiB to 48 MiB: a 1280x720 RGBD frame is ~6.5 MiB and a few are in
   flight at once (camera -> inference, recorder).
 
@@ -34,6 +43,8 @@ ENDPOINT_ENV = "DEEPIPC_ZENOH_ENDPOINT"  # lets a launcher move the whole system
 SHM_POOL_BYTES = 48 * 1024 * 1024
 LEASE_MS = 1000
 KEEP_ALIVE = 4
+# How long a BLOCK message may wait for room in a link's queue before the link is closed (microseconds).
+BLOCK_WAIT_US = LEASE_MS * 1000 // KEEP_ALIVE
 # The largest sample of the key table (a camera frame: payload plus msgpack part) and room for Zenoh's framing.
 RX_MAX_MESSAGE_BYTES = MAX_SAMPLE_BYTES + (1 << 20)
 RETRY = {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}
@@ -122,6 +133,7 @@ def make_config(a: BusArgs | None = None):
         "listen/retry": json.dumps(RETRY),
         "transport/link/tx/lease": str(LEASE_MS),
         "transport/link/tx/keep_alive": str(KEEP_ALIVE),
+        "transport/link/tx/queue/congestion_control/block/wait_before_close": str(BLOCK_WAIT_US),
         "transport/shared_memory/enabled": "true" if a.shm else "false",
         "transport/shared_memory/transport_optimization/pool_size": str(SHM_POOL_BYTES),
         # Zenoh reassembles a message of up to 1 GiB before any callback can refuse it: a forged sample far
