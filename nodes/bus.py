@@ -21,6 +21,18 @@ Why these defaults (measured with eclipse-zenoh 1.10.2, see DESIGN.md):
   every vehicle key). A stall longer than the lease is also past the lease timers of the router's healthy links,
   which then race the data waiting on those links (the likely way it was lost). Zenoh's own flush timeout already
   gives up on a link after the same 250 ms.
+* A router sends to other hosts best effort under congestion: on a link of any interface but loopback, a message
+  that finds the link's queue full is dropped (``qos/network``: congestion control DROP on egress) instead of
+  waiting for room. A remote link is the one that can stop draining (cut, or slower than the traffic), and a BLOCK
+  message waiting on it holds the router for everyone (above). Local processes keep BLOCK: a command or a sensor
+  sample is never dropped between two processes of the vehicle. A healthy remote link is not full (its queue is
+  drained as fast as it is written), so a remote recorder loses nothing unless the link itself is congested;
+  ``--cfg 'qos/network:[]'`` restores BLOCK everywhere. The interfaces are those present when the router starts.
+  Measured with a cut router-to-router link: the vehicle's router then closes the link when its lease expires,
+  as the other router does; when it closed the link earlier instead (a BLOCK message given up after 250 ms) and
+  the link came back before the other router's lease had expired, its receive task for the new link panicked in
+  Zenoh 1.10.2 (``unregister_token``: a resource without context; 1 run in 5): the two routers stayed connected
+  and exchanged nothing, so driving never resumed.
 * The shared-memory pool is raised from 16 MiB to 48 MiB: a 1280x720 RGBD frame is ~6.5 MiB and a few are in
   flight at once (camera -> inference, recorder).
 
@@ -104,6 +116,22 @@ def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV) or DEFAULT_ENDPOINT
 
 
+def remote_interfaces() -> list[str]:
+    """The network interfaces of this host other than loopback (present now: one added later is not among them)."""
+    import socket
+
+    names = []
+    for _, name in socket.if_nameindex():
+        try:
+            with open(f"/sys/class/net/{name}/flags") as f:
+                loopback = int(f.read().strip(), 16) & 0x8  # IFF_LOOPBACK
+        except (OSError, ValueError):
+            loopback = name.startswith("lo")
+        if not loopback:
+            names.append(name)
+    return sorted(names)
+
+
 def _insert(conf, key: str, value_json5: str, origin: str) -> None:
     try:
         conf.insert_json5(key, value_json5)
@@ -140,6 +168,12 @@ def make_config(a: BusArgs | None = None):
         # above the largest key's limit is refused by the transport (the router, for every client) instead.
         "transport/link/rx/max_message_size": str(RX_MAX_MESSAGE_BYTES),
     }
+    if mode == "router":
+        remote = remote_interfaces()
+        if remote:
+            defaults["qos/network"] = json.dumps(json.loads(conf.get_json("qos/network")) + [
+                {"id": "remote-best-effort", "interfaces": remote, "flows": ["egress"],
+                 "messages": ["put", "delete", "query"], "overwrite": {"congestion_control": "drop"}}])
     if not a.config:
         if mode == "router":
             defaults["listen/endpoints"] = json.dumps(a.listen or [default_endpoint()])

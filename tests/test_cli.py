@@ -39,6 +39,25 @@ def test_default_config_is_loopback_client_without_multicast():
     assert json.loads(r.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
 
 
+def test_router_sends_best_effort_to_other_hosts_only(monkeypatch):
+    """A router's links on interfaces other than loopback drop under congestion (a cut link must not stall the
+    router for its local processes); local links and clients keep BLOCK; a BLOCK message waits less than a lease."""
+    import nodes.bus as B
+
+    assert "lo" not in B.remote_interfaces()
+    monkeypatch.setattr(B, "remote_interfaces", lambda: ["eth7", "wlan3"])
+    rules = json.loads(make_config(BusArgs(mode="router")).get_json("qos/network"))
+    assert [(r["interfaces"], r["flows"], r["overwrite"]["congestion_control"]) for r in rules] == [
+        (["eth7", "wlan3"], ["egress"], "drop")]
+    assert json.loads(make_config(BusArgs()).get_json("qos/network")) == []  # a client
+    assert json.loads(make_config(BusArgs(mode="router", cfg=["qos/network:[]"])).get_json("qos/network")) == []
+    wait_us = json.loads(make_config(BusArgs(mode="router")).get_json(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close"))
+    assert wait_us * 2 <= B.LEASE_MS * 1000
+    monkeypatch.setattr(B, "remote_interfaces", lambda: [])
+    assert json.loads(make_config(BusArgs(mode="router")).get_json("qos/network")) == []
+
+
 def test_bad_bus_flags_are_named(tmp_path):
     with pytest.raises(BusError, match="expected KEY:VALUE"):
         make_config(BusArgs(cfg=["nocolon"]))
