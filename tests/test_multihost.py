@@ -204,3 +204,10 @@ def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
         assert v["seq_gaps"] == 0 and v["drops"] == 0, (k, v)
     for c in (monitor, compute, vehicle):
         c.stop(timeout=30)
+    # The cut link held neither router (a message that may not be dropped, waiting on it, stalls every process of
+    # that router's host; nodes.bus: a router sends to other hosts best effort), and no router's task panicked.
+    # Read once the launchers stopped: what a router wrote last is in its log by then.
+    for log in sorted((tmp_path / "runs").glob("*/router.log")):
+        bad = [x for x in log.read_text(errors="replace").splitlines()
+               if "Unable to push non droppable" in x or "panicked" in x]
+        assert not bad, f"{log.parent.name}/{log.name}:\n" + "\n".join(bad)
