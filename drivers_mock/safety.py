@@ -136,8 +136,11 @@ class SafetyDriverCore(Core):
                 danger = "collided"
             elif abs(plan.cross_track_m) > self.opt.max_cross_track_m and not plan.done:
                 danger = f"{abs(plan.cross_track_m):.1f} m off the route"
-            else:
+            elif cmd is not None:
                 danger = self.imminent(x, y, yaw, st, th, pose["v_mps"])
+            # With no fresh command there is nothing to judge: the WHILL drops a command 200 ms after it arrived
+            # and stops by itself. (Judging "no command" as steering 0 at the current speed made a safety driver
+            # restarted mid-route take over on every curve: 2.4 s of manual control after its kill -9.)
             if not self.intervening and danger:
                 self.intervening = True
                 self.braking = "off the route" not in danger  # a real danger ahead: stop first
