@@ -39,8 +39,9 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Callable, Iterable, Sequence
 
+from units import NS
+
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 
 
 class PortError(ValueError):

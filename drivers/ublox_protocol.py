@@ -27,7 +27,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Iterator
 
-NS = 1_000_000_000
+from units import NS
+
 UBX_SYNC = b"\xb5\x62"
 MAX_UBX = 8192
 MAX_NMEA = 256

@@ -36,9 +36,9 @@ from nodes.shell import node_main
 from drivers.common import BridgeCore, add_port_args, parse_baud
 from drivers.link import SerialLink
 from drivers import whill_protocol as W
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 
 
 class WhillCore(BridgeCore):

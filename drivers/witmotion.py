@@ -37,9 +37,9 @@ from nodes.shell import node_main
 from drivers.common import BridgeCore, add_port_args, parse_baud
 from drivers.link import SerialLink
 from drivers import witmotion_protocol as P
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 
 
 class DeviceYawHeading:

@@ -35,9 +35,9 @@ from nodes.core import Core, Inputs, Out
 from nodes.shell import node_main
 
 from drivers import zed_stereo as Z
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 
 
 @dataclass

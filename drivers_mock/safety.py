@@ -21,8 +21,7 @@ from drivers_mock.kinematics import DriveLimits, command_to_wheels
 from drivers_mock.scene import Scene
 from drivers_mock.world import Route
 from nodes.core import Core, Inputs, Out
-
-NS = 1_000_000_000
+from units import NS
 
 
 @dataclass

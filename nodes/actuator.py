@@ -23,8 +23,8 @@ import math
 from dataclasses import dataclass
 
 from nodes.core import Core, Inputs, Out
+from units import NS
 
-NS = 1_000_000_000
 log = logging.getLogger(__name__)
 
 

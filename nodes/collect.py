@@ -39,9 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from nodes.core import Core, Inputs, Out
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 CONDITIONS = ("noon", "evening")
 CROP_HW = (512, 1024)  # the model's centre crop of the 720x1280 frame (all presets)
 METADATA_NAME = "deepipc.collect"

@@ -30,8 +30,8 @@ import numpy as np
 
 from deepipc.dataset import (STEERING_SIGN, DatasetError, CachedRun, waypoint_targets, write_cache, HORIZONS_S,
                              SAMPLE_HZ)
+from units import NS
 
-NS = 1_000_000_000
 NEEDED = ("camera.rgbd", "sim.labels", "route.local", "whill.state", "control.manual", "sim.pose")
 CROP_HW = (512, 1024)
 EXTRACT_VERSION = 3  # part of the cache folder name: a new extraction rule re-extracts

@@ -33,8 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from nodes.eval_offline import add_common, command_line, test_routes
-
-NS = 1_000_000_000
+from units import NS
 
 
 class SteeringSign:

@@ -35,8 +35,8 @@ import numpy as np
 from nodes import messages as M
 from nodes.codec import Message, MessageError, decode
 from nodes.mcap_io import MESSAGE_ENCODING, McapWriter, ReadResult, iter_file, match_key
+from units import NS
 
-NS = 1_000_000_000
 
 # 0 None + the 19 Cityscapes classes, in order (RGB).
 CITYSCAPES = np.array([

@@ -22,8 +22,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from nodes.keys import KeySpec
-
-NS = 1_000_000_000
+from units import NS
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,7 @@ from collections import defaultdict, deque
 from nodes import keys as K
 from nodes.bus import BusArgs, BusError, init_logging, open_session
 from nodes.codec import MessageError, decode
-
-NS = 1_000_000_000
+from units import NS
 
 
 def _session(args):

@@ -17,8 +17,7 @@ from typing import Callable
 
 from nodes.core import Core, CoreRunner, Encoded
 from nodes.codec import decode
-
-NS = 1_000_000_000
+from units import NS
 
 
 @dataclass(order=True)

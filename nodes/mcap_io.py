@@ -34,13 +34,14 @@ from typing import Any, BinaryIO, Iterable, Iterator
 
 import msgpack
 
+from units import NS
+
 MAGIC = b"\x89MCAP0\r\n"
 MESSAGE_ENCODING = "deepipc-msgpack"
 SCHEMA_ENCODING = "deepipc-schema-json"
 FRAMING = "u32le attachment length (0xFFFFFFFF = none) | attachment | payload"
 NO_ATTACHMENT = 0xFFFFFFFF
 STATS_TOPIC = "deepipc/recorder/stats"  # JSON counters once a second (survives a kill -9 up to the last chunk)
-NS = 1_000_000_000
 
 # MCAP opcodes
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06

@@ -29,8 +29,8 @@ import numpy as np
 from deepipc.classes import PALETTE_RGB
 from nodes.core import Core, Inputs, Out
 from nodes.files import write_json_atomic
+from units import NS
 
-NS = 1_000_000_000
 STATE_FILE = "monitor-state.json"
 STATE_EVERY_TICKS = 4  # once a second at 4 Hz
 PANEL_H = 180  # height of each panel in the composed frame

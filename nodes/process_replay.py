@@ -43,8 +43,8 @@ from nodes import keys as K
 from nodes.codec import Message, decode
 from nodes.core import Core, CoreRunner
 from nodes.mcap_io import MESSAGE_ENCODING, ReadResult, iter_file, list_channels, match_key
+from units import NS
 
-NS = 1_000_000_000
 REPO = Path(__file__).resolve().parent.parent
 
 DEFAULT_IGNORE = ("stamp_ns", "*_stamp_ns", "compute_ms", "uptime_s", "loop_age_s", "pid", "host", "gen", "source")

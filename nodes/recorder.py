@@ -38,9 +38,9 @@ from typing import Any, Callable
 
 from nodes import keys as K
 from nodes.mcap_io import McapWriter, RecordingWriter, peek_header
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 MB = 1024 * 1024
 REPO = Path(__file__).resolve().parent.parent
 

@@ -41,9 +41,9 @@ from nodes import keys as K
 from nodes.shell import install_stop_handlers
 from nodes.mcap_io import MESSAGE_ENCODING, Channel, ReadResult, iter_file, list_channels, match_key
 from nodes.recording_check import mcap_problem
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 REPLAY_PREFIX = "replay/" + K.PREFIX
 DEVICES = tuple(sorted({s.name.split(".")[0] for s in K.TABLE}))
 

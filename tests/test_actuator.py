@@ -9,9 +9,7 @@ from nodes.codec import decode, encode
 from nodes.core import CoreRunner
 from nodes.lockstep import Lockstep
 from nodes.messages import example
-
-S = 1_000_000_000
-MS = 1_000_000
+from units import NS as S, NS_PER_MS as MS
 
 
 def _plan(steer, thr, camera_ns):

@@ -6,8 +6,7 @@ from nodes.codec import decode, encode
 from nodes.core import Core, CoreRunner, Out
 from nodes.lockstep import Lockstep, decoded
 from nodes.messages import example
-
-S = 1_000_000_000
+from units import NS as S
 
 
 class Echo(Core):

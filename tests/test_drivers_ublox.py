@@ -21,13 +21,12 @@ from drivers import ublox_protocol as U
 from drivers.link import ScriptedLink, chunks_of
 from drivers.ublox import RtcmForwarder, UbloxCore, configure_message
 from procs.drv_fakes import FakeUblox
+from units import NS_PER_MS as MS
 
 pyubx2 = pytest.importorskip("pyubx2")
 pynmeagps = pytest.importorskip("pynmeagps")
 from pyubx2 import GET, UBXMessage, UBXReader  # noqa: E402
 from pynmeagps import NMEAMessage  # noqa: E402
-
-MS = 1_000_000
 
 
 def pvt(**kw) -> bytes:

@@ -18,9 +18,9 @@ from drivers import whill_protocol as W
 from drivers.link import ScriptedLink, SerialLink, chunks_of
 from drivers.whill import WhillCore
 from procs.drv_fakes import FakeWhill
+from units import NS_PER_MS as MS
 
 whill_sdk = pytest.importorskip("whill")
-MS = 1_000_000
 
 
 def _cmd(steering, throttle, seq=0, valid=True):

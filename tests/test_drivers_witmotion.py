@@ -18,8 +18,7 @@ from drivers import witmotion_protocol as P
 from drivers.link import ScriptedLink, SerialLink, chunks_of
 from drivers.witmotion import DeviceYawHeading, KalmanHeading, WitmotionCore, load_heading_filter
 from procs.drv_fakes import FakeHwt905, hwt905_group
-
-MS = 1_000_000
+from units import NS_PER_MS as MS
 
 
 def _group(k: int) -> bytes:

@@ -13,8 +13,7 @@ from drivers_mock.sim import build_sim
 from drivers_mock.world import world_for_seed
 from nodes.core import Core, Out
 from nodes.lockstep import Lockstep, decoded
-
-S = 1_000_000_000
+from units import NS as S
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,9 @@ from nodes.codec import encode
 from nodes.foxglove import CITYSCAPES, bev_pixel, colorize, export, main
 from nodes.mcap_io import McapWriter, RecordingWriter, STATS_TOPIC
 from nodes.messages import example
+from units import NS
 
 VEH = K.DEFAULT_VEHICLE
-NS = 1_000_000_000
 T0 = 1_750_000_000 * NS
 
 

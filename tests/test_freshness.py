@@ -2,8 +2,7 @@
 
 from nodes import keys as K
 from nodes.freshness import FreshnessSet, InputMonitor
-
-S = 1_000_000_000
+from units import NS as S
 
 
 def test_waiting_then_never_received():

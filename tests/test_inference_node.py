@@ -9,8 +9,7 @@ from nodes.codec import decode, encode
 from nodes.core import CoreRunner
 from nodes.inference import InferenceCore, block_max
 from nodes.messages import example
-
-S = 1_000_000_000
+from units import NS as S
 
 
 def _frame(h=720, w=1280):

@@ -13,8 +13,8 @@ from nodes.codec import decode, encode
 from nodes.core import CoreRunner
 from nodes.localization import LocalizationCore, Route
 from nodes.messages import example
+from units import NS as S
 
-S = 1_000_000_000
 LAT0, LON0 = 34.0, 135.0  # any origin
 
 

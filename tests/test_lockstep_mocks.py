@@ -14,7 +14,8 @@ from drivers_mock.render import RenderOptions
 from drivers_mock.sim import build_mocks, build_sim
 from nodes import keys as K
 from nodes.core import Core, Out
-from nodes.lockstep import NS, Lockstep, decoded
+from nodes.lockstep import Lockstep, decoded
+from units import NS
 
 SECONDS = 1.5
 

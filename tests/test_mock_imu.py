@@ -13,7 +13,8 @@ from drivers_mock.imu import G, ImuOptions, MagneticField, MockImu
 from drivers_mock.kinematics import DiffDrive, DriveLimits
 from drivers_mock.whill import MockWhill
 from nodes.core import Core, Out
-from nodes.lockstep import NS, Lockstep, decoded
+from nodes.lockstep import Lockstep, decoded
+from units import NS
 
 FIELD = MagneticField(declination_deg=-7.6, inclination_deg=48.9, total_uT=46.9)
 HEADING_MAX_ERR_DEG = 2.5  # what the filter promises while turning at ~35 deg/s, biases and noise included

@@ -13,7 +13,8 @@ from drivers_mock import testing
 from drivers_mock.scene import Scene
 from drivers_mock.whill import COMMAND_HOLD_S, ENCODER_UNIT_MPS, MockWhill
 from nodes.core import Core, Out
-from nodes.lockstep import NS, Lockstep, decoded
+from nodes.lockstep import Lockstep, decoded
+from units import NS
 
 
 class Joystick(Core):

@@ -11,8 +11,7 @@ from nodes.codec import encode
 from nodes.core import CoreRunner
 from nodes.messages import example
 from nodes.monitor import DriveMonitorCore, VideoSink, compose_frame, finish
-
-S = 1_000_000_000
+from units import NS as S
 
 
 def test_compose_frame_draws_waypoints_and_route_points_on_the_bev():

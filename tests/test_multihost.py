@@ -29,8 +29,8 @@ import pytest
 from conftest import REPO, free_port
 from nodes import keys as K
 from secure_fixtures import NAMES, make_certs
+from units import NS
 
-NS = 1_000_000_000
 VEHICLE_KEYS = ("whill.state", "gnss.fix", "imu.heading", "imu.raw", "route.local", "control.cmd",
                 "control.actuator", "sim.pose")
 

@@ -20,9 +20,9 @@ from nodes.codec import decode, encode
 from nodes.mcap_io import McapWriter, RecordingWriter, iter_file, list_channels
 from nodes.messages import example
 from nodes.replay import REPLAY_PREFIX, Replayer, plan_routes, rewrite
+from units import NS
 
 VEH = K.DEFAULT_VEHICLE
-NS = 1_000_000_000
 T0 = 1_800_000_000 * NS
 RATES = {"gnss.fix": 10, "imu.raw": 100, "camera.rgbd": 10, "control.cmd": 20}
 

@@ -15,8 +15,8 @@ from nodes.codec import decode
 from nodes.localization import LocalizationCore, Route
 from nodes.lockstep import Lockstep
 from nodes.mcap_io import McapWriter, RecordingWriter
+from units import NS as S
 
-S = 1_000_000_000
 T0 = 1_750_000_000 * S
 
 

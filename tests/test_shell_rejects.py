@@ -13,8 +13,7 @@ from nodes import keys as K
 from nodes.codec import decode, encode
 from nodes.core import Core, CoreRunner, Out, _RateLimitedLog
 from nodes.shell import MAX_STEP_ERRORS, NodeShell
-
-S = 1_000_000_000
+from units import NS as S
 
 
 class Publisher:

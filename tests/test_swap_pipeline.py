@@ -18,8 +18,7 @@ from nodes.bus import BusArgs, open_session
 from nodes.codec import decode
 from nodes.lockstep import Lockstep
 from nodes.mcap_io import McapWriter, RecordingWriter
-
-S = 1_000_000_000
+from units import NS as S
 
 
 @pytest.fixture(scope="module")

@@ -30,8 +30,8 @@ from nodes import keys as K  # noqa: E402
 from nodes.bus import BusArgs, init_logging, open_session, publisher_options  # noqa: E402
 from nodes.codec import encode  # noqa: E402
 from nodes.messages import example  # noqa: E402
+from units import NS  # noqa: E402
 
-NS = 1_000_000_000
 STATUS_NODES = ("camera", "gnss", "imu", "whill", "localization", "inference", "actuator")
 
 

@@ -22,8 +22,8 @@ sys.path.insert(0, str(HERE.parents[2]))
 from nodes import keys as K  # noqa: E402
 from nodes.codec import encode  # noqa: E402
 from nodes.mcap_io import McapWriter, RecordingWriter  # noqa: E402
+from units import NS  # noqa: E402
 
-NS = 1_000_000_000
 T0 = 1_700_000_000 * NS
 VEH = "whill0"
 DURATION_S = 6.0
