@@ -12,7 +12,7 @@ mode); it is left out when the device is not mounted level (body z not +-device 
 
 The heading filter is pluggable (``--heading``): any object with ``update(imu_fields: dict, t_ns: int) ->
 dict | None`` returning Heading fields (``bearing_rad``, ``yaw_rate_radps``, ``std_rad``, ``mag_ok``) and
-``reset()``. ``kalman`` is the project's filterpy filter, ``drivers.heading_filter.HeadingFilter`` (the one
+``reset()``. ``kalman`` is the project's filterpy filter, ``sensing.heading_filter.HeadingFilter`` (the one
 the mock IMU runs), fed as the mock feeds it (``KalmanHeading``: gyro prediction every sample, magnetometer update
 every second sample; ``--declination-deg``, ``--field-uT`` learnt by default, ``--field-tolerance``);
 ``device`` uses the HWT905's own fused yaw (``DeviceYawHeading``); ``auto`` (default) takes ``kalman`` when it is
@@ -67,7 +67,7 @@ class DeviceYawHeading:
 
 
 class KalmanHeading:
-    """The project's filterpy heading filter (``drivers.heading_filter.HeadingFilter``, the one the mock IMU
+    """The project's filterpy heading filter (``sensing.heading_filter.HeadingFilter``, the one the mock IMU
     runs) fed the way the mock IMU feeds it: a gyro prediction at every sample, a magnetometer update (and a
     heading out) at every ``mag_every``-th sample once the filter has initialised from the magnetometer.
 
@@ -79,7 +79,7 @@ class KalmanHeading:
 
     def __init__(self, declination_rad: float = 0.0, field_uT: float | None = None, *, field_tolerance: float = 0.15,
                  mag_every: int = 2, learn: int = 25, **filter_kw):
-        from drivers.heading_filter import HeadingFilter  # noqa: F401  (fails early when absent)
+        from sensing.heading_filter import HeadingFilter  # noqa: F401  (fails early when absent)
 
         self.declination = declination_rad
         self.field = field_uT
@@ -95,7 +95,7 @@ class KalmanHeading:
             self._make(field_uT)
 
     def _make(self, field: float) -> None:
-        from drivers.heading_filter import HeadingFilter
+        from sensing.heading_filter import HeadingFilter
 
         self.f = HeadingFilter(self.declination, field, field_tolerance=self.field_tolerance, **self.filter_kw)
 
@@ -134,7 +134,7 @@ class KalmanHeading:
 def load_heading_filter(kind: str = "auto", *, bearing_offset_rad: float = 0.0, declination_rad: float = 0.0,
                         field_uT: float | None = None, field_tolerance: float = 0.15):
     """``kalman``: the project's filter (``KalmanHeading``); ``device``: ``DeviceYawHeading``; ``auto``: kalman
-    when ``drivers.heading_filter`` imports, else device."""
+    when ``sensing.heading_filter`` imports, else device."""
     if kind not in ("auto", "kalman", "device"):
         raise ValueError(f"--heading {kind!r}: auto, kalman or device")
     if kind in ("auto", "kalman"):

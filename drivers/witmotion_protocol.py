@@ -25,6 +25,8 @@ from typing import Iterator
 
 import numpy as np
 
+from sensing.angles import wrap_pi  # into (-pi, pi]
+
 HEADER = 0x55
 FRAME_LEN = 11
 ACCEL, GYRO, ANGLE, MAG = 0x51, 0x52, 0x53, 0x54
@@ -215,9 +217,3 @@ class AxisMap:
             return wrap_pi(device_yaw_rad + off)
         off = math.atan2(-m[0, 1], m[0, 0])
         return wrap_pi(device_yaw_rad + off)
-
-
-def wrap_pi(a: float) -> float:
-    """Into (-pi, pi]."""
-    a = math.remainder(a, 2 * math.pi)
-    return math.pi if a == -math.pi else a

@@ -9,7 +9,7 @@ Synthesis from ``sim.pose`` (body frame x forward, y left, z up; the vehicle dri
   into the body frame, plus a residual hard-iron offset (calibration is never perfect: about a degree of heading
   error that depends on the heading) and noise.
 
-``imu.raw`` is published at 100 Hz; ``imu.heading`` at 50 Hz from ``drivers.heading_filter``: the bearing
+``imu.raw`` is published at 100 Hz; ``imu.heading`` at 50 Hz from ``sensing.heading_filter``: the bearing
 (clockwise from true north, declination applied) that the localization needs.
 
 Run it as a process with ``python -m drivers_mock.imu`` (options: ``--help``).
@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers_mock.cli_args import add_world_args, world_from_args
-from drivers.heading_filter import HeadingFilter
 from drivers_mock.pose import pose_at
 from drivers_mock.world import World
 from nodes.core import Core, Inputs, Out
+from sensing.heading_filter import HeadingFilter
 
 G = 9.80665
 HEADING_EVERY = 2  # imu.heading at half the IMU rate

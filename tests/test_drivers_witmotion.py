@@ -188,7 +188,7 @@ def test_heading_filter_loader():
     assert h["bearing_rad"] == pytest.approx(-math.pi / 2) and h["yaw_rate_radps"] == 0.1 and h["mag_ok"]
     auto = load_heading_filter("auto")
     assert isinstance(auto, KalmanHeading)  # the project's filter, imported from drivers_mock
-    from drivers.heading_filter import HeadingFilter
+    from sensing.heading_filter import HeadingFilter
 
     assert auto.f is None  # built once the field strength is learnt
     assert type(KalmanHeading(0.0, 48.0).f) is HeadingFilter

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from drivers_mock.geo import bearing_from_yaw, wrap_pi
-from drivers.heading_filter import HeadingFilter
 from drivers_mock.imu import G, ImuOptions, MagneticField, MockImu
 from drivers_mock.kinematics import DiffDrive, DriveLimits
 from drivers_mock.whill import MockWhill
 from nodes.core import Core, Out
 from nodes.lockstep import Lockstep, decoded
+from sensing.heading_filter import HeadingFilter
 from units import NS
 
 FIELD = MagneticField(declination_deg=-7.6, inclination_deg=48.9, total_uT=46.9)

@@ -11,7 +11,8 @@ counter-clockwise positive, as the body gyro's z)].
   crosses +-180 deg without a jump. A reading whose field strength is far from the expected one (a magnetic
   disturbance), or whose innovation is implausibly large, is rejected and counted (``mag_ok`` false).
 
-The mock IMU feeds it in the simulation; a real IMU bridge can feed it the same way.
+The mock IMU (``drivers_mock.imu``) feeds it in the simulation and the Witmotion bridge (``drivers.witmotion``, its
+``kalman`` heading) on the device's readings: one filter, imported by both, which import nothing of each other.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from drivers.witmotion_protocol import wrap_pi  # scalar, into (-pi, pi]
+from sensing.angles import wrap_pi  # scalar, into (-pi, pi]
 
 
 class HeadingFilter:
