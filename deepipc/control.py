@@ -25,6 +25,8 @@ from enum import Enum
 
 import numpy as np
 
+from vehicle.whill import WHEEL_RADIUS_M
+
 
 @dataclass(frozen=True)
 class PIDGains:
@@ -47,7 +49,7 @@ class ControlConfig:
     integral_window: int = 15
     lateral_error_per_deg: float = 0.075  # lateral error = (heading angle - 90) * this
     desired_speed_gain: float = 1.75  # desired speed (m/s) = gain * ||wp2 - wp1|| (waypoints are 1 s apart)
-    wheel_radius_m: float = 0.15
+    wheel_radius_m: float = WHEEL_RADIUS_M  # vehicle.whill
     agent_threshold: float = 0.1  # Algorithm 1's minimum |command| for an agent to act
 
     def __post_init__(self) -> None:
@@ -165,7 +167,7 @@ def desired_speed(waypoints, gain: float = 1.75) -> float:
     return gain * float(np.linalg.norm(wp[1] - wp[0]))
 
 
-def measured_speed(wheel_speeds, wheel_radius_m: float = 0.15) -> float:
+def measured_speed(wheel_speeds, wheel_radius_m: float = WHEEL_RADIUS_M) -> float:
     """Mean of the two wheels' angular speeds times the wheel radius, m/s."""
     ws = _check_wheels(wheel_speeds)
     return float(ws.mean()) * wheel_radius_m

@@ -17,8 +17,9 @@ Behaviour (all in the pure ``WhillCore``; the port lives in ``drivers.link.Seria
   ``--command velocity``, SetVelocity) from the chosen input: ``control.manual`` if live, else ``control.cmd`` if
   live, else zero (stop; with ``--idle release``, a SetJoystick that hands the chair back to its own
   joystick). Live is the mock WHILL's rule: the latest message is valid and younger than 200 ms, so a stale or
-  invalid command becomes a zero joystick within one step. Mapping: ``drivers.whill_protocol.DriveMapping``
-  (throttle = speed, steering = path curvature, as on the mock).
+  invalid command becomes a zero joystick within one step (``vehicle.whill.live_command``). Mapping:
+  ``drivers.whill_protocol.DriveMapping`` (throttle = speed, steering = path curvature, as on the mock:
+  ``vehicle.whill``).
 * no byte for 1 s (or the port down): ``degraded``, note says why, ``whill.state`` published invalid at 20 Hz; the
   joystick keeps going out (zero unless commanded) so the chair stops as soon as it hears us again.
 * on exit, a last zero joystick.
@@ -37,6 +38,7 @@ from drivers.common import BridgeCore, add_port_args, parse_baud
 from drivers.link import SerialLink
 from drivers import whill_protocol as W
 from units import NS
+from vehicle.whill import COMMAND_HOLD_S, live_command
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +53,7 @@ class WhillCore(BridgeCore):
     def __init__(self, link, *, model: str = "cr2", interval_ms: int = 50, codec=None,
                  mapping: W.DriveMapping | None = None, power_on: str = "at-start", silent_s: float = 1.0,
                  restart_every_s: float = 2.0, power_repeat_s: float = 0.2, idle: str = "stop",
-                 hold_s: float = 0.2):
+                 hold_s: float = COMMAND_HOLD_S):
         self.silent_s = silent_s
         super().__init__(link)
         if power_on not in ("at-start", "always", "never"):
@@ -102,15 +104,9 @@ class WhillCore(BridgeCore):
     # -- command choice ----------------------------------------------------------------------------------------
     def choose(self, inp: Inputs) -> tuple[float, float, str]:
         """(steering, throttle, source): manual while live, else cmd while live, else stop. Live = the latest
-        message is valid and younger than ``hold_s`` (200 ms, the WHILL's own hold and the keys' staleness
-        budget): the same rule as the mock WHILL."""
-        for name in ("manual", "cmd"):
-            msg = inp.latest.get(name)
-            st = inp.status.get(name)
-            if msg is None or st is None or not st.valid or st.age_s is None or st.age_s > self.hold_s:
-                continue
-            return float(msg["steering"]), float(msg["throttle"]), name
-        return 0.0, 0.0, "none"
+        message is valid and younger than ``hold_s`` (``vehicle.whill.COMMAND_HOLD_S``, 200 ms: the WHILL's own
+        hold and the keys' staleness budget): ``vehicle.whill.live_command``, the mock WHILL's rule too."""
+        return live_command(inp.latest, inp.status, self.hold_s)
 
     # -- step --------------------------------------------------------------------------------------------------
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:

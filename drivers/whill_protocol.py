@@ -50,8 +50,10 @@ follow it, where it:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterator
+
+from vehicle.whill import CURVATURE_MAX, TRACK_WIDTH_M
 
 SOF = 0xAF
 BAUD = 38400
@@ -216,21 +218,12 @@ def make_codec(which: str = "auto"):
 # command mapping
 
 
-def _mock_geometry() -> tuple[float, float]:
-    """(curvature at full steering 1/m, track m) of the mock WHILL, so both mean the same by a command."""
-    try:
-        from drivers_mock.kinematics import CURVATURE_MAX, TRACK_WIDTH_M
-
-        return float(CURVATURE_MAX), float(TRACK_WIDTH_M)
-    except ImportError:
-        return 0.5, 0.5
-
-
 @dataclass(frozen=True)
 class DriveMapping:
-    """steering in [-1, 1] (+ right) and throttle in [0, 1] -> the WHILL's command values, as the mock WHILL
-    (``drivers_mock.kinematics``) means them: throttle sets the forward speed, steering the *curvature* of the path
-    (full steering = ``curvature_max``), so throttle 0 stands still whatever the steering.
+    """steering in [-1, 1] (+ right) and throttle in [0, 1] -> the WHILL's command values, meaning what a drive
+    command means to the vehicle (``vehicle.whill``, which the mock WHILL drives too): throttle sets the forward
+    speed, steering the *curvature* of the path (full steering = ``curvature_max``), so throttle 0 stands still
+    whatever the steering.
 
     joystick (``mode``): front = round(100 * throttle). The WHILL treats a host joystick like its own stick: front
     100 is the forward limit of the active speed mode (mode 4, the serial mode, unless set otherwise), so throttle 1
@@ -252,8 +245,8 @@ class DriveMapping:
     steering: str = "curvature"  # curvature | joystick
     fwd_kmh: float = 6.0  # forward speed at front 100 / at throttle 1 (the speed mode's limit)
     turn_kmh: float = 3.5  # wheel turning speed at side 100 (the speed mode's turning limit)
-    curvature_max: float = field(default_factory=lambda: _mock_geometry()[0])  # 1/m at |steering| = 1
-    track_m: float = field(default_factory=lambda: _mock_geometry()[1])
+    curvature_max: float = CURVATURE_MAX  # 1/m at |steering| = 1
+    track_m: float = TRACK_WIDTH_M
 
     def __post_init__(self) -> None:
         if self.mode not in ("joystick", "velocity"):

@@ -4,7 +4,7 @@ It follows the route's lane centre line (``Route.path_xy``) with pure pursuit at
 slows for tight turns, steers around obstacles on its path (parked cars on the road side, people) by shifting its
 path sideways onto free drivable ground, stops when no way round is free, and stops at the end of the route. It
 publishes ``control.manual`` the way the WHILL joystick is recorded (steering [-1, 1] + = right, throttle [0, 1]),
-mapped through the mock WHILL's own kinematics (``drivers_mock.kinematics``), so what it commands is what the
+mapped through what a command means to the WHILL (``vehicle.whill``), so what it commands is what the
 vehicle does.
 
 ``PathFollower`` is the planner (pure: pose in, command out); the safety driver reuses it to steer back to the
@@ -19,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers_mock.kinematics import CURVATURE_MAX, DriveLimits
 from drivers_mock.scene import WHILL_FOOTPRINT, Scene
 from drivers_mock.world import Route
 from nodes.core import Core, Inputs, Out
+from vehicle.whill import CURVATURE_MAX, SPEED_SETTING_MPS, DriveLimits
 
-CRUISE_MPS = 1.25
+CRUISE_MPS = SPEED_SETTING_MPS  # the paper's 1.25 m/s: full throttle at the WHILL's default speed setting
 
 
 @dataclass
@@ -215,7 +215,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
     add_world_args(p, condition=False)
     g = p.add_argument_group("expert")
-    g.add_argument("--cruise", type=float, default=CRUISE_MPS, help="cruise speed, m/s (default 1.25)")
+    g.add_argument("--cruise", type=float, default=CRUISE_MPS, help=f"cruise speed, m/s (default {CRUISE_MPS})")
 
 
 def build(args: argparse.Namespace) -> ExpertCore:

@@ -17,11 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers_mock.expert import ExpertOptions, PathFollower
-from drivers_mock.kinematics import DriveLimits, command_to_wheels
 from drivers_mock.scene import Scene
 from drivers_mock.world import Route
 from nodes.core import Core, Inputs, Out
 from units import NS
+from vehicle.whill import DriveLimits, command_to_wheels
 
 
 @dataclass

@@ -1,9 +1,10 @@
 """Mock WHILL: the simulated plant. Drive commands in, wheel speeds and the true pose out.
 
 Like the real WHILL it applies the last drive command it received for 200 ms and then stops; a fresh
-``control.manual`` (a joystick: a person, the expert or the safety driver) overrides ``control.cmd``. The
-command becomes wheel speed targets (``drivers_mock.kinematics``: throttle sets the speed, steering the
-curvature), the wheels follow within their acceleration limits, and the pose is integrated at 100 Hz.
+``control.manual`` (a joystick: a person, the expert or the safety driver) overrides ``control.cmd``
+(``vehicle.whill.live_command``, the real bridge's rule too). The command becomes wheel speed targets
+(``vehicle.whill.command_to_wheels``: throttle sets the speed, steering the curvature), the wheels follow within
+their acceleration limits (``drivers_mock.kinematics``), and the pose is integrated at 100 Hz.
 
 Published:
 
@@ -24,11 +25,12 @@ import numpy as np
 
 from drivers_mock.cli_args import add_world_args, place_from_args
 from drivers_mock.geo import wrap_pi
-from drivers_mock.kinematics import SPEED_SETTING_MPS, V_MAX_MPS, DiffDrive, DriveLimits, command_to_wheels
+from drivers_mock.kinematics import DiffDrive
 from drivers_mock.scene import WHILL_FOOTPRINT, Footprint, Scene
 from nodes.core import Core, Inputs, Out
+from vehicle.whill import (COMMAND_HOLD_S, SPEED_SETTING_MPS, V_MAX_MPS, DriveLimits, command_to_wheels,
+                           live_command)
 
-COMMAND_HOLD_S = 0.2  # the WHILL drops a drive command this long after it arrived
 ENCODER_UNIT_MPS = 0.004 / 3.6  # WHILL dataset 1 reports motor speed in 0.004 km/h
 STATE_PERIOD_NS = 50_000_000  # whill.state at 20 Hz
 POSE_PERIOD_NS = 20_000_000  # sim.pose at 50 Hz
@@ -67,14 +69,8 @@ class MockWhill(Core):
 
     def _command(self, inp: Inputs) -> tuple[float, float, str]:
         """(steering, throttle, source) to apply now: manual while it is live, else cmd while live, else stop.
-        A command is live for ``hold_s`` after it arrived, if it was valid."""
-        for name in ("manual", "cmd"):
-            msg = inp.latest.get(name)
-            st = inp.status[name]
-            if msg is None or not st.valid or st.age_s is None or st.age_s > self.hold_s:
-                continue
-            return float(msg["steering"]), float(msg["throttle"]), name
-        return 0.0, 0.0, "none"
+        A command is live for ``hold_s`` after it arrived, if it was valid (``vehicle.whill.live_command``)."""
+        return live_command(inp.latest, inp.status, self.hold_s)
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         if self.t0_ns is None:

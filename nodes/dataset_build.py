@@ -31,6 +31,7 @@ import numpy as np
 from deepipc.dataset import (STEERING_SIGN, DatasetError, CachedRun, waypoint_targets, write_cache, HORIZONS_S,
                              SAMPLE_HZ)
 from units import NS
+from vehicle.whill import SPEED_SETTING_MPS, WHEEL_RADIUS_M
 
 NEEDED = ("camera.rgbd", "sim.labels", "route.local", "whill.state", "control.manual", "sim.pose")
 CROP_HW = (512, 1024)
@@ -45,10 +46,6 @@ def _name_of(ch) -> str | None:
 
     spec, _, _ = match_key(ch.topic)
     return spec.name if spec is not None else None
-
-
-WHEEL_RADIUS_M = 0.15
-SPEED_SETTING_MPS = 1.25  # drivers_mock.kinematics: throttle 1 = the WHILL's speed setting (default 1.25 m/s)
 
 
 def _throttle_scale(arrays: dict, speed_setting_mps: float) -> float:

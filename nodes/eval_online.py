@@ -15,7 +15,7 @@ condition: mean +- std over the runs in a markdown table, JSON and CSV (``OUT/on
 line with, per condition, ``interventions_mean``, ``intervention_s_mean``, ``completed_fraction``, ``collisions``.
 
 Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the WHILL
-(mock and real) takes positive = right (``drivers_mock.kinematics``). The inference node converts
+(mock and real) takes positive = right (``vehicle.whill``). The inference node converts
 (``nodes.inference.MODEL_TO_BUS_STEERING``); ``--model-steering-sign`` (default 1: no extra change) is an extra factor
 for experiments with models trained in another convention.
 """
@@ -34,6 +34,7 @@ import numpy as np
 
 from nodes.eval_offline import add_common, command_line, test_routes
 from units import NS
+from vehicle.whill import SPEED_SETTING_MPS
 
 
 class SteeringSign:
@@ -115,7 +116,7 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
 
     ls.tap(tap)
     length = sim.route.length_m
-    limit = max_s if max_s is not None else max(120.0, 3.0 * length / 1.25)
+    limit = max_s if max_s is not None else max(120.0, 3.0 * length / SPEED_SETTING_MPS)
 
     def stop():
         return st["arrived"] or (st["t"] - st["best_t"] > stall_s and st["t"] > 30.0)
@@ -182,8 +183,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p)
     p.add_argument("--backend", default="eager", help="inference backend: eager | onnxruntime | openvino | fast")
     p.add_argument("--untrained", default=None, metavar="CONFIG", help="drive an untrained model (smoke tests)")
-    p.add_argument("--max-s", type=float, default=None, help="simulated seconds per run at most "
-                                                             "(default 3x the route's length at 1.25 m/s)")
+    p.add_argument("--max-s", type=float, default=None,
+                   help=f"simulated seconds per run at most (default 3x the route's length at {SPEED_SETTING_MPS:g} "
+                        "m/s)")
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
     p.add_argument("--model-steering-sign", type=float, default=1.0,

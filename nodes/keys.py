@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 from nodes import messages as M
+from vehicle.whill import COMMAND_HOLD_S
 
 PREFIX = "ipc/v1"
 DEFAULT_VEHICLE = "whill0"
@@ -136,9 +137,10 @@ TABLE: tuple[KeySpec, ...] = (
             doc="the two current route points in the vehicle frame, progress and arrival"),
     KeySpec("plan.prediction", "plan/prediction", "Prediction", 1, 4.0, 0.6, True, _SENSOR,
             doc="DeepIPC output: waypoints, MLP/PID/final controls, small segmentation and BEV images"),
-    KeySpec("control.cmd", "control/cmd", "DriveCommand", 1, 20.0, 0.2, True, _CONTROL,
+    # The drive commands' budget is the WHILL's command hold: a command older than that no longer drives it.
+    KeySpec("control.cmd", "control/cmd", "DriveCommand", 1, 20.0, COMMAND_HOLD_S, True, _CONTROL,
             doc="actuator to WHILL driver: the drive command to apply now"),
-    KeySpec("control.manual", "control/manual", "DriveCommand", 1, 20.0, 0.2, True, _CONTROL,
+    KeySpec("control.manual", "control/manual", "DriveCommand", 1, 20.0, COMMAND_HOLD_S, True, _CONTROL,
             doc="manual joystick (a human, the expert or the safety driver); overrides control.cmd while fresh"),
     KeySpec("control.engage", "control/engage", "EngageRequest", 1, 0.0, None, True, _CONTROL,
             doc="request to engage or disengage autonomous driving"),

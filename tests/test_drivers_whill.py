@@ -181,21 +181,21 @@ def test_drive_mapping_gives_the_mock_whills_wheel_speeds():
     """A chair whose joystick mixes linearly (wheel = front% x forward limit +- side% x turning limit) and whose
     speed mode's forward limit is the mock's top speed drives the wheels the mock WHILL would, to within the
     joystick's 1 % steps."""
-    from drivers_mock import kinematics as KM
+    from vehicle import whill as V
 
-    fwd = KM.SPEED_SETTING_MPS * 3.6
+    fwd = V.SPEED_SETTING_MPS * 3.6
     m = W.DriveMapping(fwd_kmh=fwd, turn_kmh=2.0)
-    assert (m.curvature_max, m.track_m) == (KM.CURVATURE_MAX, KM.TRACK_WIDTH_M)
+    assert (m.curvature_max, m.track_m) == (V.CURVATURE_MAX, V.TRACK_WIDTH_M)
     rng = random.Random(3)
     for _ in range(200):
         s, t = rng.uniform(-1, 1), rng.uniform(0, 1)
         front, side = m.values(s, t)
         left = (front / 100 * fwd + side / 100 * m.turn_kmh) / 3.6
         right = (front / 100 * fwd - side / 100 * m.turn_kmh) / 3.6
-        ml, mr = KM.command_to_wheels(s, t)
-        if max(abs(ml), abs(mr)) >= KM.SPEED_SETTING_MPS * 0.999:
+        ml, mr = V.command_to_wheels(s, t)
+        if max(abs(ml), abs(mr)) >= V.SPEED_SETTING_MPS * 0.999:
             continue  # the mock scales both wheels down at its top speed; the chair saturates by itself
-        assert left == pytest.approx(ml, abs=0.012 * KM.SPEED_SETTING_MPS) and right == pytest.approx(mr, abs=0.012 * KM.SPEED_SETTING_MPS)
+        assert left == pytest.approx(ml, abs=0.012 * V.SPEED_SETTING_MPS) and right == pytest.approx(mr, abs=0.012 * V.SPEED_SETTING_MPS)
 
 
 # -- the pure core on a scripted link -------------------------------------------------------------------------

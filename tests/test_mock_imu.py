@@ -9,12 +9,13 @@ import pytest
 
 from drivers_mock.geo import bearing_from_yaw, wrap_pi
 from drivers_mock.imu import G, ImuOptions, MagneticField, MockImu
-from drivers_mock.kinematics import DiffDrive, DriveLimits
+from drivers_mock.kinematics import DiffDrive
 from drivers_mock.whill import MockWhill
 from nodes.core import Core, Out
 from nodes.lockstep import Lockstep, decoded
 from sensing.heading_filter import HeadingFilter
 from units import NS
+from vehicle.whill import DriveLimits
 
 FIELD = MagneticField(declination_deg=-7.6, inclination_deg=48.9, total_uT=46.9)
 HEADING_MAX_ERR_DEG = 2.5  # what the filter promises while turning at ~35 deg/s, biases and noise included

@@ -11,10 +11,12 @@ import pytest
 from drivers_mock import kinematics as K
 from drivers_mock import testing
 from drivers_mock.scene import Scene
-from drivers_mock.whill import COMMAND_HOLD_S, ENCODER_UNIT_MPS, MockWhill
+from drivers_mock.whill import ENCODER_UNIT_MPS, MockWhill
 from nodes.core import Core, Out
 from nodes.lockstep import Lockstep, decoded
 from units import NS
+from vehicle import whill as V
+from vehicle.whill import COMMAND_HOLD_S
 
 
 class Joystick(Core):
@@ -55,19 +57,19 @@ def drive(whill: MockWhill, seconds: float, cmd=None, manual=None):
 
 
 def test_throttle_sets_the_speed_and_steering_the_curvature():
-    assert K.command_to_wheels(0.0, 1.0) == pytest.approx((K.DriveLimits().v_max, K.DriveLimits().v_max))
-    assert K.command_to_wheels(0.7, 0.0) == (0.0, 0.0), "no throttle, no motion, whatever the steering"
-    left, right = K.command_to_wheels(0.5, 0.6)
-    v, omega = K.wheels_to_twist(left, right)
-    assert v == pytest.approx(0.6 * K.DriveLimits().v_max)
-    assert omega / v == pytest.approx(-0.5 * K.CURVATURE_MAX), "positive steering turns right (clockwise)"
+    assert V.command_to_wheels(0.0, 1.0) == pytest.approx((V.DriveLimits().v_max, V.DriveLimits().v_max))
+    assert V.command_to_wheels(0.7, 0.0) == (0.0, 0.0), "no throttle, no motion, whatever the steering"
+    left, right = V.command_to_wheels(0.5, 0.6)
+    v, omega = V.wheels_to_twist(left, right)
+    assert v == pytest.approx(0.6 * V.DriveLimits().v_max)
+    assert omega / v == pytest.approx(-0.5 * V.CURVATURE_MAX), "positive steering turns right (clockwise)"
     assert left > right
     # full steering at full throttle: the outer wheel is held at top speed, the curvature is kept
-    left, right = K.command_to_wheels(-1.0, 1.0)
-    v, omega = K.wheels_to_twist(left, right)
-    assert max(left, right) == pytest.approx(K.DriveLimits().v_max) and omega / v == pytest.approx(K.CURVATURE_MAX)
+    left, right = V.command_to_wheels(-1.0, 1.0)
+    v, omega = V.wheels_to_twist(left, right)
+    assert max(left, right) == pytest.approx(V.DriveLimits().v_max) and omega / v == pytest.approx(V.CURVATURE_MAX)
     # out-of-range inputs are clipped
-    assert K.command_to_wheels(3.0, 2.0) == K.command_to_wheels(1.0, 1.0)
+    assert V.command_to_wheels(3.0, 2.0) == V.command_to_wheels(1.0, 1.0)
 
 
 def test_exact_arc_integration():
@@ -83,8 +85,8 @@ def test_exact_arc_integration():
 def test_a_constant_command_drives_the_expected_arc_with_the_expected_wheel_speeds():
     steering, throttle = 0.4, 0.6
     seen = drive(MockWhill(None, (0.0, 0.0, 0.0)), 20.0, cmd=lambda t: (steering, throttle))
-    v = throttle * K.DriveLimits().v_max
-    radius = 1 / (steering * K.CURVATURE_MAX)  # 5 m, clockwise: the centre is to the right, at (0, -5)
+    v = throttle * V.DriveLimits().v_max
+    radius = 1 / (steering * V.CURVATURE_MAX)  # 5 m, clockwise: the centre is to the right, at (0, -5)
     poses = [(t, f) for t, f in seen["sim.pose"] if t > 3.0]
     xy = np.array([[f["x_m"], f["y_m"]] for _, f in poses])
     centre = np.array([0.0, -radius])
@@ -99,9 +101,9 @@ def test_a_constant_command_drives_the_expected_arc_with_the_expected_wheel_spee
     yaw = np.unwrap([f["yaw_rad"] for _, f in poses])
     assert yaw[-1] < yaw[0], "clockwise"
     omega = -v / radius
-    wl = (v - omega * K.TRACK_WIDTH_M / 2) / K.WHEEL_RADIUS_M
-    wr = (v + omega * K.TRACK_WIDTH_M / 2) / K.WHEEL_RADIUS_M
-    unit = ENCODER_UNIT_MPS / K.WHEEL_RADIUS_M
+    wl = (v - omega * V.TRACK_WIDTH_M / 2) / V.WHEEL_RADIUS_M
+    wr = (v + omega * V.TRACK_WIDTH_M / 2) / V.WHEEL_RADIUS_M
+    unit = ENCODER_UNIT_MPS / V.WHEEL_RADIUS_M
     states = [f for t, f in seen["whill.state"] if t > 3.0]
     assert all(abs(s["left_radps"] - wl) <= 1.5 * unit and abs(s["right_radps"] - wr) <= 1.5 * unit for s in states)
     assert all(s["applied_source"] == "cmd" and s["applied_steering"] == steering for s in states)
@@ -123,10 +125,10 @@ def test_the_whill_stops_200_ms_after_the_last_command():
     seen = drive(MockWhill(None, (0.0, 0.0, 0.0)), 4.0, cmd=lambda t: (0.0, 0.5) if t <= last + 1e-9 else None)
     v = {round(t, 3): f["v_mps"] for t, f in seen["sim.pose"]}
     cruise = v[last]
-    assert cruise == pytest.approx(0.5 * K.DriveLimits().v_max)
+    assert cruise == pytest.approx(0.5 * V.DriveLimits().v_max)
     assert v[round(last + COMMAND_HOLD_S, 3)] == pytest.approx(cruise), "still driving at 200 ms"
     assert v[round(last + COMMAND_HOLD_S + 0.04, 3)] < cruise - 0.03, "braking right after"
-    stop_by = last + COMMAND_HOLD_S + cruise / K.DECEL_MAX + 0.05
+    stop_by = last + COMMAND_HOLD_S + cruise / V.DECEL_MAX + 0.05
     assert all(f == 0.0 for t, f in v.items() if t > stop_by)
     src = {round(t, 2): f["applied_source"] for t, f in seen["whill.state"]}
     assert src[2.2] == "cmd" and src[2.25] == "none"
@@ -273,7 +275,7 @@ def test_the_reference_pid_drives_the_plant_along_a_route():
     route = world.route("trainval_12")
     scene = Scene(world, variation=False, cache_dir=testing.cache_dir())  # no parked cars: nothing to avoid
     paper = ReferencePid.PAPER_SPEED
-    w = MockWhill(scene, route.start_pose, limits=K.DriveLimits(v_max=paper))
+    w = MockWhill(scene, route.start_pose, limits=V.DriveLimits(v_max=paper))
     ls = Lockstep()
     poses = []
     ls.tap(lambda m, t: poses.append(decoded(m).fields) if m.name == "sim.pose" else None)
