@@ -1,11 +1,13 @@
 """DeepIPC's controllers: the two PID agents, the control policy of Algorithm 1, and Algorithm 2.
 
-Sign conventions (the actuator and the WHILL bridge must follow them):
+Sign conventions:
 
 - Waypoints and route points: local frame, x right, y forward, metres.
 - Steering in [-1, 1], **positive = turn left**: the lateral error is (heading angle - 90 deg) * 0.075 and the
   heading angle of an aim point on the left is above 90 deg. The MLP agent learns the recorded steering level, so
-  recorded data must use the same sign.
+  its training data must use the same sign. The bus and the WHILL (``vehicle.whill``) take positive = right: this
+  module holds the one conversion between the two (:func:`model_to_bus_steering`, :func:`bus_to_model_steering`),
+  which the inference node applies to what it publishes and the data set to what was recorded.
 - Throttle in [0, 1]; there is no brake (throttle 0 stops the WHILL).
 - Wheel angular speeds in rad/s, positive when that wheel drives the vehicle forward.
 
@@ -26,6 +28,22 @@ from enum import Enum
 import numpy as np
 
 from vehicle.whill import WHEEL_RADIUS_M
+
+# The model steers positive = left, the bus and the WHILL positive = right: steering on the bus = this * steering
+# of the model, and back.
+MODEL_TO_BUS_STEERING = -1.0
+BUS_TO_MODEL_STEERING = 1.0 / MODEL_TO_BUS_STEERING
+
+
+def model_to_bus_steering(steering):
+    """The model's steering (+ = left) as the bus and the WHILL take it (+ = right)."""
+    return MODEL_TO_BUS_STEERING * steering
+
+
+def bus_to_model_steering(steering):
+    """A steering of the bus or the WHILL (+ = right; recorded ``control.manual``) in the model's convention
+    (+ = left)."""
+    return BUS_TO_MODEL_STEERING * steering
 
 
 @dataclass(frozen=True)

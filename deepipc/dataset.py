@@ -13,7 +13,7 @@ A sample is what the inference node sees at one camera frame plus its labels:
   (x right, y forward, metres): :func:`waypoint_targets`;
 - ``steering`` (positive = **left**, the convention of :mod:`deepipc.control`) and ``throttle`` in [0, 1]: the
   driver's command at that time. Recordings carry ``control.manual`` in the WHILL convention (positive = right),
-  so the extraction negates it (``STEERING_SIGN``).
+  so the extraction converts it (``deepipc.control.bus_to_model_steering``).
 
 The cache (written by ``nodes.dataset_build`` from MCAP recordings) is one folder per recording holding ``.npy``
 files (memory-mapped when read, so a second epoch decodes nothing): ``rgb`` (N, h, w, 3) uint8 (BGR or RGB as
@@ -39,7 +39,6 @@ from .geometry import CameraIntrinsics, depth_to_point_cloud
 
 HORIZONS_S = (1.0, 2.0, 3.0)
 SAMPLE_HZ = 4.0
-STEERING_SIGN = -1.0  # recorded control.manual steering (+ = right) -> model steering (+ = left)
 CACHE_FORMAT = "deepipc-samples"
 CACHE_VERSION = 1
 ARRAYS = ("rgb", "depth", "labels", "route", "wheels", "waypoints", "steering", "throttle", "stamp_ns", "pose")

@@ -7,7 +7,8 @@ is decimated to 4 Hz with ``--every``-free rule: the first frame at or after eac
 - the newest ``route.local`` and ``whill.state`` received up to the frame's receive time (what the inference node
   would have used) -> route points and wheel speeds;
 - the first ``control.manual`` received at or after the frame (the driver's reaction to that instant; the expert
-  ticks with the camera) -> steering (negated to the model's + = left convention) and throttle;
+  ticks with the camera) -> steering (converted to the model's + = left convention,
+  ``deepipc.control.bus_to_model_steering``) and throttle;
 - ``sim.pose`` (the true pose, 50 Hz) -> waypoint targets at +1/+2/+3 s in the frame's local frame; frames whose
   +3 s lies beyond the recording are dropped.
 
@@ -28,8 +29,8 @@ from typing import Iterable
 
 import numpy as np
 
-from deepipc.dataset import (STEERING_SIGN, DatasetError, CachedRun, waypoint_targets, write_cache, HORIZONS_S,
-                             SAMPLE_HZ)
+from deepipc.control import bus_to_model_steering
+from deepipc.dataset import DatasetError, CachedRun, waypoint_targets, write_cache, HORIZONS_S, SAMPLE_HZ
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS, WHEEL_RADIUS_M
 
@@ -179,7 +180,7 @@ def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sampl
         out["wheels"].append(np.asarray(whill_v[i_w], dtype=np.float32))
         out["waypoints"].append(wp.astype(np.float32))
         st, th = man_v[i_m]
-        out["steering"].append(np.float32(STEERING_SIGN * st))
+        out["steering"].append(np.float32(bus_to_model_steering(st)))
         out["throttle"].append(np.float32(th))
         out["stamp_ns"].append(np.int64(stamp))
         from deepipc.dataset import interpolate_pose

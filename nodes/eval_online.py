@@ -14,10 +14,11 @@ route points, the run's parked vehicles and people near the route, driven path, 
 condition: mean +- std over the runs in a markdown table, JSON and CSV (``OUT/online.*``); ``--json`` prints one
 line with, per condition, ``interventions_mean``, ``intervention_s_mean``, ``completed_fraction``, ``collisions``.
 
-Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the WHILL
-(mock and real) takes positive = right (``vehicle.whill``). The inference node converts
-(``nodes.inference.MODEL_TO_BUS_STEERING``); ``--model-steering-sign`` (default 1: no extra change) is an extra factor
-for experiments with models trained in another convention.
+Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the bus and
+the WHILL (mock and real) take positive = right (``vehicle.whill``). The inference node converts, with the one
+conversion there is (``deepipc.control.model_to_bus_steering``); ``--model-steering-sign`` is an extra factor on the
+model's steering, for experiments with models trained in another convention (default ``EXTRA_STEERING_SIGN``, 1:
+no extra change, the same default as :class:`SteeringSign`'s).
 """
 
 from __future__ import annotations
@@ -37,10 +38,15 @@ from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
 
 
-class SteeringSign:
-    """Wraps a ``deepipc.inference.Predictor``: multiplies every steering of its predictions by ``sign``."""
+# The extra factor on the model's steering by default: none (the inference node converts model -> bus itself).
+EXTRA_STEERING_SIGN = 1.0
 
-    def __init__(self, predictor, sign: float = -1.0):
+
+class SteeringSign:
+    """Wraps a ``deepipc.inference.Predictor``: multiplies every steering of its predictions by ``sign`` (an extra
+    factor before the inference node's own model -> bus conversion; default ``EXTRA_STEERING_SIGN``, no change)."""
+
+    def __init__(self, predictor, sign: float = EXTRA_STEERING_SIGN):
         self.predictor = predictor
         self.sign = float(sign)
 
@@ -188,9 +194,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "m/s)")
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
-    p.add_argument("--model-steering-sign", type=float, default=1.0,
+    p.add_argument("--model-steering-sign", type=float, default=EXTRA_STEERING_SIGN,
                    help="an extra factor on the model's steering before the inference node (which itself converts "
-                        "the model's + = left to the bus's + = right); default 1")
+                        f"the model's + = left to the bus's + = right); default {EXTRA_STEERING_SIGN:g}")
     p.add_argument("--no-plots", action="store_true")
 
 

@@ -2,7 +2,8 @@
 
 Each cycle takes the latest camera frame, local route points and wheel speeds, runs the inference API
 (``deepipc.inference.Predictor``: crop, resize, network, BEV, PID+MLP policy) and publishes the prediction with
-its input stamps and compute time, plus small segmentation and BEV class maps for monitoring. A cycle whose
+its input stamps and compute time, plus small segmentation and BEV class maps for monitoring. Steering goes out
+in the bus's convention (+ = right; the model steers + = left): ``deepipc.control.model_to_bus_steering``. A cycle whose
 inputs are not all fresh and valid is skipped and counted, never acted on; a cycle with no new camera frame is
 skipped too (the plan would repeat the last one). When the camera or the route source changes generation (a
 restart or a swap), the PID histories are reset.
@@ -28,10 +29,6 @@ log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED_CHECKPOINT = REPO / "checkpoints" / "deepipc_lite.pt"
 MONITOR_MAX = (128, 256)  # largest seg/BEV image published for monitoring (rows, cols)
-# Steering sign from the model to the bus: `deepipc` steers positive = left (the paper's code: lateral error =
-# (angle - 90) * 0.075); the bus and the WHILL joystick take positive = right. The data set negates the recorded
-# steering the other way (`deepipc.dataset.STEERING_SIGN`), so the MLP and PID agents agree inside the model.
-MODEL_TO_BUS_STEERING = -1.0
 
 
 def block_max(class_map: np.ndarray, max_hw: tuple[int, int] = MONITOR_MAX) -> np.ndarray:
@@ -86,6 +83,7 @@ class InferenceCore(Core):
         self.next_due_ns = self.next_due_ns + period if (
             self.next_due_ns is not None and now_ns - self.next_due_ns < period) else now_ns + period
         self.last_camera_seq = (cam.gen, cam.seq)
+        from deepipc.control import model_to_bus_steering as to_bus
         from deepipc.geometry import CameraIntrinsics
         from deepipc.observation import Observation
 
@@ -111,9 +109,9 @@ class InferenceCore(Core):
         self.note = f"{self.model_name}: {compute_ms:.0f} ms" + (" (UNTRAINED model)" if pred.untrained else "")
         return [Out("plan.prediction", {
             "waypoints": np.asarray(pred.waypoints, dtype=np.float64).tolist(),
-            "mlp_steering": MODEL_TO_BUS_STEERING * float(pred.mlp_steering), "mlp_throttle": float(pred.mlp_throttle),
-            "pid_steering": MODEL_TO_BUS_STEERING * float(pred.pid_steering), "pid_throttle": float(pred.pid_throttle),
-            "steering": MODEL_TO_BUS_STEERING * float(pred.steering), "throttle": float(pred.throttle),
+            "mlp_steering": to_bus(float(pred.mlp_steering)), "mlp_throttle": float(pred.mlp_throttle),
+            "pid_steering": to_bus(float(pred.pid_steering)), "pid_throttle": float(pred.pid_throttle),
+            "steering": to_bus(float(pred.steering)), "throttle": float(pred.throttle),
             "camera_stamp_ns": cam.stamp_ns, "route_stamp_ns": route.stamp_ns, "whill_stamp_ns": whill.stamp_ns,
             "compute_ms": compute_ms, "model": self.model_name,
         }, arrays, valid=True)]
