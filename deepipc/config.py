@@ -36,6 +36,12 @@ from .classes import NUM_CLASSES
 #       applied without the /255. Kept for fidelity with models trained that way; do not mix the two.
 RGB_NORMALIZATIONS = ("imagenet_rgb", "deepipc_code_bgr255")
 
+# The camera frame the paper's preprocessing is defined on (a ZED at HD720) and the centre region of it that every
+# preset resizes (nearest) to its input: DeepIPCConfig.crop_height/crop_width. What the model sees of a frame is
+# this crop; the collection's stored grid, the data set's extraction and the monitor's camera panel cut the same.
+FRAME_HW = (720, 1280)
+CROP_HW = (512, 1024)
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB order
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -86,8 +92,8 @@ class DeepIPCConfig:
     input_height: int = 256
     input_width: int = 512
     # The centre region of the camera frame that is resized (nearest) to the input size.
-    crop_height: int = 512
-    crop_width: int = 1024
+    crop_height: int = CROP_HW[0]
+    crop_width: int = CROP_HW[1]
     num_classes: int = NUM_CLASSES
     rgb_encoder: EfficientNetSpec = EFFICIENTNET_B3
     bev_encoder: EfficientNetSpec = EFFICIENTNET_B1

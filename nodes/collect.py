@@ -38,12 +38,12 @@ from pathlib import Path
 
 import numpy as np
 
+from deepipc.config import CROP_HW  # the model's centre crop of the 720x1280 frame (all presets)
 from nodes.core import Core, Inputs, Out
 from units import NS
 
 log = logging.getLogger(__name__)
 CONDITIONS = ("noon", "evening")
-CROP_HW = (512, 1024)  # the model's centre crop of the 720x1280 frame (all presets)
 METADATA_NAME = "deepipc.collect"
 
 

@@ -29,13 +29,13 @@ from typing import Iterable
 
 import numpy as np
 
+from deepipc.config import CROP_HW
 from deepipc.control import bus_to_model_steering
 from deepipc.dataset import DatasetError, CachedRun, waypoint_targets, write_cache, HORIZONS_S, SAMPLE_HZ
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS, WHEEL_RADIUS_M
 
 NEEDED = ("camera.rgbd", "sim.labels", "route.local", "whill.state", "control.manual", "sim.pose")
-CROP_HW = (512, 1024)
 EXTRACT_VERSION = 3  # part of the cache folder name: a new extraction rule re-extracts
 
 

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from deepipc.classes import PALETTE_RGB
+from deepipc.config import CROP_HW, FRAME_HW
 from nodes.core import Core, Inputs, Out
 from nodes.files import write_json_atomic
 from units import NS
@@ -53,8 +54,9 @@ def compose_frame(rgb_bgr: np.ndarray | None, seg: np.ndarray | None, bev: np.nd
     panels = []
     if rgb_bgr is not None:
         h, w = rgb_bgr.shape[:2]
-        # The model sees the centre 512x1024 of a 720x1280 frame; show the same crop.
-        y0, x0 = max(0, (h - h * 512 // 720) // 2), max(0, (w - w * 1024 // 1280) // 2)
+        # The model sees the centre 512x1024 of a 720x1280 frame (deepipc.config); show the same crop.
+        y0 = max(0, (h - h * CROP_HW[0] // FRAME_HW[0]) // 2)
+        x0 = max(0, (w - w * CROP_HW[1] // FRAME_HW[1]) // 2)
         crop = rgb_bgr[y0:h - y0, x0:w - x0]
         panels.append(_fit(crop, PANEL_H, cv2.INTER_AREA))
     if seg is not None:
