@@ -325,7 +325,8 @@ def table(kills: list[Kill], order: tuple[str, ...]) -> tuple[str, dict]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--processes", default=",".join(PROCESSES), help="comma-separated, killed in this order")
-    ap.add_argument("--kills", type=int, default=1, help="kills per process (rounds over the list; default 1)")
+    ap.add_argument("--kills", type=int, default=1,
+                    help="kills per process: rounds over the list, each round a new launch (default 1)")
     ap.add_argument("--route", default=None, help="route to drive (default: the process list's)")
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for driving after a kill")
     ap.add_argument("--settle", type=float, default=1.5, help="seconds of driving that count as driving again")
@@ -340,28 +341,33 @@ def main() -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)
-    drill = KillDrill(run_dir, route=args.route, extra_args=extra, settle_s=args.settle)
     kills: list[Kill] = []
-    try:
-        drill.connect()
-        print(f"pipeline on port {drill.port}, logs in {run_dir}; waiting for DeepIPC to drive", flush=True)
-        if drill.wait_driving(300) is None:
-            print("the vehicle did not start driving within 300 s", file=sys.stderr)
-            return 1
-        for _ in range(args.kills):
+    # One launch per round: a route is driven in ~90 s, and a drive that reached its goal (or a second round's
+    # kill of a process whose standby is still loading) would measure something else than one death.
+    for r in range(args.kills):
+        drill = KillDrill(run_dir / f"round-{r + 1}", route=args.route, extra_args=extra, settle_s=args.settle)
+        try:
+            drill.connect()
+            print(f"round {r + 1}: pipeline on port {drill.port}, logs in {drill.root}; waiting for DeepIPC to "
+                  f"drive", flush=True)
+            if drill.wait_driving(300) is None:
+                print("the vehicle did not start driving within 300 s", file=sys.stderr)
+                return 1
             for name in order:
                 if drill.wait_driving(args.timeout) is None:
                     print(f"not driving before killing {name}; skipped", flush=True)
                     continue
                 k = drill.kill(name, args.timeout)
                 kills.append(k)
-                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  Hz before/"
-                      f"after: " + ", ".join(f"{n} {v:g}/{k.rates_after[n]:g}" for n, v in k.rates_before.items())
+                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  Hz "
+                      f"before/after: " + ", ".join(f"{n} {v:g}/{k.rates_after[n]:g}"
+                                                    for n, v in k.rates_before.items())
                       + (f"  ({k.note})" if k.note else ""), flush=True)
-    except KeyboardInterrupt:
-        print("interrupted", flush=True)
-    finally:
-        drill.close()
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+            break
+        finally:
+            drill.close()
     text, res = table(kills, order)
     print(text)
     if args.json:

@@ -14,12 +14,24 @@ Published:
   (``collision``: the move into it was blocked, it stands still against it) and whether any part of it stands off
   the drivable ground (``off_road``: road and sidewalk are drivable).
 
+The world does not jump when this process restarts: run by a launcher (``DEEPIPC_RUN_DIR`` set), it writes the
+plant's pose to ``whill_plant.json`` in the run folder at 10 Hz, and a new life (a restart, a promoted standby)
+that finds one written within ``RESUME_MAX_AGE_S`` for the same world and route starts from there, standing
+still (the real WHILL stops 200 ms after its last command, so a vehicle whose driver restarted stands), instead
+of at the route's start. Anything else (no file, a stale or unreadable one, another place) starts at the start,
+and the log says why.
+
 Run it as a process with ``python -m drivers_mock.whill`` (options: ``--help``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -35,6 +47,10 @@ ENCODER_UNIT_MPS = 0.004 / 3.6  # WHILL dataset 1 reports motor speed in 0.004 k
 STATE_PERIOD_NS = 50_000_000  # whill.state at 20 Hz
 POSE_PERIOD_NS = 20_000_000  # sim.pose at 50 Hz
 MAX_STEP_S = 0.05  # a late tick integrates at most this much (a stalled process does not jump)
+PLANT_FILE = "whill_plant.json"  # in the launcher's run folder: where the plant is, for the next life
+PERSIST_PERIOD_NS = 100_000_000  # written at 10 Hz: a restart resumes within 0.13 m at 1.25 m/s
+RESUME_MAX_AGE_S = 5.0  # an older plant file is another run's (or this one's long ago): start at the start
+log = logging.getLogger(__name__)
 
 
 class MockWhill(Core):
@@ -61,6 +77,12 @@ class MockWhill(Core):
         self.collision = False
         self.off_road = False
         self.applied = (0.0, 0.0, "none")
+        # Restart persistence (set by ``build`` under a launcher): where the plant was, to start from, and where
+        # to write it. Applied at the first step, not at build: a standby is built long before it runs.
+        self.place_id: dict = {}
+        self.load_plant: Callable[[], dict | None] | None = None
+        self.persist: Callable[[dict], None] | None = None
+        self.next_persist_ns = 0
 
     # -- for a safety driver or an evaluation: put the vehicle somewhere and stop it -------------------------------
     def reset(self, x: float, y: float, yaw: float) -> None:
@@ -72,8 +94,31 @@ class MockWhill(Core):
         A command is live for ``hold_s`` after it arrived, if it was valid (``vehicle.whill.live_command``)."""
         return live_command(inp.latest, inp.status, self.hold_s)
 
+    def resume(self, plant: dict | None, wall_ns: int) -> str:
+        """Starts from a pose an earlier life wrote, if it is recent and of the same place; says what it did."""
+        if plant is None:
+            return "no earlier plant state: starting at the start"
+        age = (wall_ns - int(plant["wall_ns"])) / 1e9
+        if not 0 <= age <= RESUME_MAX_AGE_S:
+            return f"the earlier plant state is {age:.1f} s old: starting at the start"
+        if plant.get("place") != self.place_id:
+            return "the earlier plant state is of another world or route: starting at the start"
+        x, y, yaw = (float(plant[k]) for k in ("x_m", "y_m", "yaw_rad"))
+        if not all(np.isfinite((x, y, yaw))):
+            return "the earlier plant state is not finite: starting at the start"
+        self.reset(x, y, yaw)
+        self.battery = float(plant.get("battery_pct", self.battery))
+        return f"resumed the plant of {age:.2f} s ago at ({x:.2f}, {y:.2f}), standing"
+
+    def plant_state(self, wall_ns: int) -> dict:
+        d = self.drive
+        return {"wall_ns": int(wall_ns), "place": self.place_id, "x_m": d.x, "y_m": d.y, "yaw_rad": d.yaw,
+                "battery_pct": self.battery}
+
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         if self.t0_ns is None:
+            if self.load_plant is not None:
+                log.info("mock_whill: %s", self.resume(self.load_plant(), inp.wall_ns))
             self.t0_ns = now_ns
             self.next_state_ns = self.next_pose_ns = now_ns
             self.collision = self.scene is not None and self.scene.collides(self.drive.x, self.drive.y,
@@ -96,6 +141,9 @@ class MockWhill(Core):
         if now_ns >= self.next_state_ns:
             self.next_state_ns = _next_due(self.next_state_ns, now_ns, STATE_PERIOD_NS)
             out.append(self._state_msg())
+        if self.persist is not None and now_ns >= self.next_persist_ns:
+            self.next_persist_ns = now_ns + PERSIST_PERIOD_NS
+            self.persist(self.plant_state(inp.wall_ns))
         self.note = (f"{source}: steer {steering:+.2f} throttle {throttle:.2f}; v {self.drive.v:.2f} m/s"
                      + ("; COLLISION" if self.collision else "") + ("; off road" if self.off_road else ""))
         return out
@@ -177,7 +225,29 @@ def build(args: argparse.Namespace) -> MockWhill:
                      hold_s=args.command_hold_s, seed=args.run_seed)
     if args.no_collisions:
         core.scene = _OffRoadOnly(place.scene)
+    run_dir = os.environ.get("DEEPIPC_RUN_DIR")
+    if run_dir:  # a launcher's run folder is one run: the plant an earlier life left there is ours to resume
+        from nodes.files import write_json_atomic
+
+        path = Path(run_dir) / PLANT_FILE
+        core.place_id = {"world": args.world or None, "world_seed": args.world_seed, "route": args.route,
+                         "run_seed": args.run_seed, "start": [round(float(v), 6) for v in place.start_pose]}
+        core.load_plant = lambda: _read_plant(path)
+        core.persist = lambda st: write_json_atomic(path, st)
     return core
+
+
+def _read_plant(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        plant = json.loads(path.read_text())
+        if not isinstance(plant, dict) or not isinstance(plant.get("wall_ns"), int):
+            raise ValueError("not a plant state")
+        return plant
+    except (OSError, ValueError) as e:
+        log.warning("mock_whill: not resuming from %s: %s", path, e)
+        return None
 
 
 class _OffRoadOnly:

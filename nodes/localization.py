@@ -9,13 +9,21 @@ degraded one.
 
 Routes come from a JSON file (``--route-file``: ``{"name": ..., "points": [[lat, lon], ...]}``) on a vehicle,
 or from the simulated world (``--sim-route NAME --world-seed N``).
+
+A restart does not send the vehicle back to the route's first point: run by a launcher (``DEEPIPC_RUN_DIR`` set),
+the node keeps how far along the route it is (``route_progress.json`` in the run folder, written when a point is
+dropped), and a new life (a restart, a promoted standby) resumes from there for the same route. Without it, a
+restarted node gave the first route point again, behind a vehicle 40 m along, and the model turned back toward it
+(measured: the safety driver took over 3 s after the node's kill -9).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +32,9 @@ from deepipc.geodesy import latlon_to_offset_m, route_points_to_local
 from deepipc.route import PAPER_REACH_RADIUS_M, RouteProgress
 from nodes.core import Core, Inputs, Out
 
+PROGRESS_FILE = "route_progress.json"
+
+log = logging.getLogger(__name__)
 RTK_RANK = {"none": 0, "float": 1, "fixed": 2}
 
 
@@ -75,9 +86,30 @@ class LocalizationCore(Core):
         self.min_fix = min_fix
         self.mounting_bias_rad = mounting_bias_rad
         self.last: tuple[list, list] = ([0.0, 0.0], [0.0, 0.0])
+        # Restart persistence (set by ``build`` under a launcher), applied at the first step: a standby is built
+        # long before it runs.
+        self.load_progress = None  # () -> dict | None
+        self.persist = None  # (dict) -> None
+        self._resumed = False
+        self._saved_index: int | None = None
+
+    def resume(self, saved: dict | None) -> str:
+        """Continues from the route point an earlier life had reached, if it was on this route."""
+        if saved is None:
+            return "no earlier route progress: from the route's first point"
+        if saved.get("route") != self.route.name or saved.get("count") != len(self.route.points):
+            return "the earlier route progress is of another route: from the route's first point"
+        i = saved.get("index")
+        if type(i) is not int or not 0 <= i <= len(self.route.points):
+            return f"the earlier route progress has no usable index ({i!r}): from the route's first point"
+        self.progress.index = i
+        return f"resumed the route at point {i}/{len(self.route.points)}"
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         fix, heading = inp.latest.get("gnss"), inp.latest.get("heading")
+        if not self._resumed and self.load_progress is not None:
+            self._resumed = True
+            log.info("localization: %s", self.resume(self.load_progress()))
         if fix is None:
             return []
         problems = inp.failures("gnss", "heading")
@@ -88,6 +120,10 @@ class LocalizationCore(Core):
         if usable:
             lat, lon = fix["lat_deg"], fix["lon_deg"]
             pair = self.progress.update(lat, lon)
+            if self.persist is not None and self.progress.index != self._saved_index:
+                self._saved_index = self.progress.index
+                self.persist({"route": self.route.name, "count": len(self.route.points),
+                              "index": self.progress.index})
             i = min(self.progress.index, len(self.route.points) - 1)
             dist_to_go = self.progress.distance_to(i, lat, lon) + float(self.route.remaining[i])
             if self.progress.reached_goal:
@@ -136,8 +172,27 @@ def load_route(args: argparse.Namespace) -> Route:
 
 
 def build(args: argparse.Namespace) -> LocalizationCore:
-    return LocalizationCore(load_route(args), reach_radius_m=args.reach_radius, min_fix=args.min_fix,
+    core = LocalizationCore(load_route(args), reach_radius_m=args.reach_radius, min_fix=args.min_fix,
                             mounting_bias_rad=math.radians(args.mounting_bias_deg))
+    run_dir = os.environ.get("DEEPIPC_RUN_DIR")
+    if run_dir:  # a launcher's run folder is one run: the progress an earlier life left there is ours to resume
+        from nodes.files import write_json_atomic
+
+        path = Path(run_dir) / PROGRESS_FILE
+        core.load_progress = lambda: _read_progress(path)
+        core.persist = lambda st: write_json_atomic(path, st)
+    return core
+
+
+def _read_progress(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+        return saved if isinstance(saved, dict) else None
+    except (OSError, ValueError) as e:
+        log.warning("localization: not resuming from %s: %s", path, e)
+        return None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -111,3 +111,37 @@ def test_route_file_errors(tmp_path):
         Route.from_file(p)
     p.write_text(json.dumps({"name": "ok", "points": [ll(0, 0), ll(0, 12)]}))
     assert Route.from_file(p).length_m == pytest.approx(12, abs=0.01)
+
+
+def test_a_restarted_node_resumes_the_route_where_the_last_one_was(tmp_path, monkeypatch):
+    """Under a launcher the progress survives a restart: a new life does not give the first point again."""
+    import argparse
+
+    from nodes import localization as L
+
+    monkeypatch.setenv("DEEPIPC_RUN_DIR", str(tmp_path))
+    route_file = tmp_path / "line.json"
+    route_file.write_text(json.dumps({"name": "line", "points": ROUTE.points.tolist()}))
+
+    def built():
+        p = argparse.ArgumentParser()
+        L.add_args(p)
+        return L.build(p.parse_args(["--route-file", str(route_file)]))
+
+    r = CoreRunner(built(), start_ns=0)
+    feed(r, S, 0, -3.9, 0.0)
+    assert feed(r, 2 * S, 0, 8.5, 0.0)["index"] == 2
+    assert json.loads((tmp_path / L.PROGRESS_FILE).read_text())["index"] == 2
+
+    again = built()  # built as a standby is, long before it runs: nothing applied yet
+    assert again.progress.index == 0
+    m = feed(CoreRunner(again, start_ns=0), 3 * S, 0, 10, 0.0)
+    assert m["index"] == 2  # not point 0, 10 m behind
+    np.testing.assert_allclose(m["rp1"], [0, 14], atol=0.05)
+
+    other = tmp_path / "other.json"  # another route: its own first point
+    other.write_text(json.dumps({"name": "other", "points": ROUTE.points.tolist()}))
+    p = argparse.ArgumentParser()
+    L.add_args(p)
+    fresh = L.build(p.parse_args(["--route-file", str(other)]))
+    assert feed(CoreRunner(fresh, start_ns=0), 3 * S, 0, -10, 0.0)["index"] == 0

@@ -39,9 +39,10 @@ class Joystick(Core):
         return [Out(self.key, {"steering": float(c[0]), "throttle": float(c[1]), "plan_seq": -1})]
 
 
-def drive(whill: MockWhill, seconds: float, cmd=None, manual=None):
-    """Runs the WHILL with the given joysticks; returns {key: [(t_s, fields)]}."""
-    ls = Lockstep()
+def drive(whill: MockWhill, seconds: float, cmd=None, manual=None, start_s: float = 0.0):
+    """Runs the WHILL with the given joysticks (from ``start_s`` on the simulated clock); returns
+    {key: [(t_s, fields)]}."""
+    ls = Lockstep(int(start_s * NS))
     seen: dict[str, list] = {}
     ls.tap(lambda m, t: seen.setdefault(m.name, []).append((t / NS, decoded(m).fields)))
     ls.add(whill)
@@ -289,3 +290,54 @@ def test_the_reference_pid_drives_the_plant_along_a_route():
     assert not any(p["off_road"] or p["collision"] for p in poses)
     v = np.array([p["v_mps"] for p in poses])
     assert np.median(v[len(v) // 5: -len(v) // 5]) == pytest.approx(paper, abs=0.02)
+
+
+# -- a restart does not move the world -------------------------------------------------------------------------------
+
+
+def _built(run_dir, monkeypatch, *argv):
+    import argparse
+
+    from drivers_mock import whill as W
+
+    monkeypatch.setenv("DEEPIPC_RUN_DIR", str(run_dir))
+    p = argparse.ArgumentParser()
+    W.add_args(p)
+    return W.build(p.parse_args(["--route", "test_01", *argv]))
+
+
+def test_a_restarted_plant_resumes_where_the_last_one_was_standing(tmp_path, monkeypatch):
+    from drivers_mock.whill import PLANT_FILE
+
+    first = _built(tmp_path, monkeypatch)
+    start = (first.drive.x, first.drive.y)
+    drive(first, 4.0, cmd=lambda t: (0.0, 0.6))
+    moved = (first.drive.x, first.drive.y)
+    assert math.dist(start, moved) > 1.5 and (tmp_path / PLANT_FILE).is_file()
+
+    second = _built(tmp_path, monkeypatch)  # the next life, built like a standby: nothing applied until it runs
+    assert (second.drive.x, second.drive.y) == pytest.approx(start)
+    seen = drive(second, 0.2, start_s=4.5)  # half a second after the last life's last step
+    x0, y0 = seen["sim.pose"][0][1]["x_m"], seen["sim.pose"][0][1]["y_m"]
+    assert math.dist((x0, y0), moved) < 0.15  # written at 10 Hz: within one period's travel
+    assert seen["sim.pose"][0][1]["v_mps"] == 0.0  # standing: the WHILL stopped when its driver died
+
+    third = _built(tmp_path, monkeypatch, "--run-seed", "1")  # another run of the route: its own start
+    drive(third, 0.2, start_s=5.0)
+    assert (third.drive.x, third.drive.y) == pytest.approx(start)
+
+
+@pytest.mark.parametrize("content, why", [
+    ("{not json", "starting at the start"),
+    ('{"wall_ns": 1, "x_m": 0, "y_m": 0, "yaw_rad": 0}', "s old: starting at the start"),
+])
+def test_an_unusable_plant_file_starts_at_the_start_and_says_why(tmp_path, monkeypatch, caplog, content, why):
+    from drivers_mock.whill import PLANT_FILE
+
+    (tmp_path / PLANT_FILE).write_text(content)
+    w = _built(tmp_path, monkeypatch)
+    start = (w.drive.x, w.drive.y)
+    with caplog.at_level("INFO"):
+        drive(w, 0.1)
+    assert (w.drive.x, w.drive.y) == pytest.approx(start, abs=1e-6)
+    assert why in caplog.text
