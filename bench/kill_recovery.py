@@ -238,9 +238,19 @@ class KillDrill:
         """For a process with a warm standby, waits until its standby is ready (a single death in a steady state,
         not a second one while the last promotion's replacement still loads); returns the seconds waited."""
         t0 = time.monotonic()
-        while self._supervisor_log().standby_ready.get(name) is False and time.monotonic() - t0 < timeout_s:
+        if name not in self.standby_names():
+            return 0.0
+        while self._supervisor_log().standby_ready.get(name) is not True and time.monotonic() - t0 < timeout_s:
             time.sleep(0.05)
         return time.monotonic() - t0
+
+    def standby_names(self) -> set[str]:
+        """The processes the launcher keeps a warm standby of (its processes.json)."""
+        lists = sorted(self.root.glob("*/processes.json"))
+        try:
+            return {p["name"] for p in json.loads(lists[-1].read_text()) if p.get("standby")} if lists else set()
+        except (json.JSONDecodeError, KeyError, TypeError):
+            return set()  # being written
 
     def kill(self, name: str, timeout_s: float = 30.0) -> Kill:
         """SIGKILL ``name`` while driving (once its standby, if it has one, is ready); waits until it drives

@@ -311,7 +311,7 @@ class Supervisor:
                      "promoted one its priority back (run it as root or grant it the capability)")
         (self.run_dir / "processes.json").write_text(json.dumps(
             [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
-              "restart": s.restart} for s in specs], indent=1))
+              "restart": s.restart, "standby": s.standby} for s in specs], indent=1))
 
     def log(self, msg: str) -> None:
         line = f"{time.strftime('%H:%M:%S')} supervisor {msg}"

@@ -68,6 +68,8 @@ def test_kill_9_then_driving_again_within_3_s(drill, name):
     k = drill.kill(name, timeout_s=20)
     assert k.restart_pid is not None and k.restart_pid != k.pid, f"{name} was not restarted: {k}"
     assert k.driving_s is not None, f"{name}: not driving 20 s after kill -9; logs in {drill.root}"
+    if name in STANDBY:  # the drill killed it once its standby was ready: the standby took over, not a cold start
+        assert k.standby, f"{name} restarted cold, not from its standby; logs in {drill.root}"
     if name not in ("monitor", "safety", *STANDBY):  # the vehicle needs every other one: it must have stopped
         assert k.stop_s is not None and k.stop_s < k.driving_s, k
     assert k.driving_s < RECOVERY_LIMIT_S, f"{name}: driving again {k.driving_s:.2f} s after kill -9; " \
