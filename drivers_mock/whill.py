@@ -27,10 +27,7 @@ Run it as a process with ``python -m drivers_mock.whill`` (options: ``--help``).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -40,6 +37,7 @@ from drivers_mock.geo import wrap_pi
 from drivers_mock.kinematics import DiffDrive
 from drivers_mock.scene import WHILL_FOOTPRINT, Footprint, Scene
 from nodes.core import Core, Inputs, Out
+from nodes.files import RunState
 from vehicle.whill import (COMMAND_HOLD_S, SPEED_SETTING_MPS, V_MAX_MPS, DriveLimits, command_to_wheels,
                            live_command)
 
@@ -98,16 +96,21 @@ class MockWhill(Core):
         """Starts from a pose an earlier life wrote, if it is recent and of the same place; says what it did."""
         if plant is None:
             return "no earlier plant state: starting at the start"
-        age = (wall_ns - int(plant["wall_ns"])) / 1e9
+        if type(plant.get("wall_ns")) is not int:
+            return "the earlier plant state has no wall_ns: starting at the start"
+        age = (wall_ns - plant["wall_ns"]) / 1e9
         if not 0 <= age <= RESUME_MAX_AGE_S:
             return f"the earlier plant state is {age:.1f} s old: starting at the start"
         if plant.get("place") != self.place_id:
             return "the earlier plant state is of another world or route: starting at the start"
-        x, y, yaw = (float(plant[k]) for k in ("x_m", "y_m", "yaw_rad"))
-        if not all(np.isfinite((x, y, yaw))):
+        try:
+            x, y, yaw, battery = (float(plant[k]) for k in ("x_m", "y_m", "yaw_rad", "battery_pct"))
+        except (KeyError, TypeError, ValueError) as e:  # a file of this place, but not whole: nothing to trust
+            return f"the earlier plant state is incomplete ({type(e).__name__}: {e}): starting at the start"
+        if not all(np.isfinite((x, y, yaw, battery))):
             return "the earlier plant state is not finite: starting at the start"
         self.reset(x, y, yaw)
-        self.battery = float(plant.get("battery_pct", self.battery))
+        self.battery = battery
         return f"resumed the plant of {age:.2f} s ago at ({x:.2f}, {y:.2f}), standing"
 
     def plant_state(self, wall_ns: int) -> dict:
@@ -225,29 +228,12 @@ def build(args: argparse.Namespace) -> MockWhill:
                      hold_s=args.command_hold_s, seed=args.run_seed)
     if args.no_collisions:
         core.scene = _OffRoadOnly(place.scene)
-    run_dir = os.environ.get("DEEPIPC_RUN_DIR")
-    if run_dir:  # a launcher's run folder is one run: the plant an earlier life left there is ours to resume
-        from nodes.files import write_json_atomic
-
-        path = Path(run_dir) / PLANT_FILE
+    state = RunState.of_run(PLANT_FILE, log)
+    if state is not None:
         core.place_id = {"world": args.world or None, "world_seed": args.world_seed, "route": args.route,
                          "run_seed": args.run_seed, "start": [round(float(v), 6) for v in place.start_pose]}
-        core.load_plant = lambda: _read_plant(path)
-        core.persist = lambda st: write_json_atomic(path, st)
+        core.load_plant, core.persist = state.load, state.save
     return core
-
-
-def _read_plant(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    try:
-        plant = json.loads(path.read_text())
-        if not isinstance(plant, dict) or not isinstance(plant.get("wall_ns"), int):
-            raise ValueError("not a plant state")
-        return plant
-    except (OSError, ValueError) as e:
-        log.warning("mock_whill: not resuming from %s: %s", path, e)
-        return None
 
 
 class _OffRoadOnly:

@@ -20,7 +20,7 @@ from nodes.bus import ENDPOINT_ENV, BusError, init_logging, open_session
 from nodes import messages as M
 from nodes.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
-from nodes.files import write_json_atomic
+from nodes.files import RUN_DIR_ENV, write_json_atomic
 from nodes.security import DEFAULT_PROCESSES, LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         n += 1
     # Torch's spinning OpenMP threads collapse under contention on a small CPU (measured: lite inference 57 ms ->
     # 2 s with another busy process); passive waiting costs little when idle. A user's own setting wins.
-    env = {ENDPOINT_ENV: endpoint, "DEEPIPC_RUN_DIR": str(run_dir)}
+    env = {ENDPOINT_ENV: endpoint, RUN_DIR_ENV: str(run_dir)}
     env.setdefault("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
     sup = Supervisor(specs, run_dir, env=env)
 

@@ -23,7 +23,6 @@ import argparse
 import json
 import logging
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ import numpy as np
 from deepipc.geodesy import latlon_to_offset_m, route_points_to_local
 from deepipc.route import PAPER_REACH_RADIUS_M, RouteProgress
 from nodes.core import Core, Inputs, Out
+from nodes.files import RunState
 
 PROGRESS_FILE = "route_progress.json"
 
@@ -174,25 +174,10 @@ def load_route(args: argparse.Namespace) -> Route:
 def build(args: argparse.Namespace) -> LocalizationCore:
     core = LocalizationCore(load_route(args), reach_radius_m=args.reach_radius, min_fix=args.min_fix,
                             mounting_bias_rad=math.radians(args.mounting_bias_deg))
-    run_dir = os.environ.get("DEEPIPC_RUN_DIR")
-    if run_dir:  # a launcher's run folder is one run: the progress an earlier life left there is ours to resume
-        from nodes.files import write_json_atomic
-
-        path = Path(run_dir) / PROGRESS_FILE
-        core.load_progress = lambda: _read_progress(path)
-        core.persist = lambda st: write_json_atomic(path, st)
+    state = RunState.of_run(PROGRESS_FILE, log)
+    if state is not None:
+        core.load_progress, core.persist = state.load, state.save
     return core
-
-
-def _read_progress(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    try:
-        saved = json.loads(path.read_text())
-        return saved if isinstance(saved, dict) else None
-    except (OSError, ValueError) as e:
-        log.warning("localization: not resuming from %s: %s", path, e)
-        return None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,7 @@ import numpy as np
 from deepipc.classes import PALETTE_RGB
 from deepipc.config import CROP_HW, FRAME_HW
 from nodes.core import Core, Inputs, Out
-from nodes.files import write_json_atomic
+from nodes.files import RUN_DIR_ENV, write_json_atomic
 from units import NS
 
 STATE_FILE = "monitor-state.json"
@@ -300,7 +300,7 @@ def load_state(core: DriveMonitorCore, out_dir: Path) -> bool:
 
 def add_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("monitor")
-    g.add_argument("--out-dir", default=os.environ.get("DEEPIPC_RUN_DIR", "."),
+    g.add_argument("--out-dir", default=os.environ.get(RUN_DIR_ENV, "."),
                    help="where summary.json, strip.png and drive.mp4 go (default: the launcher's run folder)")
     g.add_argument("--driver", default="deepipc", help="who drives, for the summary")
     g.add_argument("--condition", default="")
@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         sink = None if args.no_video else VideoSink(out / "drive.mp4")
         core.writer = sink
-        if os.environ.get("DEEPIPC_RUN_DIR"):  # a launcher's run folder is one run: its state is ours to resume
+        if os.environ.get(RUN_DIR_ENV):  # a launcher's run folder is one run: its state is ours to resume
             load_state(core, out)
             core.persist = lambda st: write_json_atomic(out / STATE_FILE, st)
         core.close = lambda: finish(core, out, sink)  # the shell calls close() when the node stops

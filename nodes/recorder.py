@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from nodes import keys as K
+from nodes.files import RUN_DIR_ENV
 from nodes.mcap_io import McapWriter, RecordingWriter, peek_header
 from units import NS
 
@@ -358,7 +359,7 @@ def _read_text(path: Path, limit: int = 256 * 1024) -> str:
 
 
 def run_metadata(args: argparse.Namespace, keys: list[str]) -> dict[str, Any]:
-    run_dir = args.run_dir or os.environ.get("DEEPIPC_RUN_DIR")
+    run_dir = args.run_dir or os.environ.get(RUN_DIR_ENV)
     processes: Any = None
     configs: dict[str, str] = {}
     if run_dir:
@@ -482,7 +483,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def output_path(arg: str | None) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if arg is None:
-        base = Path(os.environ.get("DEEPIPC_RUN_DIR") or "runs")
+        base = Path(os.environ.get(RUN_DIR_ENV) or "runs")
         return base / f"record-{stamp}.mcap"
     p = Path(arg)
     if arg.endswith(os.sep) or p.is_dir():

@@ -341,3 +341,15 @@ def test_an_unusable_plant_file_starts_at_the_start_and_says_why(tmp_path, monke
         drive(w, 0.1)
     assert (w.drive.x, w.drive.y) == pytest.approx(start, abs=1e-6)
     assert why in caplog.text
+
+
+def test_a_fresh_plant_file_of_this_place_but_not_whole_is_not_trusted(tmp_path, monkeypatch):
+    w = _built(tmp_path, monkeypatch)
+    start = (w.drive.x, w.drive.y)
+    now = 10 * NS
+    for broken in ({"wall_ns": now, "place": w.place_id, "x_m": 1.0},  # truncated by hand: no y, yaw, battery
+                   {"wall_ns": now, "place": w.place_id, "x_m": "a", "y_m": 0, "yaw_rad": 0, "battery_pct": 90},
+                   {"wall_ns": "soon", "place": w.place_id}):
+        why = w.resume(broken, now)
+        assert why.endswith("starting at the start"), why
+        assert (w.drive.x, w.drive.y) == pytest.approx(start)
