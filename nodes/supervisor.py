@@ -70,6 +70,10 @@ class ProcessSpec:
     # owns its port.
     standby: bool = False
 
+    def restarts_after(self, rc: int | None) -> bool:
+        """Whether its restart policy restarts it after an exit with ``rc``."""
+        return not (self.restart == "never" or (self.restart == "on-failure" and rc == 0))
+
 
 def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str, ...] = ()) -> list[str]:
     """``{var}`` replaced in every argument; an unknown variable is an error unless it is in ``keep``."""
@@ -468,7 +472,7 @@ class Supervisor:
     def _schedule_restart(self, p: Proc) -> None:
         s = p.spec
         rc = p.last_rc
-        if s.restart == "never" or (s.restart == "on-failure" and rc == 0):
+        if not s.restarts_after(rc):
             p.gave_up = True
             self.log(f"{s.name}: exited with {rc}; not restarting (policy {s.restart})")
             return
@@ -482,7 +486,7 @@ class Supervisor:
         """After an exit (or a failed exec): restart per policy, unless it keeps failing to start."""
         s = p.spec
         p.last_rc = rc
-        will_restart = not (s.restart == "never" or (s.restart == "on-failure" and rc == 0))
+        will_restart = s.restarts_after(rc)
         n = self.start_failures.exited(s.name, came_up)
         if will_restart and n and self.start_failures.exhausted(s.name):
             reason = self.start_failures.reason(s.name, n, p.last_error_line())
@@ -565,8 +569,7 @@ class Supervisor:
                          + (f"; last output: {tail}" if tail else ""))
                 # One that was up and would be restarted hands over to its warm standby; one that died before its
                 # READY line gets the cold restart that counts it as a start failure.
-                will_restart = not (p.spec.restart == "never" or (p.spec.restart == "on-failure" and p.last_rc == 0))
-                if not (came_up and will_restart and self._promote(p)):
+                if not (came_up and p.spec.restarts_after(p.last_rc) and self._promote(p)):
                     self._exited(p, p.last_rc, came_up)
             elif p.popen is None and p.next_start is not None and now >= p.next_start and not p.gave_up:
                 p.restarts += 1
@@ -673,26 +676,31 @@ class Supervisor:
         p.retiring_since = time.monotonic()
         if p.popen is not None and p.popen.poll() is None:
             _signal_group(p.popen, signal.SIGTERM)
-        self._drop_standby(p)
+        self._drop_standbys([p])
         self.log(f"{name}: stopping for good (requested)")
 
-    def _drop_standby(self, p: Proc) -> None:
-        """Ends ``p``'s standby (it exits 0 on end of file without having run) and schedules no other."""
-        p.standby_next = None
-        sb, p.standby = p.standby, None
-        if sb is not None and sb.popen.poll() is None:
-            _signal_group(sb.popen, signal.SIGTERM)
+    def _drop_standbys(self, procs: list[Proc]) -> None:
+        """Ends the standbys of ``procs`` (SIGTERM: each exits 0 without having run; SIGKILL after the grace
+        period, shared by all) and schedules no others."""
+        ending = []
+        for p in procs:
+            p.standby_next = None
+            sb, p.standby = p.standby, None
+            if sb is not None and sb.popen.poll() is None:
+                _signal_group(sb.popen, signal.SIGTERM)
+                ending.append(sb.popen)
+        t_end = time.monotonic() + self.STOP_GRACE_S
+        for popen in ending:
             try:
-                sb.popen.wait(self.STOP_GRACE_S)
+                popen.wait(max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
-                _signal_group(sb.popen, signal.SIGKILL)
-                sb.popen.wait()
+                _signal_group(popen, signal.SIGKILL)
+                popen.wait()
 
     def stop_all(self) -> None:
         self.stop_event.set()
         with self.lock:
-            for p in self.procs.values():
-                self._drop_standby(p)
+            self._drop_standbys(list(self.procs.values()))
         running = [p for p in reversed(list(self.procs.values())) if p.popen is not None and p.popen.poll() is None]
         # Nodes first, then the router last, so nodes can publish their last status.
         nodes = [p for p in running if p.spec.name != "router"]
