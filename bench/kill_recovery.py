@@ -9,7 +9,7 @@ supervisor restarts it) and watches ``whill.state`` and ``control.cmd`` on the b
 * kill -> driving  = until the WHILL applies a non-zero throttle from ``control.cmd`` again and keeps doing so
   (0 when it never stopped);
 * kill -> ready    = until the restarted process printed its READY line (from the supervisor's log);
-* standby          = how many of the kills were taken over by the process's warm standby (``nodes/standby.py``);
+* standby          = how many of the kills were taken over by the process's warm standby (``bus/standby.py``);
   a kill waits until the standby is ready (one death in a steady state, not a second one while the replacement
   of the last is still loading).
 
@@ -42,9 +42,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from nodes import keys as K  # noqa: E402
-from nodes.bus import BusArgs, init_logging, open_session  # noqa: E402
-from nodes.codec import MessageError, decode, encode  # noqa: E402
+from bus import keys as K  # noqa: E402
+from bus.session import BusArgs, init_logging, open_session  # noqa: E402
+from bus.codec import MessageError, decode, encode  # noqa: E402
 
 NS = 1_000_000_000
 # Every process of the process list with DeepIPC driving, in the order they are killed.
@@ -53,7 +53,7 @@ PROCESSES = ("router", "whill", "gnss", "imu", "camera", "localization", "infere
 DRIVING, STOPPED, OTHER = "driving", "stopped", "other"
 RATE_KEYS = ("camera.rgbd", "plan.prediction")  # measured after each recovery (the issue's slow router restart)
 _STARTED = re.compile(r" supervisor (\S+): started pid (\d+)")
-# A process with a warm standby (nodes/standby.py): its standby is loading after "standby started" and after a
+# A process with a warm standby (bus/standby.py): its standby is loading after "standby started" and after a
 # promotion, ready after "standby ready".
 _STANDBY = re.compile(r" supervisor (\S+): (standby started|standby ready|started pid \d+ \(its standby, promoted\))")
 # The launcher's start sequence is over once every process was waited for (ready or not); until then it does not

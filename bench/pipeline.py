@@ -35,9 +35,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from nodes import keys as K  # noqa: E402
-from nodes.bus import BusArgs, init_logging, open_session  # noqa: E402
-from nodes.codec import decode  # noqa: E402
+from bus import keys as K  # noqa: E402
+from bus.session import BusArgs, init_logging, open_session  # noqa: E402
+from bus.codec import decode  # noqa: E402
 
 PROCESSES = "router,whill,gnss,imu,camera,localization,inference,actuator"
 

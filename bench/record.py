@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 PY = sys.executable
 
-from nodes import keys as K  # noqa: E402
+from bus import keys as K  # noqa: E402
 CAMERA_KEYS = "camera.rgbd,sim.labels"
 
 

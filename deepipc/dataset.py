@@ -15,7 +15,7 @@ A sample is what the inference node sees at one camera frame plus its labels:
   driver's command at that time. Recordings carry ``control.manual`` in the WHILL convention (positive = right),
   so the extraction converts it (``deepipc.control.bus_to_model_steering``).
 
-The cache (written by ``nodes.dataset_build`` from MCAP recordings) is one folder per recording holding ``.npy``
+The cache (written by ``study.dataset_build`` from MCAP recordings) is one folder per recording holding ``.npy``
 files (memory-mapped when read, so a second epoch decodes nothing): ``rgb`` (N, h, w, 3) uint8 (BGR or RGB as
 ``meta.json`` says), ``depth`` (N, h, w) float16 metres, ``labels`` (N, h, w) uint8, ``route`` (N, 2, 2),
 ``wheels`` (N, 2), ``waypoints`` (N, 3, 2), ``steering`` (N,), ``throttle`` (N,), ``stamp_ns`` (N,) and ``pose``

@@ -8,7 +8,7 @@ authors' code's variant adds MAE_wp (``tm_with_wp``). Runs are then summarised p
 (population std over the runs, ``ddof=0``; with one run the std is 0).
 
 Online: per run, interventions, their total time, collisions and route completion come from the closed-loop drive
-(``nodes.eval_online``); :func:`summarize` and :func:`markdown_table` make the same kind of table.
+(``study.eval_online``); :func:`summarize` and :func:`markdown_table` make the same kind of table.
 """
 
 from __future__ import annotations

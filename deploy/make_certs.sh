@@ -8,7 +8,7 @@
 #                                                 address or name (always also localhost and 127.0.0.1)
 #
 # Every identity's certificate carries its name as the common name (CN): that name is what the router's access
-# control grants (nodes/acl.py says who may publish, subscribe and query what). A name that starts with
+# control grants (bus/acl.py says who may publish, subscribe and query what). A name that starts with
 # "router" is a router's: it may serve TLS (listen) and connect to another router. Files, per NAME:
 #   DIR/ca.pem                 the CA certificate (public; every process needs it)
 #   DIR/ca-key.pem             the CA's private key: keep it OFF the vehicle (it signs new identities)
@@ -27,13 +27,13 @@ command -v openssl >/dev/null 2>&1 || { echo "error: the openssl command is requ
 dir="$1"; shift
 here="$(cd "$(dirname "$0")/.." && pwd)"
 if [ $# -eq 0 ]; then
-    # The default names come from the one place that knows the roles (the process list and nodes/acl.py).
+    # The default names come from the one place that knows the roles (the process list and bus/acl.py).
     py="${PYTHON_BIN:-}"
     if [ -z "$py" ]; then
         if [ -x "$here/.venv/bin/python" ]; then py="$here/.venv/bin/python"; else py="python3"; fi
     fi
-    mapfile -t names < <(cd "$here" && "$py" -m nodes.acl identities)
-    [ ${#names[@]} -gt 0 ] || { echo "error: could not list the roles (python -m nodes.acl identities)" >&2; exit 2; }
+    mapfile -t names < <(cd "$here" && "$py" -m bus.acl identities)
+    [ ${#names[@]} -gt 0 ] || { echo "error: could not list the roles (python -m bus.acl identities)" >&2; exit 2; }
 else
     names=("$@")
 fi

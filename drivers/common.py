@@ -1,6 +1,6 @@
 """What every serial bridge shares: the base core over an injected link, and the port options.
 
-A bridge is a ``nodes.core.Core`` subclass holding a link (``drivers.link``). Its ``step`` drains the link's byte
+A bridge is a ``bus.core.Core`` subclass holding a link (``drivers.link``). Its ``step`` drains the link's byte
 chunks through a pure parser, publishes what they hold, writes what the device needs, and reports the link's
 health: a port that is down or a device that sent no byte for ``silent_s`` (1 s) makes the core ``degraded()``
 with the reason in ``note``, and the bridge publishes invalid messages (or none) until bytes flow again; the link
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from nodes.core import Core
+from bus.core import Core
 
 from drivers.link import LinkStatus, Silence
 

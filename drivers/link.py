@@ -15,7 +15,7 @@ link interface is small on purpose, so tests and lockstep runs hand the core a `
   bridges fighting over one chair) fails at start with ``PortError`` instead of reading half the bytes.
 * ``--port`` takes a device path (``/dev/ttyUSB0``, a pty such as ``/dev/pts/5``) or any pyserial URL
   (``socket://host:port``, ``rfc2217://...``, ``loop://``). A missing device path or a URL that cannot be opened
-  fails at construction with ``PortError`` (a ``ValueError``), which ``nodes.shell.node_main`` turns into exit
+  fails at construction with ``PortError`` (a ``ValueError``), which ``bus.shell.node_main`` turns into exit
   code 2 with the message naming the port.
 * Reads block for at most ``read_timeout_s`` so the thread notices ``close()``; each read is one ``Chunk``.
 * A read or write error (the USB adapter was unplugged, the pty's other side closed) closes the port and the

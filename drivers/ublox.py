@@ -26,8 +26,8 @@ import stat
 import threading
 import time
 
-from nodes.core import Inputs, Out
-from nodes.shell import node_main
+from bus.core import Inputs, Out
+from bus.shell import node_main
 
 from drivers.common import BridgeCore, add_port_args, parse_baud
 from drivers.link import SerialLink

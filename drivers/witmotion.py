@@ -31,8 +31,8 @@ import math
 
 import numpy as np
 
-from nodes.core import Inputs, Out
-from nodes.shell import node_main
+from bus.core import Inputs, Out
+from bus.shell import node_main
 
 from drivers.common import BridgeCore, add_port_args, parse_baud
 from drivers.link import SerialLink

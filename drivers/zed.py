@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nodes.core import Core, Inputs, Out
-from nodes.shell import node_main
+from bus.core import Core, Inputs, Out
+from bus.shell import node_main
 
 from drivers import zed_stereo as Z
 from units import NS

@@ -18,7 +18,7 @@ from drivers_mock.cli_args import add_world_args, place_from_args
 from drivers_mock.lighting import lighting
 from drivers_mock.pose import pose_at
 from drivers_mock.render import CameraModel, Renderer, RenderOptions, ZED_HD720
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 
 
 class MockCamera(Core):
@@ -75,7 +75,7 @@ def build(args: argparse.Namespace) -> MockCamera:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main(MockCamera.name, build, argv, add_args)
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from drivers_mock.scene import WHILL_FOOTPRINT, Scene
 from drivers_mock.world import Route
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 from vehicle.whill import CURVATURE_MAX, SPEED_SETTING_MPS, DriveLimits
 
 CRUISE_MPS = SPEED_SETTING_MPS  # the paper's 1.25 m/s: full throttle at the WHILL's default speed setting
@@ -226,7 +226,7 @@ def build(args: argparse.Namespace) -> ExpertCore:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main("expert", build, argv, add_args)
 

@@ -26,7 +26,7 @@ import numpy as np
 from drivers_mock.cli_args import add_world_args, world_from_args
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.pose import pose_at
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ def build(args: argparse.Namespace) -> MockGnss:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main(MockGnss.name, build, argv, add_args)
 

@@ -26,7 +26,7 @@ import numpy as np
 from drivers_mock.cli_args import add_world_args, world_from_args
 from drivers_mock.pose import pose_at
 from drivers_mock.world import World
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 from sensing.heading_filter import HeadingFilter
 
 G = 9.80665
@@ -146,7 +146,7 @@ def build(args: argparse.Namespace) -> MockImu:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main(MockImu.name, build, argv, add_args)
 

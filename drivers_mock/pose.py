@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers_mock.kinematics import DiffDrive
-from nodes.codec import Message
+from bus.codec import Message
 
 MAX_EXTRAPOLATION_S = 0.1  # beyond this the pose is too old to move forward with any confidence
 

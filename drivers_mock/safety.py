@@ -19,7 +19,7 @@ import numpy as np
 from drivers_mock.expert import ExpertOptions, PathFollower
 from drivers_mock.scene import Scene
 from drivers_mock.world import Route
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 from units import NS
 from vehicle.whill import DriveLimits, command_to_wheels
 
@@ -190,7 +190,7 @@ def build(args: argparse.Namespace) -> SafetyDriverCore:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main("safety", build, argv, add_args)
 

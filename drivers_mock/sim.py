@@ -24,7 +24,7 @@ from drivers_mock.lighting import lighting
 from drivers_mock.render import ZED_HD720, CameraModel, Renderer, RenderOptions
 from drivers_mock.whill import MockWhill
 from drivers_mock.world import Route, World, resolve_world
-from nodes.core import Core
+from bus.core import Core
 
 DEVICES = ("whill", "camera", "gnss", "imu")
 

@@ -36,8 +36,8 @@ from drivers_mock.cli_args import add_world_args, place_from_args
 from drivers_mock.geo import wrap_pi
 from drivers_mock.kinematics import DiffDrive
 from drivers_mock.scene import WHILL_FOOTPRINT, Footprint, Scene
-from nodes.core import Core, Inputs, Out
-from nodes.files import RunState
+from bus.core import Core, Inputs, Out
+from bus.files import RunState
 from vehicle.whill import (COMMAND_HOLD_S, SPEED_SETTING_MPS, V_MAX_MPS, DriveLimits, command_to_wheels,
                            live_command)
 
@@ -250,7 +250,7 @@ class _OffRoadOnly:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main(MockWhill.name, build, argv, add_args)
 

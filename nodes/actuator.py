@@ -22,7 +22,7 @@ import logging
 import math
 from dataclasses import dataclass
 
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 from units import NS
 
 log = logging.getLogger(__name__)
@@ -38,7 +38,7 @@ class ActuatorConfig:
     max_frame_age_s: float = 0.8
     engage_at_start: bool = False
     grace_s: float = 5.0
-    # Who the bus lets send control.engage (nodes.security.engage_authority), for the engage log line.
+    # Who the bus lets send control.engage (bus.security.engage_authority), for the engage log line.
     engage_authority: str = "unauthenticated bus: any client could have sent it"
 
     def __post_init__(self) -> None:
@@ -152,7 +152,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def build(args: argparse.Namespace) -> ActuatorCore:
-    from nodes.security import engage_authority
+    from bus.security import engage_authority
 
     return ActuatorCore(ActuatorConfig(max_throttle=args.max_throttle, max_steer_step=args.max_steer_step,
                                        max_frame_age_s=args.max_frame_age, engage_at_start=args.engage,
@@ -160,7 +160,7 @@ def build(args: argparse.Namespace) -> ActuatorCore:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main("actuator", build, argv, add_args)
 

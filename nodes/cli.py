@@ -7,8 +7,8 @@ import argparse
 import importlib
 import sys
 
-from nodes.bus import add_bus_args
-from nodes import keys as K
+from bus.session import add_bus_args
+from bus import keys as K
 
 
 def _vehicle_args(p: argparse.ArgumentParser, any_ok: bool = False) -> None:
@@ -18,7 +18,7 @@ def _vehicle_args(p: argparse.ArgumentParser, any_ok: bool = False) -> None:
 
 
 def _router(p):
-    from nodes.router import add_acl_args
+    from bus.router import add_acl_args
 
     add_bus_args(p)
     _vehicle_args(p)
@@ -108,7 +108,7 @@ def _run_keys(args) -> int:
 
 # name -> (help, argument builder, "module:function" run with the parsed args)
 COMMANDS: dict[str, tuple[str, object, str]] = {
-    "router": ("run a Zenoh router (a Python session in router mode)", _router, "nodes.router:run"),
+    "router": ("run a Zenoh router (a Python session in router mode)", _router, "bus.router:run"),
     "nodes": ("list live processes with their generation and status", _nodes, "nodes.inspect:run_nodes"),
     "hz": ("print measured rates of keys", _hz, "nodes.inspect:run_hz"),
     "echo": ("print decoded messages (arrays summarised)", _echo, "nodes.inspect:run_echo"),
@@ -123,11 +123,11 @@ PLUGINS: dict[str, tuple[str, str]] = {
     "record": ("record keys of a running pipeline to MCAP", "nodes.recorder"),
     "replay": ("publish a recording back, under a prefix or standing in for devices", "nodes.replay"),
     "export-foxglove": ("write an MCAP with Foxglove's well-known schemas", "nodes.foxglove"),
-    "collect": ("the expert drives the simulated routes in lockstep, recorded as MCAP", "nodes.collect"),
-    "train": ("train DeepIPC from recordings (AdamW, MGN, plateau, early stop; resumable)", "nodes.train_cmd"),
-    "eval-offline": ("the paper's offline test (Table 3) on test recordings", "nodes.eval_offline"),
+    "collect": ("the expert drives the simulated routes in lockstep, recorded as MCAP", "study.collect"),
+    "train": ("train DeepIPC from recordings (AdamW, MGN, plateau, early stop; resumable)", "study.train_cmd"),
+    "eval-offline": ("the paper's offline test (Table 3) on test recordings", "study.eval_offline"),
     "eval-online": ("the paper's online test (Table 4): closed-loop drives with the safety driver",
-                    "nodes.eval_online"),
+                    "study.eval_online"),
 }
 
 
@@ -166,7 +166,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 # already imported (``deepipc hz`` does not import torch to check for a checkpoint error); anything else is a bug
 # and keeps its traceback.
 INPUT_ERRORS = ("deepipc.checkpoint:CheckpointError", "deepipc.dataset:DatasetError", "drivers_mock.world:WorldError",
-                "nodes.supervisor:ProcessListError", "nodes.bus:BusError", "drivers.link:PortError")
+                "nodes.supervisor:ProcessListError", "bus.session:BusError", "drivers.link:PortError")
 
 
 def input_error(e: BaseException) -> str | None:

@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from nodes import messages as M
-from nodes.codec import Message, MessageError, decode
-from nodes.mcap_io import MESSAGE_ENCODING, McapWriter, ReadResult, iter_file, match_key
+from bus import messages as M
+from bus.codec import Message, MessageError, decode
+from bus.mcap_io import MESSAGE_ENCODING, McapWriter, ReadResult, iter_file, match_key
 from units import NS
 
 
@@ -391,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
         print("error: give the input recording(s) and the output file", file=sys.stderr)
         return 2
     inputs, output = [Path(p) for p in args.paths[:-1]], Path(args.paths[-1])
-    from nodes.recording_check import mcap_problem
+    from bus.recording_check import mcap_problem
 
     for p in inputs:
         problem = mcap_problem(p)

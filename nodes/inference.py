@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 
 log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parent.parent
@@ -169,7 +169,7 @@ def build(args: argparse.Namespace) -> InferenceCore:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main("inference", build, argv, add_args)
 

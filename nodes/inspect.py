@@ -14,9 +14,9 @@ import threading
 import time
 from collections import defaultdict, deque
 
-from nodes import keys as K
-from nodes.bus import BusArgs, BusError, init_logging, open_session
-from nodes.codec import MessageError, decode
+from bus import keys as K
+from bus.session import BusArgs, BusError, init_logging, open_session
+from bus.codec import MessageError, decode
 from units import NS
 
 

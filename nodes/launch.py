@@ -15,13 +15,13 @@ import threading
 import time
 from pathlib import Path
 
-from nodes import keys as K
-from nodes.bus import ENDPOINT_ENV, BusError, init_logging, open_session
-from nodes import messages as M
-from nodes.codec import MessageError, decode, encode
+from bus import keys as K
+from bus.session import ENDPOINT_ENV, BusError, init_logging, open_session
+from bus import messages as M
+from bus.codec import MessageError, decode, encode
 from nodes.inspect import RateMeter
-from nodes.files import RUN_DIR_ENV, write_json_atomic
-from nodes.security import DEFAULT_PROCESSES, LaunchBus, SecurityError
+from bus.files import RUN_DIR_ENV, write_json_atomic
+from bus.security import DEFAULT_PROCESSES, LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
 

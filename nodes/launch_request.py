@@ -19,9 +19,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from nodes.recording_check import mcap_problem
+from bus.recording_check import mcap_problem
 
-# The fields each op may carry besides ``op`` (the schema, nodes/messages.py LaunchRequest, lists them all).
+# The fields each op may carry besides ``op`` (the schema, bus/messages.py LaunchRequest, lists them all).
 FIELDS_BY_OP: dict[str, frozenset[str]] = {
     "list": frozenset(),
     "start": frozenset({"device", "variant", "recording"}),

@@ -29,8 +29,8 @@ import numpy as np
 
 from deepipc.geodesy import latlon_to_offset_m, route_points_to_local
 from deepipc.route import PAPER_REACH_RADIUS_M, RouteProgress
-from nodes.core import Core, Inputs, Out
-from nodes.files import RunState
+from bus.core import Core, Inputs, Out
+from bus.files import RunState
 
 PROGRESS_FILE = "route_progress.json"
 
@@ -181,7 +181,7 @@ def build(args: argparse.Namespace) -> LocalizationCore:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     return node_main("localization", build, argv, add_args)
 

@@ -28,8 +28,8 @@ import numpy as np
 
 from deepipc.classes import PALETTE_RGB
 from deepipc.config import CROP_HW, FRAME_HW
-from nodes.core import Core, Inputs, Out
-from nodes.files import RUN_DIR_ENV, write_json_atomic
+from bus.core import Core, Inputs, Out
+from bus.files import RUN_DIR_ENV, write_json_atomic
 from units import NS
 
 STATE_FILE = "monitor-state.json"
@@ -308,7 +308,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.shell import node_main
+    from bus.shell import node_main
 
     state: dict = {}
 

@@ -2,7 +2,7 @@
 
 As rosbag2 and Keelson do: one MCAP channel per Zenoh key, log time = receive time, publish time = the message's
 capture stamp (``stamp_ns`` of its header), the whole sample kept bit-exact (payload and attachment in one MCAP
-message with the framing of ``nodes.mcap_io``), a schema per message type built from ``nodes.messages``, and
+message with the framing of ``bus.mcap_io``), a schema per message type built from ``bus.messages``, and
 metadata records describing the run (project version, git commit, process list, configs, route, condition) and,
 at the end of each file, its summary (messages, bytes, drops and sequence gaps per key).
 
@@ -36,9 +36,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from nodes import keys as K
-from nodes.files import RUN_DIR_ENV
-from nodes.mcap_io import McapWriter, RecordingWriter, peek_header
+from bus import keys as K
+from bus.files import RUN_DIR_ENV
+from bus.mcap_io import McapWriter, RecordingWriter, peek_header
 from units import NS
 
 log = logging.getLogger(__name__)
@@ -443,7 +443,7 @@ class KeyFilter:
 
 # -- the command -----------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from nodes.bus import add_bus_args
+    from bus.session import add_bus_args
 
     add_bus_args(p)
     p.add_argument("keys", nargs="*", metavar="KEY",
@@ -492,7 +492,7 @@ def output_path(arg: str | None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nodes.bus import BusArgs, BusError, init_logging, open_session, publisher_options
+    from bus.session import BusArgs, BusError, init_logging, open_session, publisher_options
 
     logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(asctime)s recorder %(levelname)s "
                                                                         "%(message)s")
@@ -582,7 +582,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _heartbeat(pub, rec: Recorder, name: str, gen: int, seq: int, uptime_s: float) -> None:
-    from nodes.codec import encode
+    from bus.codec import encode
 
     t = rec.totals()
     fields = {"node": name, "pid": os.getpid(), "host": socket.gethostname(),

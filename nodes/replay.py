@@ -37,10 +37,10 @@ from typing import Callable
 
 import msgpack
 
-from nodes import keys as K
-from nodes.shell import install_stop_handlers
-from nodes.mcap_io import MESSAGE_ENCODING, Channel, ReadResult, iter_file, list_channels, match_key
-from nodes.recording_check import mcap_problem
+from bus import keys as K
+from bus.shell import install_stop_handlers
+from bus.mcap_io import MESSAGE_ENCODING, Channel, ReadResult, iter_file, list_channels, match_key
+from bus.recording_check import mcap_problem
 from units import NS
 
 log = logging.getLogger(__name__)
@@ -285,7 +285,7 @@ def unplayable(path: Path, channels: dict[int, Channel], res: ReadResult) -> str
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from nodes.bus import add_bus_args
+    from bus.session import add_bus_args
 
     add_bus_args(p)
     p.add_argument("files", nargs="+", metavar="FILE", help="MCAP file(s) from deepipc record, played in order")
@@ -315,7 +315,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nodes.bus import BusArgs, BusError, init_logging, open_session, publisher_options
+    from bus.session import BusArgs, BusError, init_logging, open_session, publisher_options
 
     logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(asctime)s replay %(levelname)s "
                                                                         "%(message)s")

@@ -8,7 +8,7 @@ placeholder), its restart policy, and whether the others wait for its ``READY`` 
 * starts each process in its own process group with a parent-death signal, so neither Ctrl-C races nor a
   killed supervisor leave orphans;
 * restarts a process that exits (per policy) with exponential back-off, reset after a stable period; for a
-  process with ``standby = true`` it keeps a warm copy loaded and waiting (``nodes/standby.py``) and promotes
+  process with ``standby = true`` it keeps a warm copy loaded and waiting (``bus/standby.py``) and promotes
   it the moment the running one dies, so that the vehicle does not stand while a model or SciPy loads;
 * stops the run (non-zero exit, with the process's last error line) when a process of the list keeps dying before
   it comes up (``nodes/start_failures.py``), instead of restarting it forever;
@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nodes.launch_request import RequestRefused, StartVariant, StopProcess, check_request
-from nodes.standby import PROMOTE, STANDBY_ENV, STANDBY_LINE
+from bus.standby import PROMOTE, STANDBY_ENV, STANDBY_LINE
 from nodes.start_failures import StartFailures
 
 NS = 1_000_000_000
@@ -66,7 +66,7 @@ class ProcessSpec:
     # Added to the process's niceness (0-19): what only watches (the monitor's pictures, the simulated humans)
     # yields the CPU to the driving path, so a restarted inference node is not starved on a small computer.
     nice: int = 0
-    # Keep a warm standby (nodes/standby.py): only for a command or a device's mock, never a real bridge, which
+    # Keep a warm standby (bus/standby.py): only for a command or a device's mock, never a real bridge, which
     # owns its port.
     standby: bool = False
 
@@ -159,7 +159,7 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         keys = e.get("keys", [])
         if not (isinstance(keys, list) and all(isinstance(k, str) for k in keys)):
             raise ProcessListError(f"{where}: keys must be a list of key-table names")
-        from nodes import keys as K
+        from bus import keys as K
 
         for k in keys:
             if k not in K.BY_NAME:
@@ -380,7 +380,7 @@ class Supervisor:
                 p.last_lines = (p.last_lines + [line])[-5:]
             popen.stdout.close()
 
-    # -- the warm standby (nodes/standby.py) ---------------------------------------------------------------------
+    # -- the warm standby (bus/standby.py) ---------------------------------------------------------------------
     def _start_standby(self, p: Proc) -> None:
         s = p.spec
         p.standby_next = None

@@ -21,10 +21,10 @@ import threading
 import time
 from pathlib import Path
 
-from nodes import keys as K
-from nodes import messages as M
-from nodes.bus import BusArgs, BusError, init_logging, open_session
-from nodes.codec import MessageError, decode, encode
+from bus import keys as K
+from bus import messages as M
+from bus.session import BusArgs, BusError, init_logging, open_session
+from bus.codec import MessageError, decode, encode
 
 
 class SwapError(RuntimeError):
@@ -161,7 +161,7 @@ def swap(session, device: str, to: str, *, vehicle: str | None = None, prefix: s
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from nodes.bus import add_bus_args
+    from bus.session import add_bus_args
 
     add_bus_args(p)
     p.add_argument("device", help="the device slot: camera, gnss, imu, whill")

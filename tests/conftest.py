@@ -119,7 +119,7 @@ def router(children):
 
 @pytest.fixture
 def session(router):
-    from nodes.bus import BusArgs, open_session
+    from bus.session import BusArgs, open_session
 
     s = open_session(BusArgs(connect=[router.endpoint], connect_timeout_s=5))
     yield s

@@ -9,9 +9,9 @@ from collections.abc import Callable
 
 import msgpack
 
-from nodes import keys as K
-from nodes import messages as M
-from nodes.codec import encode
+from bus import keys as K
+from bus import messages as M
+from bus.codec import encode
 
 Case = tuple[bytes, bytes | None]
 

@@ -30,7 +30,7 @@ def make_certs(folder: Path, names=NAMES, router_hosts: str = "") -> Path:
 
 def secure_session(folder: Path, identity: str | None, endpoint: str, timeout_s: float = 5.0):
     """A client session with ``identity``'s certificate; ``identity=None`` presents none."""
-    from nodes.bus import BusArgs, open_session
+    from bus.session import BusArgs, open_session
 
     if identity is not None:
         return open_session(BusArgs(connect=[endpoint], secure_dir=str(folder), identity=identity,
@@ -39,7 +39,7 @@ def secure_session(folder: Path, identity: str | None, endpoint: str, timeout_s:
 
     import zenoh
 
-    from nodes.bus import BusError, make_config
+    from bus.session import BusError, make_config
 
     conf = make_config(BusArgs(connect=[endpoint], connect_timeout_s=timeout_s))
     conf.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": str(folder / "ca.pem"),

@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 
 from nodes.actuator import ActuatorConfig, ActuatorCore
-from nodes.codec import decode, encode
-from nodes.core import CoreRunner
-from nodes.lockstep import Lockstep
-from nodes.messages import example
+from bus.codec import decode, encode
+from bus.core import CoreRunner
+from bus.lockstep import Lockstep
+from bus.messages import example
 from units import NS as S, NS_PER_MS as MS
 
 

@@ -11,8 +11,8 @@ import time
 import pytest
 
 from conftest import PROCS, start_router
-from nodes import keys as K
-from nodes.codec import decode, encode
+from bus import keys as K
+from bus.codec import decode, encode
 
 zenoh = pytest.importorskip("zenoh")
 VEH = K.DEFAULT_VEHICLE
@@ -115,7 +115,7 @@ def test_malformed_input_is_rejected_with_a_reason_and_the_node_keeps_running(ch
 
 
 def _gnss():
-    from nodes.messages import example
+    from bus.messages import example
 
     return example("GnssFix")
 

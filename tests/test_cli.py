@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import PROCS, REPO
-from nodes.bus import BusArgs, BusError, make_config
+from bus.session import BusArgs, BusError, make_config
 from nodes.cli import build_parser, main
 
 
@@ -42,7 +42,7 @@ def test_default_config_is_loopback_client_without_multicast():
 def test_router_sends_best_effort_to_other_hosts_only(monkeypatch):
     """A router's links on interfaces other than loopback drop under congestion (a cut link must not stall the
     router for its local processes); local links and clients keep BLOCK; a BLOCK message waits less than a lease."""
-    import nodes.bus as B
+    import bus.session as B
 
     assert "lo" not in B.remote_interfaces()
     monkeypatch.setattr(B, "remote_interfaces", lambda: ["eth7", "wlan3"])

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from nodes import messages as M
-from nodes.codec import MessageError, decode, encode
+from bus import messages as M
+from bus.codec import MessageError, decode, encode
 
 ALL_TYPES = [s.type for s in M.SCHEMAS]
 

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import crafted
-from nodes import keys as K
-from nodes import messages as M
-from nodes.codec import HEADER_KEYS, MessageError, decode, encode
+from bus import keys as K
+from bus import messages as M
+from bus.codec import HEADER_KEYS, MessageError, decode, encode
 
 TYPES = sorted({(s.type, s.version) for s in M.SCHEMAS})
 KEY_OF = {(s.msg_type, s.version): s for s in reversed(K.TABLE)}  # a key of each type, where one carries it

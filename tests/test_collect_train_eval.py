@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from drivers_mock import testing
-from nodes.collect import RunSpec, collect_run
+from study.collect import RunSpec, collect_run
 
 SIM_S = 7.0  # the expert drives ~8 m; frames whose +3 s is beyond the end are dropped
 
@@ -30,14 +30,14 @@ def recording(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cached(recording, tmp_path_factory):
-    from nodes.dataset_build import build_cache
+    from study.dataset_build import build_cache
 
     runs = build_cache([recording[0]], tmp_path_factory.mktemp("cache"), log=lambda s: None)
     return runs
 
 
 def test_collect_records_the_live_keys_and_a_4hz_camera(recording):
-    from nodes.mcap_io import ReadResult, iter_file, metadata_dict
+    from bus.mcap_io import ReadResult, iter_file, metadata_dict
 
     path, summary = recording
     res = ReadResult()
@@ -87,8 +87,8 @@ def test_dataset_samples(cached):
 
 def test_recording_without_labels_is_refused(recording, tmp_path):
     from deepipc.dataset import DatasetError
-    from nodes.dataset_build import extract
-    from nodes.mcap_io import McapWriter, RecordingWriter, iter_file
+    from study.dataset_build import extract
+    from bus.mcap_io import McapWriter, RecordingWriter, iter_file
 
     src, _ = recording
     dst = tmp_path / "nolabels.mcap"
@@ -197,7 +197,7 @@ def test_fine_tune_starts_from_a_checkpoints_weights_and_loss_weights(cached, ch
 
 
 def test_eval_offline_end_to_end(recording, checkpoint, tmp_path, capsys):
-    from nodes import eval_offline
+    from study import eval_offline
 
     p = argparse.ArgumentParser()
     eval_offline.add_arguments(p)
@@ -217,7 +217,7 @@ def test_eval_offline_end_to_end(recording, checkpoint, tmp_path, capsys):
 
 
 def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
-    from nodes import eval_online
+    from study import eval_online
 
     p = argparse.ArgumentParser()
     eval_online.add_arguments(p)
@@ -236,7 +236,7 @@ def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
 def test_steering_sign_adapter():
     from deepipc.inference import Predictor
     from deepipc.observation import Observation
-    from nodes.eval_online import SteeringSign
+    from study.eval_online import SteeringSign
 
     base = Predictor.untrained("tiny", seed=1)
     wrapped = SteeringSign(Predictor.untrained("tiny", seed=1), -1.0)
@@ -267,7 +267,7 @@ def test_dead_steering_unit_is_revived(cached, tmp_path):
 
 
 def test_protocol_runs_and_extra_seeds():
-    from nodes.collect import parse_seeds, protocol
+    from study.collect import parse_seeds, protocol
 
     world = testing.default_world()
     n_tv, n_test = len(world.route_names("trainval")), len(world.route_names("test"))
@@ -286,8 +286,8 @@ def test_protocol_runs_and_extra_seeds():
 
 
 def test_interrupted_collection_leaves_no_half_written_run(tmp_path, monkeypatch, capsys):
-    import nodes.collect as C
-    from nodes.lockstep import Lockstep
+    import study.collect as C
+    from bus.lockstep import Lockstep
 
     world = testing.default_world()
     path = tmp_path / "test" / "test_01_noon_r1.mcap"
@@ -322,8 +322,8 @@ def test_interrupted_collection_leaves_no_half_written_run(tmp_path, monkeypatch
 
 def test_route_section_and_obstacle_starts(tmp_path):
     from drivers_mock.world import WorldError
-    from nodes.collect import obstacle_starts, protocol
-    from nodes.dataset_build import build_cache
+    from study.collect import obstacle_starts, protocol
+    from study.dataset_build import build_cache
 
     world = testing.default_world()
     r = world.route("trainval_05")
@@ -355,7 +355,7 @@ def test_a_rebuilt_cache_replaces_the_stale_one(recording, tmp_path, monkeypatch
     A cache of another recording with the same file name stays."""
     import shutil
 
-    from nodes import dataset_build
+    from study import dataset_build
 
     src, _ = recording
     root = tmp_path / "cache"

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from nodes.codec import decode, encode
-from nodes.core import Core, CoreRunner, Out
-from nodes.lockstep import Lockstep, decoded
-from nodes.messages import example
+from bus.codec import decode, encode
+from bus.core import Core, CoreRunner, Out
+from bus.lockstep import Lockstep, decoded
+from bus.messages import example
 from units import NS as S
 
 
@@ -124,13 +124,13 @@ def test_an_intermittent_input_going_stale_is_logged_as_information(caplog):
     r = CoreRunner(Override(), start_ns=0)
     r.receive("cmd", *_cmd(0.5), S)
     r.receive("manual", *_cmd(0.2), S)
-    with caplog.at_level(logging.INFO, logger="nodes.core"):
+    with caplog.at_level(logging.INFO, logger="bus.core"):
         r.receive("cmd", *_cmd(0.5, seq=1), 2 * S)
         r.step(2 * S)  # manual (last at 1 s) is stale now, cmd has just arrived
     levels = {rec.getMessage().split(" not ok")[0].split("input ")[-1]: rec.levelno for rec in caplog.records
               if "not ok" in rec.getMessage()}
     assert levels.get("manual") == logging.INFO
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="nodes.core"):
+    with caplog.at_level(logging.INFO, logger="bus.core"):
         r.step(3 * S)  # cmd now stale too: a warning
     assert any("input cmd not ok" in rec.getMessage() and rec.levelno == logging.WARNING for rec in caplog.records)

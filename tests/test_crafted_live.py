@@ -19,8 +19,8 @@ import pytest
 import zenoh
 
 import crafted
-from nodes import keys as K
-from nodes.codec import MessageError, decode
+from bus import keys as K
+from bus.codec import MessageError, decode
 
 zenoh = pytest.importorskip("zenoh")
 VEH = K.DEFAULT_VEHICLE

@@ -10,10 +10,10 @@ import time
 
 import pytest
 
-from nodes import keys as K
-from nodes.codec import decode as decode_msg
-from nodes.core import CoreRunner
-from nodes.lockstep import decoded
+from bus import keys as K
+from bus.codec import decode as decode_msg
+from bus.core import CoreRunner
+from bus.lockstep import decoded
 
 pytest.importorskip("serial")  # pyserial: the test extras
 
@@ -67,7 +67,7 @@ def test_nav_pvt_without_a_fix_is_invalid_with_nan_position():
     [(f, valid)], _, _ = fixes_of(pvt(gnssFixOk=0, fixType=0, carrSoln=0, hAcc=4_000_000))
     assert not valid and f["fix_quality"] == 0 and f["rtk"] == "none" and math.isnan(f["lat_deg"])
     assert math.isnan(f["h_acc_m"]) and f["num_sv"] == 24
-    from nodes.codec import encode
+    from bus.codec import encode
 
     encode("GnssFix", f, seq=0, stamp_ns=0, source="t", gen=0, valid=False)  # passes the schema
 

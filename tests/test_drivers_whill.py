@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from nodes.codec import encode
-from nodes.core import CoreRunner
+from bus.codec import encode
+from bus.core import CoreRunner
 
 pytest.importorskip("serial")  # pyserial: the test extras
 
@@ -270,7 +270,7 @@ def test_core_commands_manual_override_and_stale_stop():
 
 
 def test_core_publishes_state_per_frame_and_goes_degraded_when_silent():
-    from nodes.lockstep import decoded
+    from bus.lockstep import decoded
 
     r = _Rig(model="cr")
     r.step()
@@ -336,7 +336,7 @@ def _run_live(model, seconds, *, cmd=None, stop_cmd_after=None):
                 p, a = _cmd(*cmd, seq)
                 seq += 1
                 runner.receive("cmd", p, a, now)
-            from nodes.lockstep import decoded
+            from bus.lockstep import decoded
 
             states += [(el, decoded(e)) for e in runner.step(now, time.time_ns())]
             next_t += 50 * MS
@@ -396,8 +396,8 @@ def test_bridge_process_over_zenoh_drives_the_fake_whill(children, router, sessi
     import signal
     import sys
 
-    from nodes import keys as K
-    from nodes.codec import decode
+    from bus import keys as K
+    from bus.codec import decode
 
     dev = FakeWhill("cr2").start()
     dev.left_radps, dev.right_radps = 1.5, 2.5

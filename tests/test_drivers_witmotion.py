@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from nodes.core import CoreRunner
-from nodes.lockstep import decoded
+from bus.core import CoreRunner
+from bus.lockstep import decoded
 
 pytest.importorskip("serial")  # pyserial: the test extras
 
@@ -241,8 +241,8 @@ def test_bridge_process_over_zenoh_with_baud_auto(children, router, session):
     import queue
     import sys
 
-    from nodes import keys as K
-    from nodes.codec import decode
+    from bus import keys as K
+    from bus.codec import decode
 
     dev = FakeHwt905(rate_hz=100, yaw_rate_dps=-15.0).start()
     q: queue.Queue = queue.Queue()

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from nodes.core import CoreRunner
-from nodes.lockstep import decoded
+from bus.core import CoreRunner
+from bus.lockstep import decoded
 
 from drivers import zed_stereo as Z
 from drivers.zed import SdkSource, UvcSource, ZedCore

@@ -11,8 +11,8 @@ from drivers_mock.expert import ExpertCore
 from drivers_mock.safety import SafetyDriverCore
 from drivers_mock.sim import build_sim
 from drivers_mock.world import world_for_seed
-from nodes.core import Core, Out
-from nodes.lockstep import Lockstep, decoded
+from bus.core import Core, Out
+from bus.lockstep import Lockstep, decoded
 from units import NS as S
 
 

@@ -9,11 +9,11 @@ import json
 import numpy as np
 import pytest
 
-from nodes import keys as K
-from nodes.codec import encode
+from bus import keys as K
+from bus.codec import encode
 from nodes.foxglove import CITYSCAPES, bev_pixel, colorize, export, main
-from nodes.mcap_io import McapWriter, RecordingWriter, STATS_TOPIC
-from nodes.messages import example
+from bus.mcap_io import McapWriter, RecordingWriter, STATS_TOPIC
+from bus.messages import example
 from units import NS
 
 VEH = K.DEFAULT_VEHICLE

@@ -1,7 +1,7 @@
 """Freshness tracker: waiting in the grace period, alive/stale, rate, validity, generation changes."""
 
-from nodes import keys as K
-from nodes.freshness import FreshnessSet, InputMonitor
+from bus import keys as K
+from bus.freshness import FreshnessSet, InputMonitor
 from units import NS as S
 
 

@@ -1,10 +1,16 @@
 """The layers run one way (DESIGN.md, "Layers run one way"): checked on every module's imports, parsed with ``ast``
 (nothing is imported), lazy imports inside functions included.
 
-- ``deepipc`` (the model library) knows no bus, simulator or device: no zenoh, ``nodes``, ``drivers`` or
-  ``drivers_mock``;
+- ``deepipc`` (the model library) knows no bus, simulator or device: no zenoh, ``bus``, ``nodes``, ``study``,
+  ``drivers`` or ``drivers_mock``;
+- the bus (``bus``) knows no model, no process, no simulator and no device: no ``deepipc``, torch, ``nodes``,
+  ``study``, ``drivers`` or ``drivers_mock``;
+- the pipeline's processes (``nodes``) never import the simulator or the study: the same node runs on the vehicle;
 - real bridges (``drivers``) never import the simulator (``drivers_mock``), and the simulator never imports the
-  real bridges: what both need (the vehicle's facts, the heading filter) has its own home;
+  real bridges: what both need (the vehicle's facts, the heading filter) has its own home; neither imports a
+  pipeline process or the study;
+- the study (``study``) is the only layer that joins the model, the cores and the simulator; it never needs a real
+  bridge;
 - the homes of shared facts (``vehicle``, ``sensing``, ``units``) import nothing of the project's other packages.
 """
 
@@ -16,7 +22,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-PROJECT = ("deepipc", "drivers", "drivers_mock", "nodes", "vehicle", "sensing", "units")
+PROJECT = ("deepipc", "bus", "nodes", "study", "drivers", "drivers_mock", "vehicle", "sensing", "units")
 HOMES = ("vehicle", "sensing", "units")
 
 
@@ -64,15 +70,34 @@ def test_every_package_is_parsed():
 
 
 def test_the_model_library_knows_no_bus_simulator_or_device():
-    assert _violations("deepipc", ("zenoh", "nodes", "drivers", "drivers_mock")) == []
+    assert _violations("deepipc", ("zenoh", "bus", "nodes", "study", "drivers", "drivers_mock")) == []
+
+
+def test_the_bus_knows_no_model_process_simulator_or_device():
+    assert _violations("bus", ("deepipc", "torch", "nodes", "study", "drivers", "drivers_mock")) == []
+
+
+@pytest.mark.xfail(strict=True, reason="nodes/localization.py still reads the simulated world's routes (--sim-route)")
+def test_pipeline_processes_never_import_the_simulator_or_the_study():
+    assert _violations("nodes", ("drivers_mock", "study", "drivers")) == []
 
 
 def test_real_bridges_never_import_the_simulator():
-    assert _violations("drivers", ("drivers_mock",)) == []
+    assert _violations("drivers", ("drivers_mock", "nodes", "study")) == []
 
 
 def test_the_simulator_never_imports_the_real_bridges():
-    assert _violations("drivers_mock", ("drivers",)) == []
+    assert _violations("drivers_mock", ("drivers", "nodes", "study")) == []
+
+
+def test_the_study_never_needs_a_real_bridge():
+    assert _violations("study", ("drivers",)) == []
+
+
+def test_every_python_package_is_under_a_rule():
+    """A new top-level package must be given its place in the layers here before it can land."""
+    found = {p.parent.name for p in REPO.glob("*/__init__.py")}
+    assert found == set(PROJECT), f"packages without a rule: {sorted(found - set(PROJECT))}"
 
 
 @pytest.mark.parametrize("home", HOMES)

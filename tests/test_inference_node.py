@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nodes.codec import decode, encode
-from nodes.core import CoreRunner
+from bus.codec import decode, encode
+from bus.core import CoreRunner
 from nodes.inference import InferenceCore, block_max
-from nodes.messages import example
+from bus.messages import example
 from units import NS as S
 
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from nodes import keys as K
-from nodes import messages as M
+from bus import keys as K
+from bus import messages as M
 
 
 def test_every_key_names_a_known_schema_and_sane_budget():

@@ -4,7 +4,7 @@
 One launch of the real process list (``deploy/processes.toml``, DeepIPC driving test_01 with the shipped
 checkpoint), then each process in turn is killed with SIGKILL while the WHILL is driving on DeepIPC's commands
 (``bench/kill_recovery.py``'s harness watches ``whill.state`` and ``control.cmd`` like the WHILL driver does).
-Every node the vehicle needs hands over to its warm standby (``nodes/standby.py``) instead of reloading a model,
+Every node the vehicle needs hands over to its warm standby (``bus/standby.py``) instead of reloading a model,
 SciPy or the world; the router (every link at once) restarts cold. The default run kills each of them; the two
 that only watch (the simulated safety driver, the monitor) are ``slow``
 (``deploy/test.sh -m slow tests/test_kill_recovery.py``).

@@ -10,12 +10,12 @@ import msgpack
 import pytest
 
 from conftest import PROCS, free_port
-from nodes import keys as K
-from nodes.bus import BusArgs, open_session
-from nodes.codec import decode, encode
+from bus import keys as K
+from bus.session import BusArgs, open_session
+from bus.codec import decode, encode
 from nodes.launch_request import (ListProcesses, RequestRefused, StartVariant, StopProcess, check_request)
-from nodes.mcap_io import MAGIC
-from nodes.recording_check import mcap_problem
+from bus.mcap_io import MAGIC
+from bus.recording_check import mcap_problem
 
 VARIANTS = {"gnss": ("mock", "real", "replay"), "camera": ("mock",)}
 PROCESSES = ("router", "gnss", "camera")

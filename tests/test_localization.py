@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from deepipc.geodesy import offset_m_to_latlon
-from nodes.codec import decode, encode
-from nodes.core import CoreRunner
+from bus.codec import decode, encode
+from bus.core import CoreRunner
 from nodes.localization import LocalizationCore, Route
-from nodes.messages import example
+from bus.messages import example
 from units import NS as S
 
 LAT0, LON0 = 34.0, 135.0  # any origin

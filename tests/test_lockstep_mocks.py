@@ -12,9 +12,9 @@ import pytest
 from drivers_mock import camera, gnss, imu, testing, whill
 from drivers_mock.render import RenderOptions
 from drivers_mock.sim import build_mocks, build_sim
-from nodes import keys as K
-from nodes.core import Core, Out
-from nodes.lockstep import Lockstep, decoded
+from bus import keys as K
+from bus.core import Core, Out
+from bus.lockstep import Lockstep, decoded
 from units import NS
 
 SECONDS = 1.5

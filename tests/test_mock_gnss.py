@@ -9,8 +9,8 @@ import pytest
 
 from drivers_mock.geo import C_EQUATORIAL_M, C_MERIDIONAL_M, GeoOrigin
 from drivers_mock.gnss import GnssOptions, MockGnss
-from nodes.core import Core, Out
-from nodes.lockstep import Lockstep, decoded
+from bus.core import Core, Out
+from bus.lockstep import Lockstep, decoded
 from units import NS
 
 ORIGIN = GeoOrigin(34.7, 137.4, 30.0)

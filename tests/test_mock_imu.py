@@ -11,8 +11,8 @@ from drivers_mock.geo import bearing_from_yaw, wrap_pi
 from drivers_mock.imu import G, ImuOptions, MagneticField, MockImu
 from drivers_mock.kinematics import DiffDrive
 from drivers_mock.whill import MockWhill
-from nodes.core import Core, Out
-from nodes.lockstep import Lockstep, decoded
+from bus.core import Core, Out
+from bus.lockstep import Lockstep, decoded
 from sensing.heading_filter import HeadingFilter
 from units import NS
 from vehicle.whill import DriveLimits

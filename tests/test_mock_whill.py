@@ -12,8 +12,8 @@ from drivers_mock import kinematics as K
 from drivers_mock import testing
 from drivers_mock.scene import Scene
 from drivers_mock.whill import ENCODER_UNIT_MPS, MockWhill
-from nodes.core import Core, Out
-from nodes.lockstep import Lockstep, decoded
+from bus.core import Core, Out
+from bus.lockstep import Lockstep, decoded
 from units import NS
 from vehicle import whill as V
 from vehicle.whill import COMMAND_HOLD_S

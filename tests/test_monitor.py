@@ -7,9 +7,9 @@ import json
 import cv2
 import numpy as np
 
-from nodes.codec import encode
-from nodes.core import CoreRunner
-from nodes.messages import example
+from bus.codec import encode
+from bus.core import CoreRunner
+from bus.messages import example
 from nodes.monitor import DriveMonitorCore, VideoSink, compose_frame, finish
 from units import NS as S
 
@@ -87,7 +87,7 @@ def _drive(core, r, t0_ns, poses, collide=()):
 
 
 def test_a_killed_monitor_resumes_its_counts_and_a_clean_stop_clears_them(tmp_path):
-    from nodes.files import write_json_atomic
+    from bus.files import write_json_atomic
     from nodes.monitor import STATE_FILE, load_state
 
     first = DriveMonitorCore(driver="deepipc", condition="noon", video=False)

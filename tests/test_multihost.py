@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO, free_port
-from nodes import keys as K
+from bus import keys as K
 from secure_fixtures import NAMES, make_certs
 from units import NS
 
@@ -205,7 +205,7 @@ def test_three_hosts_cut_and_restore(tmp_path, children, hosts, secure):
     for c in (monitor, compute, vehicle):
         c.stop(timeout=30)
     # The cut link held neither router (a message that may not be dropped, waiting on it, stalls every process of
-    # that router's host; nodes.bus: a router sends to other hosts best effort), and no router's task panicked.
+    # that router's host; bus.session: a router sends to other hosts best effort), and no router's task panicked.
     # Read once the launchers stopped: what a router wrote last is in its log by then.
     for log in sorted((tmp_path / "runs").glob("*/router.log")):
         bad = [x for x in log.read_text(errors="replace").splitlines()

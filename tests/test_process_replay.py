@@ -11,8 +11,8 @@ import sys
 import pytest
 
 from conftest import REPO
-from nodes import process_replay as PR
-from nodes.core import Core, Out
+from study import process_replay as PR
+from bus.core import Core, Out
 
 DATA = REPO / "tests" / "data" / "process_replay"
 

@@ -12,12 +12,12 @@ import time
 import pytest
 
 from conftest import PROCS
-from nodes import keys as K
-from nodes.codec import decode, encode
-from nodes.mcap_io import (MESSAGE_ENCODING, SCHEMA_ENCODING, STATS_TOPIC, McapWriter, ReadResult, RecordingWriter,
+from bus import keys as K
+from bus.codec import decode, encode
+from bus.mcap_io import (MESSAGE_ENCODING, SCHEMA_ENCODING, STATS_TOPIC, McapWriter, ReadResult, RecordingWriter,
                            frame, iter_file, metadata_dict, unframe)
-from nodes import messages as M
-from nodes.messages import example
+from bus import messages as M
+from bus.messages import example
 from nodes.recorder import KeyStats, Recorder, SeqTracker, resolve_keys
 
 VEH = K.DEFAULT_VEHICLE
@@ -309,7 +309,7 @@ def test_default_keys_are_the_recorded_keys_of_the_table():
 
 def test_keys_outside_the_table_are_recorded_with_what_their_header_says(tmp_path):
     from nodes.replay import plan_routes
-    from nodes.mcap_io import list_channels
+    from bus.mcap_io import list_channels
 
     path = tmp_path / "u.mcap"
     w = McapWriter(path)

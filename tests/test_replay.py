@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from conftest import PROCS
-from nodes import keys as K
-from nodes.codec import decode, encode
-from nodes.mcap_io import McapWriter, RecordingWriter, iter_file, list_channels
-from nodes.messages import example
+from bus import keys as K
+from bus.codec import decode, encode
+from bus.mcap_io import McapWriter, RecordingWriter, iter_file, list_channels
+from bus.messages import example
 from nodes.replay import REPLAY_PREFIX, Replayer, plan_routes, rewrite
 from units import NS
 

@@ -10,11 +10,11 @@ import pytest
 
 from drivers_mock.sim import build_sim
 from drivers_mock.world import world_for_seed
-from nodes import keys as K
-from nodes.codec import decode
+from bus import keys as K
+from bus.codec import decode
 from nodes.localization import LocalizationCore, Route
-from nodes.lockstep import Lockstep
-from nodes.mcap_io import McapWriter, RecordingWriter
+from bus.lockstep import Lockstep
+from bus.mcap_io import McapWriter, RecordingWriter
 from units import NS as S
 
 T0 = 1_750_000_000 * S

@@ -1,4 +1,4 @@
-"""The access control built from the key table and the process list (nodes/acl.py): who may publish,
+"""The access control built from the key table and the process list (bus/acl.py): who may publish,
 subscribe and query what, checked on the generated rules; and the rules against the code, so the two cannot
 drift (every node core's inputs and outputs are within its role's grants)."""
 
@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO
-from nodes import acl as A
-from nodes import keys as K
-from nodes.security import read_processes
+from bus import acl as A
+from bus import keys as K
+from bus.security import read_processes
 
 V = K.DEFAULT_VEHICLE
 READERS = {"operator", "observer", "recorder", "monitor", "launcher"}
@@ -157,8 +157,8 @@ def test_core_io_is_within_its_roles_grants(module):
 
 def test_engage_requests_are_logged_with_source_and_identity(monkeypatch):
     from nodes.actuator import engage_log_line
-    from nodes.codec import Message
-    from nodes.security import SECURE_DIR_ENV, engage_authority
+    from bus.codec import Message
+    from bus.security import SECURE_DIR_ENV, engage_authority
 
     req = Message("EngageRequest", 1, 4, 0, "operator-console", 9, True, {"engage": False, "requester": "alice"})
     monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
@@ -172,7 +172,7 @@ def test_engage_requests_are_logged_with_source_and_identity(monkeypatch):
 # -- the launcher's bus: secure mode, refusals -------------------------------------------------------------------
 def _launch_bus(tmp_path, *argv, real=()):
     from nodes.cli import build_parser
-    from nodes.security import LaunchBus
+    from bus.security import LaunchBus
     from nodes.supervisor import ProcessSpec
 
     args = build_parser().parse_args(["launch", "--port", "7500", *argv])
@@ -182,7 +182,7 @@ def _launch_bus(tmp_path, *argv, real=()):
 
 
 def test_real_devices_need_the_secure_mode(tmp_path, monkeypatch):
-    from nodes.security import SECURE_DIR_ENV, SecurityError
+    from bus.security import SECURE_DIR_ENV, SecurityError
 
     monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
     with pytest.raises(SecurityError, match=r"(?s)refusing to start real device bridge\(s\) camera.*make_certs"):
@@ -198,7 +198,7 @@ def test_real_devices_need_the_secure_mode(tmp_path, monkeypatch):
 
 
 def test_secure_launch_gives_every_process_its_identity(tmp_path, monkeypatch):
-    from nodes.security import IDENTITY_ENV, SECURE_DIR_ENV, SecurityError
+    from bus.security import IDENTITY_ENV, SECURE_DIR_ENV, SecurityError
     from secure_fixtures import make_certs
 
     monkeypatch.delenv(SECURE_DIR_ENV, raising=False)

@@ -13,9 +13,9 @@ import time
 import pytest
 
 from conftest import Child, free_port
-from nodes import keys as K
-from nodes.bus import BusArgs, BusError, open_session
-from nodes.codec import decode, encode
+from bus import keys as K
+from bus.session import BusArgs, BusError, open_session
+from bus.codec import decode, encode
 from secure_fixtures import make_certs, secure_session
 
 WITNESSED = 20  # authorised messages to see after the first forged one

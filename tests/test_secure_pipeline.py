@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from conftest import free_port
-from nodes import keys as K
-from nodes.codec import decode, encode
+from bus import keys as K
+from bus.codec import decode, encode
 from secure_fixtures import make_certs, secure_session
 
 

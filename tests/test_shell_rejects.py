@@ -8,11 +8,11 @@ import logging
 
 import pytest
 
-from nodes import core as core_mod
-from nodes import keys as K
-from nodes.codec import decode, encode
-from nodes.core import Core, CoreRunner, Out, _RateLimitedLog
-from nodes.shell import MAX_STEP_ERRORS, NodeShell
+from bus import core as core_mod
+from bus import keys as K
+from bus.codec import decode, encode
+from bus.core import Core, CoreRunner, Out, _RateLimitedLog
+from bus.shell import MAX_STEP_ERRORS, NodeShell
 from units import NS as S
 
 

@@ -1,4 +1,4 @@
-"""Warm standby (nodes/standby.py): the launcher keeps a loaded copy of a process waiting and promotes it the moment
+"""Warm standby (bus/standby.py): the launcher keeps a loaded copy of a process waiting and promotes it the moment
 the running one dies; a node started as a standby opens no session until it is promoted."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pytest
 
 from conftest import PROCS, REPO
 from nodes import supervisor as S
-from nodes.standby import PROMOTE, STANDBY_ENV, wait_for_promotion
+from bus.standby import PROMOTE, STANDBY_ENV, wait_for_promotion
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
 TOY = PROCS / "standby_toy.py"
@@ -179,7 +179,7 @@ def test_stopping_the_run_or_the_process_ends_its_standby(sup_of, tmp_path):
 
 # -- a real node (the mock IMU: the one whose cold start is slowest after inference) ------------------------------------
 def test_a_standby_node_is_invisible_on_the_bus_until_promoted(router, session):
-    from nodes import keys as K
+    from bus import keys as K
 
     env = {**os.environ, "PYTHONUNBUFFERED": "1", STANDBY_ENV: "1"}
     proc = subprocess.Popen([sys.executable, "-m", "drivers_mock.imu", "-e", router.endpoint, "--route", "test_01"],

@@ -13,11 +13,11 @@ import pytest
 from conftest import REPO, free_port
 from drivers_mock.sim import build_sim
 from drivers_mock.world import world_for_seed
-from nodes import keys as K
-from nodes.bus import BusArgs, open_session
-from nodes.codec import decode
-from nodes.lockstep import Lockstep
-from nodes.mcap_io import McapWriter, RecordingWriter
+from bus import keys as K
+from bus.session import BusArgs, open_session
+from bus.codec import decode
+from bus.lockstep import Lockstep
+from bus.mcap_io import McapWriter, RecordingWriter
 from units import NS as S
 
 

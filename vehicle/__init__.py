@@ -2,6 +2,6 @@
 command means (``vehicle.whill``).
 
 Plain numbers and pure functions on the standard library only, so that every layer can import them: the model's
-control (``deepipc.control``), the data set (``nodes.dataset_build``), the simulated plant (``drivers_mock``) and
+control (``deepipc.control``), the data set (``study.dataset_build``), the simulated plant (``drivers_mock``) and
 the real bridge (``drivers.whill``). This package imports nothing of the project.
 """

@@ -31,7 +31,7 @@ braking); the mock's plant (``drivers_mock.kinematics.DiffDrive``) integrates th
 The WHILL applies a drive command for ``COMMAND_HOLD_S`` (200 ms) after it arrived and then stops; a live
 ``control.manual`` (a joystick: a person, the expert or the safety driver) overrides ``control.cmd``
 (:func:`live_command`, the rule of both the mock and the real WHILL). The key table's staleness budget of both
-command keys is this hold (``nodes.keys``).
+command keys is this hold (``bus.keys``).
 
 Only the standard library here: this module is imported by every layer.
 """

@@ -20,9 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from nodes import keys as K  # noqa: E402
-from nodes.bus import BusArgs, add_bus_args, init_logging, open_session  # noqa: E402
-from nodes.codec import decode  # noqa: E402
+from bus import keys as K  # noqa: E402
+from bus.session import BusArgs, add_bus_args, init_logging, open_session  # noqa: E402
+from bus.codec import decode  # noqa: E402
 
 
 def main() -> int:

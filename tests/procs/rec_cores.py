@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from nodes.core import Core, Out
+from bus.core import Core, Out
 
 EARTH_R = 6_378_137.0
 ORIGIN = (35.0, 139.0)  # lat, lon of the toy route's frame

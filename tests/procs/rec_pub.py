@@ -1,5 +1,5 @@
 """A publisher for recorder tests and the recording bench: emits key-table keys at their table rates with valid
-messages (``nodes.messages.example`` fields) and realistic sizes (HD720 RGBD frames with image-like content,
+messages (``bus.messages.example`` fields) and realistic sizes (HD720 RGBD frames with image-like content,
 SegLabels, Prediction with small seg/bev maps, node heartbeats).
 
     python tests/procs/rec_pub.py -e tcp/127.0.0.1:7447 [--keys camera.rgbd,gnss.fix] [--duration S | --count N]
@@ -26,10 +26,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from nodes import keys as K  # noqa: E402
-from nodes.bus import BusArgs, init_logging, open_session, publisher_options  # noqa: E402
-from nodes.codec import encode  # noqa: E402
-from nodes.messages import example  # noqa: E402
+from bus import keys as K  # noqa: E402
+from bus.session import BusArgs, init_logging, open_session, publisher_options  # noqa: E402
+from bus.codec import encode  # noqa: E402
+from bus.messages import example  # noqa: E402
 from units import NS  # noqa: E402
 
 STATUS_NODES = ("camera", "gnss", "imu", "whill", "localization", "inference", "actuator")

@@ -1,4 +1,4 @@
-"""A process that speaks the warm-standby protocol (nodes/standby.py) without a bus, for launcher tests.
+"""A process that speaks the warm-standby protocol (bus/standby.py) without a bus, for launcher tests.
 
 Started as a standby it prints its STANDBY line (after ``--standby-build-s`` of "loading"; ``--fail-standby``
 exits 3 instead), waits to be promoted and then runs like a plain start: READY, then waits for SIGTERM."""
@@ -9,7 +9,7 @@ import sys
 import threading
 
 sys.path.insert(0, __file__.rsplit("/tests/", 1)[0])
-from nodes.standby import STANDBY_LINE, is_standby, wait_for_promotion  # noqa: E402
+from bus.standby import STANDBY_LINE, is_standby, wait_for_promotion  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--standby-build-s", type=float, default=0.0)

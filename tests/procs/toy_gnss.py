@@ -1,8 +1,8 @@
 """A tiny GNSS device for launcher and swap tests: a valid RTK fix at 10 Hz."""
 
-from nodes.core import Core, Out
-from nodes.messages import example
-from nodes.shell import node_main
+from bus.core import Core, Out
+from bus.messages import example
+from bus.shell import node_main
 
 
 class ToyGnss(Core):

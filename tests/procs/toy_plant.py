@@ -1,7 +1,7 @@
 """A tiny node for bus tests: echoes the throttle of the latest fresh control.cmd as wheel speeds at 20 Hz."""
 
-from nodes.core import Core, Out
-from nodes.shell import node_main
+from bus.core import Core, Out
+from bus.shell import node_main
 
 
 class ToyPlant(Core):

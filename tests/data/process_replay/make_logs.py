@@ -1,11 +1,11 @@
 """Writes the process-replay input log ``drive.mcap`` (deterministic: same bytes on every run).
 
-A scripted 6 s drive in the recorder's format (``nodes.mcap_io.RecordingWriter``), with the things a replay test
+A scripted 6 s drive in the recorder's format (``bus.mcap_io.RecordingWriter``), with the things a replay test
 should see: control.cmd at 20 Hz (steering sine, throttle ramp) with a 0.6 s dropout (the command goes stale) and
 one malformed sample; gnss.fix at 10 Hz moving north-east; imu.heading at 50 Hz turning slowly, with a burst of
 invalid readings; receive jitter of a few ms.
 
-    .venv/bin/python tests/data/process_replay/make_logs.py [OUT_DIR]   # then: python -m nodes.process_replay --update
+    .venv/bin/python tests/data/process_replay/make_logs.py [OUT_DIR]   # then: python -m study.process_replay --update
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[2]))
 
-from nodes import keys as K  # noqa: E402
-from nodes.codec import encode  # noqa: E402
-from nodes.mcap_io import McapWriter, RecordingWriter  # noqa: E402
+from bus import keys as K  # noqa: E402
+from bus.codec import encode  # noqa: E402
+from bus.mcap_io import McapWriter, RecordingWriter  # noqa: E402
 from units import NS  # noqa: E402
 
 T0 = 1_700_000_000 * NS

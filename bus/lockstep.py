@@ -15,8 +15,8 @@ import heapq
 from dataclasses import dataclass, field
 from typing import Callable
 
-from nodes.core import Core, CoreRunner, Encoded
-from nodes.codec import decode
+from bus.core import Core, CoreRunner, Encoded
+from bus.codec import decode
 from units import NS
 
 

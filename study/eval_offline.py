@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def test_routes(args) -> list[str]:
     from drivers_mock.world import resolve_world
-    from nodes.collect import select_routes
+    from study.collect import select_routes
 
     world = resolve_world(None, args.world_seed, args.world_cache)
     names = world.route_names("test")
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from deepipc.checkpoint import load_checkpoint
     from deepipc.dataset import DrivingDataset
     from deepipc.evaluate import OFFLINE_COLUMNS, evaluate_offline_run, markdown_table, summarize, write_results
-    from nodes.dataset_build import build_cache
+    from study.dataset_build import build_cache
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -5,7 +5,7 @@ SciPy (1.5 s on a quiet 2-core machine, 2-4 s beside a running pipeline), the in
 model (~1 s). The vehicle stands still for all of it. A standby has done all of that before it is needed, so the
 launcher's restart becomes one line on a pipe.
 
-The protocol, between the launcher (``nodes/supervisor.py``) and ``nodes.shell.node_main``:
+The protocol, between the launcher (``nodes/supervisor.py``) and ``bus.shell.node_main``:
 
 1. The launcher starts the process's own command with ``DEEPIPC_STANDBY=1`` in its environment and a pipe on its
    stdin.

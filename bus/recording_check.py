@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nodes.mcap_io import MAGIC
+from bus.mcap_io import MAGIC
 
 
 def mcap_problem(path: str | Path) -> str | None:

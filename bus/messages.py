@@ -25,7 +25,7 @@ import numpy as np
 
 NUM_CLASSES = 20  # None + the 19 Cityscapes classes
 
-# Wire layout of arrays (nodes.codec): each starts at a multiple of this in the payload.
+# Wire layout of arrays (bus.codec): each starts at a multiple of this in the payload.
 ARRAY_ALIGN = 64
 # The largest frame a camera of the system can send: the ZED's 2K mode, 2208 x 1242 (it runs at HD720, 1280 x
 # 720). Bounds the free dimensions of camera-sized arrays, and so the payload a consumer accepts on their keys.

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-from nodes.keys import KeySpec
+from bus.keys import KeySpec
 from units import NS
 
 

@@ -14,13 +14,13 @@ the authority to move the vehicle is a credential, not a key name:
   nothing but their own heartbeat.
 
 The grants below are the one place where this is written. They are spelled with key-table names
-(``nodes.keys``), and the process list gives each process its role (its ``role`` field, else its device, else
+(``bus.keys``), and the process list gives each process its role (its ``role`` field, else its device, else
 its name). ``tests/test_secure_acl.py`` checks that every node core's inputs and outputs are within its role's
 grants, so code and rules cannot drift apart.
 
 This module is pure (no Zenoh, no files): ``router_acl`` returns the ``access_control`` section as a dict that
-``nodes.security`` puts into the router's configuration. ``python -m nodes.acl identities`` lists the identities a
-deployment needs (used by ``deploy/make_certs.sh``); ``python -m nodes.acl show`` prints the ACL as JSON5.
+``bus.security`` puts into the router's configuration. ``python -m bus.acl identities`` lists the identities a
+deployment needs (used by ``deploy/make_certs.sh``); ``python -m bus.acl show`` prints the ACL as JSON5.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import re
 import sys
 from dataclasses import dataclass
 
-from nodes import keys as K
+from bus import keys as K
 
 ALL = "*"  # in a grant: every key of the vehicle
 
@@ -230,7 +230,7 @@ def identities_of(processes: list[dict], extra: tuple[str, ...] = ("operator", "
         if role == "router":
             continue
         if role not in GRANTS:
-            raise AclError(f"process {p.get('name')!r}: role {role!r} has no grants in nodes/acl.py "
+            raise AclError(f"process {p.get('name')!r}: role {role!r} has no grants in bus/acl.py "
                            f"(known: {', '.join(GRANTS)}); give it a `role = ...` in the process list")
         if GRANTS[role].sim_only and not sim:
             continue
@@ -243,7 +243,7 @@ def identities_of(processes: list[dict], extra: tuple[str, ...] = ("operator", "
 def allowed(acl: dict, identity: str, message: str, flow: str, key: str) -> bool:
     """Whether ``acl`` lets ``identity`` send (ingress) or receive (egress) ``message`` on the concrete ``key``:
     a small model of Zenoh's matching (exact keys, ``*``, ``$*`` within a chunk, trailing ``**``), for tests and
-    for `python -m nodes.acl check`."""
+    for `python -m bus.acl check`."""
     subjects = {s["id"] for s in acl["subjects"] if identity in s.get("cert_common_names", [])}
     rule_ids = {r for p in acl["policies"] if set(p["subjects"]) & subjects for r in p["rules"]}
     for r in acl["rules"]:
@@ -274,9 +274,9 @@ def _chunks_match(ke: list[str], key: list[str]) -> bool:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    from nodes.security import read_processes
+    from bus.security import read_processes
 
-    p = argparse.ArgumentParser(prog="python -m nodes.acl", allow_abbrev=False,
+    p = argparse.ArgumentParser(prog="python -m bus.acl", allow_abbrev=False,
                                 description="the roles and the router's access control")
     p.add_argument("what", choices=("identities", "show"))
     p.add_argument("--processes", default=None, help="the process list (default deploy/processes.toml)")

@@ -8,13 +8,13 @@ Keys are versioned and scoped by vehicle:  ``<prefix>/<vehicle>/<suffix>`` with 
 e.g. ``ipc/v1/whill0/sensor/camera/rgbd``. A fleet is many vehicles on one Zenoh network. Replay publishes under
 another prefix (``replay/ipc/v1/...``) unless asked to stand in for a device.
 
-This module imports nothing from Zenoh so that pure cores and tools can read it; ``nodes.bus`` maps the QoS
+This module imports nothing from Zenoh so that pure cores and tools can read it; ``bus.session`` maps the QoS
 names below to Zenoh's enums.
 
 Size limits: the bus is untrusted, so every key bounds what a consumer accepts before it decodes anything. The
 msgpack part of a message (the payload of a message without arrays, the attachment of one with arrays) is at most
 ``max_meta_bytes``; the raw-array payload is at most ``max_array_bytes``, derived from the schema's array bounds
-(``nodes.messages.ArraySpec.max_shape``: for the camera, the ZED's largest frame).
+(``bus.messages.ArraySpec.max_shape``: for the camera, the ZED's largest frame).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import re
 from dataclasses import dataclass, field
 from functools import cached_property
 
-from nodes import messages as M
+from bus import messages as M
 from vehicle.whill import COMMAND_HOLD_S
 
 PREFIX = "ipc/v1"
@@ -40,7 +40,7 @@ _SEGMENT = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 @dataclass(frozen=True)
 class Qos:
-    """Publication QoS, in words; ``nodes.bus.publisher_options`` turns it into Zenoh options.
+    """Publication QoS, in words; ``bus.session.publisher_options`` turns it into Zenoh options.
 
     congestion: "block" waits for room (commands, small sensor data that must not be lost);
                 "drop" drops under pressure (big frames: the newest frame matters, not an old one).
@@ -59,7 +59,7 @@ class Qos:
 class KeySpec:
     name: str  # short id used in code: "camera.rgbd"
     suffix: str  # key below <prefix>/<vehicle>/, may hold {placeholders}
-    msg_type: str  # message type in nodes.messages
+    msg_type: str  # message type in bus.messages
     version: int  # message version carried in every header
     rate_hz: float  # nominal publication rate; 0 = event (published on change)
     stale_s: float | None  # an input older than this is stale; None = never (events)

@@ -16,7 +16,7 @@ What the shell does, and nothing more:
   (a step that raises without new messages, or again without them) ``MAX_STEP_ERRORS`` times in a row ends
   the process, for the launcher to restart it;
 * stops cleanly on SIGINT/SIGTERM: undeclares, publishes a last ``stopping`` status, closes the session;
-* started as a warm standby (``nodes/standby.py``), builds its core, then waits to be promoted before it opens
+* started as a warm standby (``bus/standby.py``), builds its core, then waits to be promoted before it opens
   its session: its generation, liveliness token and READY line are those of the moment it takes over.
 
 ``node_main`` is the entry point every node and device module calls.
@@ -36,11 +36,11 @@ import traceback
 from collections import deque
 from typing import Callable
 
-from nodes import keys as K
-from nodes.bus import BusArgs, BusError, add_bus_args, init_logging, open_session, publisher_options
-from nodes.codec import encode
-from nodes.core import Core, CoreRunner, Encoded, _RateLimitedLog
-from nodes.standby import STANDBY_LINE, is_standby, wait_for_promotion
+from bus import keys as K
+from bus.session import BusArgs, BusError, add_bus_args, init_logging, open_session, publisher_options
+from bus.codec import encode
+from bus.core import Core, CoreRunner, Encoded, _RateLimitedLog
+from bus.standby import STANDBY_LINE, is_standby, wait_for_promotion
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -311,7 +311,7 @@ def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list
         log.error("%s: cannot start: %s", args.name, e)
         return 2
     if is_standby():
-        # Built and waiting, with no session yet (nodes/standby.py): the launcher promotes it when the running
+        # Built and waiting, with no session yet (bus/standby.py): the launcher promotes it when the running
         # copy dies.
         print(f"{STANDBY_LINE} {args.name}", flush=True)
         log.info("%s: standby: built, waiting to be promoted", args.name)

@@ -4,7 +4,7 @@ with and without shared memory, against a raw local copy of the frame measured i
 Latency is end to end as a node sees it: from before ``encode`` in the publisher process to after ``decode``
 (validation included) in the subscriber process, on the shared monotonic clock.
 
-    .venv/bin/python bench/bus.py [--small N] [--frames N] [--json]
+    .venv/bin/python bench/bus_transport.py [--small N] [--frames N] [--json]
 
 With ``--json`` the last line is one JSON object:
 ``small_ms_median, small_ms_p99, frame_ms_median, frame_ms_p99, frame_shm_ms_median`` (+ p99, copy baseline).
@@ -29,9 +29,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from nodes.bus import BusArgs, init_logging, open_session  # noqa: E402
-from nodes.codec import decode, encode  # noqa: E402
-from nodes.messages import example  # noqa: E402
+from bus.session import BusArgs, init_logging, open_session  # noqa: E402
+from bus.codec import decode, encode  # noqa: E402
+from bus.messages import example  # noqa: E402
 
 KEY = "bench/bus/{kind}"
 

@@ -48,7 +48,7 @@ import os
 import threading
 from dataclasses import dataclass, field
 
-from nodes.keys import MAX_SAMPLE_BYTES, Qos
+from bus.keys import MAX_SAMPLE_BYTES, Qos
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENDPOINT_ENV = "DEEPIPC_ZENOH_ENDPOINT"  # lets a launcher move the whole system to another port
@@ -75,13 +75,13 @@ class BusArgs:
     cfg: list[str] = field(default_factory=list)
     connect_timeout_s: float = 10.0
     shm: bool = True
-    # The secure mode (nodes.security): a certificate folder and the identity to connect with.
+    # The secure mode (bus.security): a certificate folder and the identity to connect with.
     secure_dir: str | None = None
     identity: str | None = None
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> "BusArgs":
-        from nodes.security import default_cert_dir, default_identity
+        from bus.security import default_cert_dir, default_identity
 
         return cls(mode=ns.mode, connect=list(ns.connect or []), listen=list(ns.listen or []),
                    config=ns.config, cfg=list(ns.cfg or []),
@@ -205,8 +205,8 @@ def make_config(a: BusArgs | None = None):
 
 
 def _apply_secure(conf, a: BusArgs, mode: str) -> None:
-    """Mutual TLS with this process's own certificate; default endpoints become tls/ (nodes.security)."""
-    from nodes.security import SecurityError, tls_section, to_tls
+    """Mutual TLS with this process's own certificate; default endpoints become tls/ (bus.security)."""
+    from bus.security import SecurityError, tls_section, to_tls
 
     try:
         tls = tls_section(a.secure_dir, a.identity or "observer", router=mode == "router")
@@ -221,7 +221,7 @@ def _apply_secure(conf, a: BusArgs, mode: str) -> None:
 
 
 def _check_secure(conf, mode: str) -> None:
-    from nodes.security import SecurityError, check_secure_endpoints
+    from bus.security import SecurityError, check_secure_endpoints
 
     for what in ("listen", "connect"):
         eps = json.loads(conf.get_json(f"{what}/endpoints"))

@@ -13,14 +13,14 @@ File layout (MCAP, https://mcap.dev/spec), written by ``McapWriter``:
 Message framing of the ``deepipc-msgpack`` encoding (one Zenoh sample = one MCAP message, bit-exact):
 
     u32 little-endian attachment length A (0xFFFFFFFF: the sample had no attachment)
-    A bytes  the Zenoh attachment (msgpack header/fields/array table of ``nodes.codec``)
+    A bytes  the Zenoh attachment (msgpack header/fields/array table of ``bus.codec``)
     rest     the Zenoh payload (msgpack message, or the raw array bytes when there is an attachment)
 
 log_time = receive time (wall-clock ns, made monotonic within a recording), publish_time = the header's capture
 stamp ``stamp_ns``, sequence = the header's ``seq`` (mod 2^32).
 
 The schema of a ``deepipc-msgpack`` channel (encoding ``deepipc-schema-json``) is JSON: the message type and
-version with its field and array lists from ``nodes.messages`` (``schema_json``).
+version with its field and array lists from ``bus.messages`` (``schema_json``).
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def unframe(data: bytes | memoryview) -> tuple[bytes, bytes | None]:
 
 
 def peek_header(payload: bytes | bytearray | memoryview, attachment: bytes | None) -> dict | None:
-    """The ``nodes.codec`` header of a message (type, ver, seq, stamp_ns, source, gen) without validating the
+    """The ``bus.codec`` header of a message (type, ver, seq, stamp_ns, source, gen) without validating the
     rest, or None when the bytes are not a deepipc message."""
     try:
         meta = msgpack.unpackb(attachment if attachment is not None else payload, raw=False)
@@ -84,8 +84,8 @@ def peek_header(payload: bytes | bytearray | memoryview, attachment: bytes | Non
 
 
 def schema_json(msg_type: str, version: int | None = None) -> bytes:
-    """The schema record data of a deepipc message type: its fields and arrays from ``nodes.messages``."""
-    from nodes import messages as M
+    """The schema record data of a deepipc message type: its fields and arrays from ``bus.messages``."""
+    from bus import messages as M
 
     s = M.schema(msg_type, version)
     fields = {}
@@ -105,7 +105,7 @@ def schema_json(msg_type: str, version: int | None = None) -> bytes:
                      **({"doc": a.doc} if a.doc else {})} for name, a in s.arrays.items()}
     return json.dumps({"type": s.type, "version": s.version, "doc": s.doc, "fields": fields, "arrays": arrays,
                        "header": ["type", "ver", "seq", "stamp_ns", "source", "gen"],
-                       "codec": "nodes.codec: msgpack {header, valid, fields[, arrays]}; arrays as raw C-order "
+                       "codec": "bus.codec: msgpack {header, valid, fields[, arrays]}; arrays as raw C-order "
                                 "bytes in the payload, their table in the attachment",
                        "framing": FRAMING}, sort_keys=True).encode()
 
@@ -370,7 +370,7 @@ def channel_metadata(key: str, spec=None, *, vehicle: str | None = None, prefix:
 def match_key(key: str, prefixes: Iterable[str] = ()):
     """(spec, prefix, vehicle) of the key-table entry a full key belongs to, under the live prefix or any of
     ``prefixes``; (None, None, None) when the key is not in the table."""
-    from nodes import keys as K
+    from bus import keys as K
 
     for p in (K.PREFIX, "replay/" + K.PREFIX, *prefixes):
         s = K.match(key, "*", p)

@@ -3,15 +3,15 @@
 For every registered process, the recorded messages of the keys that feed its inputs are read from an MCAP
 recording and delivered in log-time order through ``CoreRunner.receive``; the recorded log times are the clock
 (``now_ns`` for freshness and ``wall_ns`` for stamps), the core ticks at its ``rate_hz`` from the first message
-and steps on every arrival of a ``wake_on`` input, as it does in a process and in ``nodes.lockstep``. Every output
+and steps on every arrival of a ``wake_on`` input, as it does in a process and in ``bus.lockstep``. Every output
 is decoded and compared with the stored reference: the same number of outputs, the same keys, valid flags and
 sequence numbers in the same order, at the same times, and fields equal (strings, booleans, integers exactly;
 floats within ``rtol``/``atol``; arrays by dtype, shape and content). Timing-dependent fields (capture stamps,
 ``compute_ms``, ``uptime_s``, ...) are ignored.
 
-    python -m nodes.process_replay              # compare every registered process; exit 1 on a difference
-    python -m nodes.process_replay --update     # regenerate the references (review the diff, commit)
-    python -m nodes.process_replay --list
+    python -m study.process_replay              # compare every registered process; exit 1 on a difference
+    python -m study.process_replay --update     # regenerate the references (review the diff, commit)
+    python -m study.process_replay --list
 
 Register a process (the pipeline cores go here as they land)::
 
@@ -39,10 +39,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from nodes import keys as K
-from nodes.codec import Message, decode
-from nodes.core import Core, CoreRunner
-from nodes.mcap_io import MESSAGE_ENCODING, ReadResult, iter_file, list_channels, match_key
+from bus import keys as K
+from bus.codec import Message, decode
+from bus.core import Core, CoreRunner
+from bus.mcap_io import MESSAGE_ENCODING, ReadResult, iter_file, list_channels, match_key
 from units import NS
 
 REPO = Path(__file__).resolve().parent.parent
@@ -181,7 +181,7 @@ def run_process(cfg: ProcessConfig, log: str | Path | None = None) -> list[dict[
 
     def step(t: int, wake: bool = False) -> None:
         if wake and runner.last_step_ns == t:
-            return  # already stepped at this instant (a tick), as nodes.lockstep does
+            return  # already stepped at this instant (a tick), as bus.lockstep does
         for e in runner.step(t, t):
             outputs.append({"t_ns": t - t0, "key": e.name, **summarise(decode(e.payload, e.attachment))})
 
@@ -284,7 +284,7 @@ def check(cfg: ProcessConfig) -> list[str]:
     """Runs one process and compares it with its reference file."""
     ref_path = _path(cfg.ref)
     if not ref_path.is_file():
-        return [f"{cfg.name}: no reference {cfg.ref}; create it with python -m nodes.process_replay --update "
+        return [f"{cfg.name}: no reference {cfg.ref}; create it with python -m study.process_replay --update "
                 f"{cfg.name}"]
     ref = json.loads(ref_path.read_text())
     notes = []
@@ -305,7 +305,7 @@ def update(cfg: ProcessConfig) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m nodes.process_replay", description=__doc__.split("\n\n")[0], allow_abbrev=False)
+        prog="python -m study.process_replay", description=__doc__.split("\n\n")[0], allow_abbrev=False)
     ap.add_argument("names", nargs="*", help="processes to run (default: all registered)")
     ap.add_argument("--update", action="store_true", help="regenerate the reference outputs")
     ap.add_argument("--list", action="store_true", help="list the registered processes")

@@ -13,9 +13,9 @@ import logging
 import threading
 import time
 
-from nodes import keys as K
-from nodes.bus import BusArgs, BusError, init_logging, make_config
-from nodes.shell import install_stop_handlers, setup_logging
+from bus import keys as K
+from bus.session import BusArgs, BusError, init_logging, make_config
+from bus.shell import install_stop_handlers, setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,7 @@ def add_acl_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("access control (the secure mode)")
     g.add_argument("--acl", metavar="FILE", default=None,
                    help="the access_control section (JSON5) to enforce; with --secure and no --acl it is built "
-                        "from the process list and nodes/acl.py")
+                        "from the process list and bus/acl.py")
     g.add_argument("--processes", default=None, help="the process list the ACL is built from "
                                                      "(default deploy/processes.toml)")
     g.add_argument("--peer-router", action="append", default=[], metavar="NAME[=ROLE+ROLE]",
@@ -76,8 +76,8 @@ def _apply_acl(conf, args: argparse.Namespace, a: BusArgs) -> str:
     """Puts the access control into the router's config; returns a note for the READY line."""
     from pathlib import Path
 
-    from nodes import acl as A
-    from nodes.security import read_processes
+    from bus import acl as A
+    from bus.security import read_processes
 
     if getattr(args, "acl", None):
         text = Path(args.acl).read_text() if Path(args.acl).is_file() else None

@@ -6,7 +6,7 @@ Train and validation sets come from the train-val recordings, split by route (``
 fourth train-val route: trainval_04, trainval_08, trainval_12, both conditions), as the paper keeps its val set
 apart from the train set. The cache (``--cache``, default runs/cache) is built once from the MCAP files and
 memory-mapped afterwards. ``--resume`` continues an interrupted run from ``OUT/state.pt``.
-For several machines or GPUs: ``torchrun --nproc_per_node N -m nodes.train_cmd ...``.
+For several machines or GPUs: ``torchrun --nproc_per_node N -m study.train_cmd ...``.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from deepipc.config import get_config
     from deepipc.dataset import DrivingDataset, cache_bytes, split_runs
     from deepipc.train import TrainOptions, Trainer
-    from nodes.dataset_build import build_cache
+    from study.dataset_build import build_cache
 
     cfg = get_config(args.config)
     conds = [c for c in args.conditions.split(",") if c]

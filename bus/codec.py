@@ -12,7 +12,7 @@ Packing a multi-megabyte array inside msgpack costs ~10x the raw path, hence the
 version, a per-publisher sequence number, the capture time (wall-clock ns), the publishing process's source id
 and its generation (changes whenever the process restarts, so consumers can reset what depends on it).
 
-Decoding validates everything against the schema in ``nodes.messages``; a bad message raises ``MessageError``
+Decoding validates everything against the schema in ``bus.messages``; a bad message raises ``MessageError``
 whose text names what is wrong, and nothing else: the bytes come from the network (see "decoding untrusted bytes"
 below for what is checked before anything is allocated). An array's dtype on the wire is the schema's, exactly as
 ``numpy.dtype.str`` spells it little-endian (``"|u1"``, ``"<f4"``); its offset is a multiple of 64, its
@@ -29,8 +29,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from nodes import keys as K
-from nodes import messages as M
+from bus import keys as K
+from bus import messages as M
 
 ALIGN = M.ARRAY_ALIGN
 HEADER_KEYS = ("type", "ver", "seq", "stamp_ns", "source", "gen")

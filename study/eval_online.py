@@ -2,7 +2,7 @@
 
     deepipc eval-online --checkpoint checkpoints/deepipc_lite.pt            # 6 test routes x 2 conditions x 3 runs
 
-Each run is the live pipeline in lockstep (``nodes.lockstep``, the real codec on every message): the four mock
+Each run is the live pipeline in lockstep (``bus.lockstep``, the real codec on every message): the four mock
 devices (camera at its real 10 Hz), localization, the inference node with the model, the actuator (engaged at
 start) and the safety driver (``drivers_mock.safety``), which takes over before a collision or leaving the route
 and counts its interventions and their time. A run ends when localization reports the goal reached (completed),
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.eval_offline import add_common, command_line, test_routes
+from study.eval_offline import add_common, command_line, test_routes
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
 
@@ -74,7 +74,7 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     from nodes.actuator import ActuatorConfig, ActuatorCore
     from nodes.inference import InferenceCore
     from nodes.localization import LocalizationCore, Route as LocRoute
-    from nodes.lockstep import Lockstep, decoded
+    from bus.lockstep import Lockstep, decoded
 
     t0 = time.perf_counter()
     sim = build_sim(world, route=route, condition=condition, run_seed=run_seed, cache_dir=cache_dir)

@@ -4,8 +4,8 @@ A *core* is the whole behaviour of a node or device: ``step(inputs, now_ns)`` ta
 and the time, and returns the messages to publish. It does no I/O, reads no clock and knows nothing of Zenoh.
 The same core then runs
 
-* as a process over Zenoh (``nodes.shell.NodeShell`` binds it to keys),
-* in lockstep with other cores in one process, faster than real time (``nodes.lockstep``), and
+* as a process over Zenoh (``bus.shell.NodeShell`` binds it to keys),
+* in lockstep with other cores in one process, faster than real time (``bus.lockstep``), and
 * in replay tests fed from recordings.
 
 ``CoreRunner`` is the part shared by all three: it decodes and validates incoming payloads against the key
@@ -26,9 +26,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from nodes import keys as K
-from nodes.codec import Message, MessageError, decode, encode
-from nodes.freshness import FreshnessSet, InputStatus
+from bus import keys as K
+from bus.codec import Message, MessageError, decode, encode
+from bus.freshness import FreshnessSet, InputStatus
 
 log = logging.getLogger(__name__)
 

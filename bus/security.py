@@ -31,7 +31,7 @@ class SecurityError(ValueError):
 
 def identity_files(cert_dir: str | Path, identity: str) -> dict[str, str]:
     """Paths of the CA, the certificate and the key of ``identity``; a clear error naming what is missing."""
-    from nodes.acl import AclError, check_identity
+    from bus.acl import AclError, check_identity
 
     d = Path(cert_dir)
     try:
@@ -118,8 +118,8 @@ def default_identity(fallback: str) -> str:
 
 def engage_authority(secure_dir: str | None = None) -> str:
     """What the actuator can say about who sent an engage request: on the secure bus the router admits
-    control.engage only from the identities whose role publishes it (nodes.acl); otherwise anyone."""
-    from nodes.acl import GRANTS
+    control.engage only from the identities whose role publishes it (bus.acl); otherwise anyone."""
+    from bus.acl import GRANTS
 
     if not (secure_dir or default_cert_dir()):
         return "unauthenticated bus: any client could have sent it"
@@ -198,7 +198,7 @@ class LaunchBus:
             self.router_args += ["--vehicle", args.vehicle]
         self.identities: dict[str, str] = {}
         if self.secure_dir:
-            from nodes.acl import role_of
+            from bus.acl import role_of
 
             roles = {str(e.get("name")): role_of(e) for e in read_processes(processes_path)}
             router_id = getattr(args, "router_identity", None) or "router"
@@ -239,7 +239,7 @@ class LaunchBus:
         return insecure_real_refusal(["(swap to real)"])
 
     def watch_args(self):
-        from nodes.bus import BusArgs
+        from bus.session import BusArgs
 
         return BusArgs(connect=[self.endpoint], connect_timeout_s=5.0, secure_dir=self.secure_dir,
                        identity="launcher")

@@ -43,7 +43,7 @@ def _name_of(ch) -> str | None:
     name = ch.metadata.get("name")
     if name:
         return name
-    from nodes.mcap_io import match_key
+    from bus.mcap_io import match_key
 
     spec, _, _ = match_key(ch.topic)
     return spec.name if spec is not None else None
@@ -69,8 +69,8 @@ def _throttle_scale(arrays: dict, speed_setting_mps: float) -> float:
 def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sample_hz: float = SAMPLE_HZ,
             speed_setting_mps: float = SPEED_SETTING_MPS) -> tuple[dict, dict]:
     """(arrays, meta) of the samples of one recording."""
-    from nodes.codec import decode
-    from nodes.mcap_io import ReadResult, iter_file, metadata_dict
+    from bus.codec import decode
+    from bus.mcap_io import ReadResult, iter_file, metadata_dict
 
     path = Path(path)
     res = ReadResult()

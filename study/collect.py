@@ -3,7 +3,7 @@
 The run is the live pipeline minus the model: the four mock devices, the localization node (it computes
 ``route.local``, the paper's two local route points, exactly as on the vehicle) and the expert on
 ``control.manual``. Every published message goes through the real codec and is written with the recorder's own
-writer (``nodes.mcap_io.RecordingWriter``), one channel per key, so a simulated recording is read by the dataset
+writer (``bus.mcap_io.RecordingWriter``), one channel per key, so a simulated recording is read by the dataset
 exactly as a recording of a live run.
 
 Two choices keep collection fast and the data set small (both are written into each file's ``deepipc.collect``
@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from deepipc.config import CROP_HW  # the model's centre crop of the 720x1280 frame (all presets)
-from nodes.core import Core, Inputs, Out
+from bus.core import Core, Inputs, Out
 from units import NS
 
 log = logging.getLogger(__name__)
@@ -224,8 +224,8 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
                 compression_level: int = 3) -> dict:
     """Drive one run with the expert and record it to ``path``. Returns a summary dict."""
     from drivers_mock.sim import build_sim
-    from nodes.lockstep import Lockstep
-    from nodes.mcap_io import McapWriter
+    from bus.lockstep import Lockstep
+    from bus.mcap_io import McapWriter
 
     t0 = time.perf_counter()
     route = world.route(spec.route)
@@ -253,7 +253,7 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
                       t0) -> dict:
     from drivers_mock.expert import ExpertCore
     from nodes.localization import LocalizationCore, Route as LocRoute
-    from nodes.mcap_io import RecordingWriter
+    from bus.mcap_io import RecordingWriter
 
     rw = RecordingWriter(w)
     counts: dict[str, int] = {}
