@@ -32,6 +32,7 @@ sys.path.insert(0, str(REPO))
 from bus.session import BusArgs, init_logging, open_session  # noqa: E402
 from bus.codec import decode, encode  # noqa: E402
 from bus.messages import example  # noqa: E402
+from units import NS  # noqa: E402
 
 KEY = "bench/bus/{kind}"
 
@@ -61,7 +62,7 @@ def publisher(args) -> int:
         t0 = time.monotonic_ns()
         payload, att = encode(t, fields, arrays, seq=i, stamp_ns=t0, source="bench", gen=1)
         pub.put(payload, attachment=att)
-        time.sleep(max(0.0, period - (time.monotonic_ns() - t0) / 1e9))
+        time.sleep(max(0.0, period - (time.monotonic_ns() - t0) / NS))
     pub.undeclare()
     s.close()
     return 0

@@ -474,6 +474,46 @@ class ReadResult:
     chunks_skipped: int = 0
 
 
+def _stream(path: str | Path, res: "ReadResult", validate_crcs: bool = True) -> Iterator[Any]:
+    """The top-level records of a file (chunks unopened), read without seeking: at a record that cannot be read (a
+    file cut short, a corrupt byte) it stops and ``res`` says so, with the reason."""
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        it = StreamReader(f, emit_chunks=True, validate_crcs=validate_crcs).records
+        while True:
+            try:
+                r = next(it)
+            except StopIteration:
+                return
+            except (McapError, struct.error, ValueError, EOFError, OSError) as e:
+                res.truncated = True
+                res.reason = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+                return
+            yield r
+
+
+def _open_chunk(chunk, res: "ReadResult", validate_crcs: bool = True) -> list | None:
+    """The records inside a chunk, or None (with ``res`` saying why) for a corrupt one: the reading stops there as
+    for a truncated file."""
+    from mcap.stream_reader import breakup_chunk
+
+    try:
+        return breakup_chunk(chunk, validate_crc=validate_crcs)
+    except Exception as e:  # the library raises several kinds on a corrupt chunk
+        res.truncated = True
+        res.reason = f"bad chunk: {type(e).__name__}: {e}"
+        return None
+
+
+def _channel(rec, schemas: dict[int, Any]) -> "Channel":
+    """A channel record with its schema (empty when the file names none)."""
+    s = schemas.get(rec.schema_id)
+    return Channel(rec.id, rec.topic, rec.message_encoding, rec.schema_id, dict(rec.metadata),
+                   s.name if s else "", s.encoding if s else "", s.data if s else b"")
+
+
 def iter_file(path: str | Path, result: ReadResult | None = None, *, start_ns: int | None = None,
               topics: set[str] | None = None, validate_crcs: bool = True) -> Iterator[Record]:
     """Messages of an MCAP file in file order (= log-time order for files written by the recorder), read with the
@@ -482,7 +522,6 @@ def iter_file(path: str | Path, result: ReadResult | None = None, *, start_ns: i
     are skipped without decompressing them."""
     from mcap.exceptions import McapError
     from mcap.records import Channel as RChannel, Chunk, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader, breakup_chunk
 
     res = result if result is not None else ReadResult()
     schemas: dict[int, Any] = {}
@@ -491,9 +530,7 @@ def iter_file(path: str | Path, result: ReadResult | None = None, *, start_ns: i
         if isinstance(r, Schema):
             schemas[r.id] = r
         elif isinstance(r, RChannel):
-            s = schemas.get(r.schema_id)
-            res.channels[r.id] = Channel(r.id, r.topic, r.message_encoding, r.schema_id, dict(r.metadata),
-                                         s.name if s else "", s.encoding if s else "", s.data if s else b"")
+            res.channels[r.id] = _channel(r, schemas)
         elif isinstance(r, Message):
             ch = res.channels.get(r.channel_id)
             if ch is None:
@@ -510,47 +547,31 @@ def iter_file(path: str | Path, result: ReadResult | None = None, *, start_ns: i
             res.complete = True
         return None
 
-    with open(path, "rb") as f:
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=validate_crcs)
-        it = reader.records
-        while True:
-            try:
-                r = next(it)
-            except StopIteration:
+    for r in _stream(path, res, validate_crcs):
+        if isinstance(r, Chunk):
+            if start_ns is not None and r.message_end_time < start_ns:
+                res.chunks_skipped += 1
+                continue
+            inner = _open_chunk(r, res, validate_crcs)
+            if inner is None:
                 break
-            except (McapError, struct.error, ValueError, EOFError, OSError) as e:
-                res.truncated = True
-                res.reason = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-                break
-            if isinstance(r, Chunk):
-                if start_ns is not None and r.message_end_time < start_ns:
-                    res.chunks_skipped += 1
-                    continue
-                try:
-                    inner = breakup_chunk(r, validate_crc=validate_crcs)
-                except Exception as e:  # a corrupt chunk: stop here as for a truncated file
-                    res.truncated = True
-                    res.reason = f"bad chunk: {type(e).__name__}: {e}"
-                    break
-                for ir in inner:
-                    out = on_record(ir)
-                    if out is not None:
-                        yield out
-            else:
-                out = on_record(r)
+            for ir in inner:
+                out = on_record(ir)
                 if out is not None:
                     yield out
-            if res.complete:
-                break
+        else:
+            out = on_record(r)
+            if out is not None:
+                yield out
+        if res.complete:
+            break
 
 
 def list_channels(path: str | Path) -> tuple[dict[int, Channel], ReadResult]:
     """Channels and metadata of a file, scanned without decompressing our chunks (the recorder writes schemas and
     channels outside chunks; a file from another writer, e.g. the ``mcap`` library, has them inside chunks, which
     are then opened)."""
-    from mcap.exceptions import McapError
     from mcap.records import Channel as RChannel, Chunk, Metadata, Schema
-    from mcap.stream_reader import StreamReader, breakup_chunk
 
     fast = _from_summary(path)
     if fast is not None:
@@ -558,32 +579,19 @@ def list_channels(path: str | Path) -> tuple[dict[int, Channel], ReadResult]:
     inside_chunks = not _header_library(path).startswith("deepipc")
     res = ReadResult()
     schemas: dict[int, Any] = {}
-    with open(path, "rb") as f:
-        it = StreamReader(f, emit_chunks=True).records
-        while True:
-            try:
-                r = next(it)
-            except StopIteration:
+    for r in _stream(path, res, validate_crcs=False):  # only names are read here: the messages' reader checks
+        recs = [r]
+        if isinstance(r, Chunk):
+            recs = _open_chunk(r, res, validate_crcs=False) if inside_chunks else []
+            if recs is None:
                 break
-            except (McapError, struct.error, ValueError, EOFError, OSError) as e:
-                res.truncated, res.reason = True, f"{type(e).__name__}: {e}"
-                break
-            recs = [r]
-            if isinstance(r, Chunk):
-                try:
-                    recs = breakup_chunk(r) if inside_chunks else []
-                except Exception as e:
-                    res.truncated, res.reason = True, f"bad chunk: {type(e).__name__}: {e}"
-                    break
-            for x in recs:
-                if isinstance(x, Schema):
-                    schemas[x.id] = x
-                elif isinstance(x, RChannel) and x.id not in res.channels:
-                    s = schemas.get(x.schema_id)
-                    res.channels[x.id] = Channel(x.id, x.topic, x.message_encoding, x.schema_id, dict(x.metadata),
-                                                 s.name if s else "", s.encoding if s else "", s.data if s else b"")
-                elif isinstance(x, Metadata):
-                    res.metadata.append((x.name, dict(x.metadata)))
+        for x in recs:
+            if isinstance(x, Schema):
+                schemas[x.id] = x
+            elif isinstance(x, RChannel) and x.id not in res.channels:
+                res.channels[x.id] = _channel(x, schemas)
+            elif isinstance(x, Metadata):
+                res.metadata.append((x.name, dict(x.metadata)))
     return res.channels, res
 
 

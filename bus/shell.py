@@ -41,9 +41,9 @@ from bus.session import BusArgs, BusError, add_bus_args, init_logging, open_sess
 from bus.codec import encode
 from bus.core import Core, CoreRunner, Encoded, _RateLimitedLog
 from bus.standby import STANDBY_LINE, is_standby, wait_for_promotion
+from units import NS
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 # Consecutive failures of the node's own logic after which the process exits (non-zero) for the launcher to
 # restart it. A step that fails on the messages it was given is not one of them (see NodeShell._step).
 MAX_STEP_ERRORS = 5

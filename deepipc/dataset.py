@@ -36,6 +36,7 @@ import numpy as np
 
 from .config import DeepIPCConfig
 from .geometry import CameraIntrinsics, depth_to_point_cloud
+from units import NS
 
 HORIZONS_S = (1.0, 2.0, 3.0)
 SAMPLE_HZ = 4.0
@@ -232,7 +233,7 @@ class DrivingDataset:
             stamps = np.asarray(run.arrays["stamp_ns"]).astype(np.int64)
             if len(stamps) == 0:
                 continue
-            out[sel] = (stamps[idx[sel, 1]] - stamps.min()) < int(start_s * 1e9)
+            out[sel] = (stamps[idx[sel, 1]] - stamps.min()) < int(start_s * NS)
         return out
 
     def __getitem__(self, i: int) -> dict:

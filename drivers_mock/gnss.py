@@ -27,6 +27,7 @@ from drivers_mock.cli_args import add_world_args, world_from_args
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.pose import pose_at
 from bus.core import Core, Inputs, Out
+from units import NS
 
 
 @dataclass(frozen=True)
@@ -72,13 +73,13 @@ class MockGnss(Core):
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         o = self.opt
-        dt = 0.0 if self.last_ns is None else (now_ns - self.last_ns) / 1e9
+        dt = 0.0 if self.last_ns is None else (now_ns - self.last_ns) / NS
         self.last_ns = now_ns
         err = self._error(dt)
         self.num_sv = int(np.clip(self.num_sv + self.rng.integers(-1, 2) * (self.rng.random() < 0.05), 16, 28))
         if o.dropout_per_min > 0 and now_ns >= self.outage_until_ns and dt > 0:
             if self.rng.random() < 1 - math.exp(-o.dropout_per_min / 60 * dt):
-                self.outage_until_ns = now_ns + int(o.dropout_s * 1e9)
+                self.outage_until_ns = now_ns + int(o.dropout_s * NS)
                 self.counters["dropouts"] += 1
         pose = inp.latest.get("pose")
         if now_ns < self.outage_until_ns or pose is None:

@@ -28,6 +28,7 @@ from drivers_mock.pose import pose_at
 from drivers_mock.world import World
 from bus.core import Core, Inputs, Out
 from sensing.heading_filter import HeadingFilter
+from units import NS
 
 G = 9.80665
 HEADING_EVERY = 2  # imu.heading at half the IMU rate
@@ -95,12 +96,12 @@ class MockImu(Core):
         self.last_pose_seq = pose_msg.seq
         v, t = float(pose_msg["v_mps"]), pose_msg.stamp_ns
         if self.prev_v is not None and t > self.prev_v[0]:
-            self.accel_fwd = (v - self.prev_v[1]) / ((t - self.prev_v[0]) / 1e9)
+            self.accel_fwd = (v - self.prev_v[1]) / ((t - self.prev_v[0]) / NS)
         self.prev_v = (t, v)
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         o = self.opt
-        dt = 0.0 if self.last_ns is None else (now_ns - self.last_ns) / 1e9
+        dt = 0.0 if self.last_ns is None else (now_ns - self.last_ns) / NS
         self.last_ns = now_ns
         pose_msg = inp.latest.get("pose")
         if pose_msg is None:

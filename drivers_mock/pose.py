@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from drivers_mock.kinematics import DiffDrive
 from bus.codec import Message
+from units import NS
 
 MAX_EXTRAPOLATION_S = 0.1  # beyond this the pose is too old to move forward with any confidence
 
@@ -24,6 +25,6 @@ def pose_at(msg: Message, t_ns: int) -> TruePose:
     """A SimPose message's pose moved along its arc (constant v, omega) to wall time ``t_ns`` (at most
     ``MAX_EXTRAPOLATION_S`` ahead, never back)."""
     f = msg.fields
-    dt = min(max((t_ns - msg.stamp_ns) / 1e9, 0.0), MAX_EXTRAPOLATION_S)
+    dt = min(max((t_ns - msg.stamp_ns) / NS, 0.0), MAX_EXTRAPOLATION_S)
     x, y, yaw = DiffDrive.advance(f["x_m"], f["y_m"], f["yaw_rad"], f["v_mps"], f["omega_radps"], dt)
     return TruePose(x, y, yaw, f["v_mps"], f["omega_radps"], t_ns)

@@ -504,6 +504,13 @@ class TownBuilder:
         d = (b - a) / np.linalg.norm(b - a)
         return a, b, d, np.array([-d[1], d[0]])
 
+    @staticmethod
+    def _cross_streets(net: Network, e, st):
+        """The streets that cross an edge's street at its two ends (low node, high node)."""
+        if st.axis == "h":
+            return net.vstreets[e[0][0]], net.vstreets[e[1][0]]
+        return net.hstreets[e[0][1]], net.hstreets[e[1][1]]
+
     def _strip(self, a, b, d, n, off0, off1, t0=0.0, t1=None):
         """The rectangle between offsets off0..off1 along normal n, from t0 to t1 along the edge."""
         L = np.linalg.norm(b - a)
@@ -543,8 +550,7 @@ class TownBuilder:
         st = net.street_of(e)
         a, b, d, n = self._edge_frame(net, e)
         L = float(np.linalg.norm(b - a))
-        cross_a = net.vstreets[e[0][0]] if st.axis == "h" else net.hstreets[e[0][1]]
-        cross_b = net.vstreets[e[1][0]] if st.axis == "h" else net.hstreets[e[1][1]]
+        cross_a, cross_b = self._cross_streets(net, e, st)
         ta, tb = cross_a.width / 2, L - cross_b.width / 2
         self.area("road", "asphalt", rect=self._strip(a, b, d, n, -st.width / 2, st.width / 2))
         if rng.random() < 0.3:  # a patch of older, lighter asphalt
@@ -606,8 +612,7 @@ class TownBuilder:
         st = net.street_of(e)
         a, b, d, n = self._edge_frame(net, e)
         L = float(np.linalg.norm(b - a))
-        cross_a = net.vstreets[e[0][0]] if st.axis == "h" else net.hstreets[e[0][1]]
-        cross_b = net.vstreets[e[1][0]] if st.axis == "h" else net.hstreets[e[1][1]]
+        cross_a, cross_b = self._cross_streets(net, e, st)
         ta = cross_a.reserve(1) + 1.0
         tb = L - cross_b.reserve(0) - 1.0
         sides = ((1, 1), (-1, 0)) if st.axis == "h" else ((1, 0), (-1, 1))

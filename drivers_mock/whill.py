@@ -38,6 +38,7 @@ from drivers_mock.kinematics import DiffDrive
 from drivers_mock.scene import WHILL_FOOTPRINT, Footprint, Scene
 from bus.core import Core, Inputs, Out
 from bus.files import RunState
+from units import NS
 from vehicle.whill import (COMMAND_HOLD_S, SPEED_SETTING_MPS, V_MAX_MPS, DriveLimits, command_to_wheels,
                            live_command)
 
@@ -98,7 +99,7 @@ class MockWhill(Core):
             return "no earlier plant state: starting at the start"
         if type(plant.get("wall_ns")) is not int:
             return "the earlier plant state has no wall_ns: starting at the start"
-        age = (wall_ns - plant["wall_ns"]) / 1e9
+        age = (wall_ns - plant["wall_ns"]) / NS
         if not 0 <= age <= RESUME_MAX_AGE_S:
             return f"the earlier plant state is {age:.1f} s old: starting at the start"
         if plant.get("place") != self.place_id:
@@ -131,7 +132,7 @@ class MockWhill(Core):
         for r in inp.new["reset"]:  # a human put the vehicle somewhere (sim only): there it stands, stopped
             self.reset(r["x_m"], r["y_m"], r["yaw_rad"])
             self.counters["resets"] += 1
-        dt = 0.0 if self.last_ns is None else min(MAX_STEP_S, max(0.0, (now_ns - self.last_ns) / 1e9))
+        dt = 0.0 if self.last_ns is None else min(MAX_STEP_S, max(0.0, (now_ns - self.last_ns) / NS))
         self.last_ns = now_ns
         steering, throttle, source = self._command(inp)
         self.applied = (steering, throttle, source)

@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from bus.core import Core, Inputs, Out
+from units import NS
 
 log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parent.parent
@@ -66,7 +67,7 @@ class InferenceCore(Core):
         self.last_skip_ns: int | None = None
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
-        period = int(1e9 / self.rate_hz)
+        period = int(NS / self.rate_hz)
         bad = inp.failures("camera", "route", "whill")
         if bad:
             if self.last_skip_ns is None or now_ns - self.last_skip_ns >= period - self.EARLY_NS:

@@ -38,7 +38,6 @@ from nodes.launch_request import RequestRefused, StartVariant, StopProcess, chec
 from bus.standby import PROMOTE, STANDBY_ENV, STANDBY_LINE
 from nodes.start_failures import StartFailures
 
-NS = 1_000_000_000
 RESTART_POLICIES = ("always", "on-failure", "never")
 VARIANTS = ("mock", "real", "replay")  # what a device may declare; replay is a template started on request
 RECORDING = "{recording}"  # the replay template's placeholder for the recording's path (one whole argument)
