@@ -16,15 +16,13 @@ line with, per condition, ``interventions_mean``, ``intervention_s_mean``, ``com
 
 Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the bus and
 the WHILL (mock and real) take positive = right (``vehicle.whill``). The inference node converts, with the one
-conversion there is (``deepipc.control.model_to_bus_steering``); ``--model-steering-sign`` is an extra factor on the
-model's steering, for experiments with models trained in another convention (default ``EXTRA_STEERING_SIGN``, 1:
-no extra change, the same default as :class:`SteeringSign`'s).
+conversion there is (``deepipc.control.model_to_bus_steering``); a checkpoint is always in the model's convention
+(the data set converts the recorded bus steering with the inverse, ``bus_to_model_steering``).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -36,33 +34,6 @@ import numpy as np
 from study.eval_offline import add_common, command_line, test_routes
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
-
-
-# The extra factor on the model's steering by default: none (the inference node converts model -> bus itself).
-EXTRA_STEERING_SIGN = 1.0
-
-
-class SteeringSign:
-    """Wraps a ``deepipc.inference.Predictor``: multiplies every steering of its predictions by ``sign`` (an extra
-    factor before the inference node's own model -> bus conversion; default ``EXTRA_STEERING_SIGN``, no change)."""
-
-    def __init__(self, predictor, sign: float = EXTRA_STEERING_SIGN):
-        self.predictor = predictor
-        self.sign = float(sign)
-
-    def __call__(self, obs):
-        p = self.predictor(obs)
-        if self.sign == 1.0:
-            return p
-        s = self.sign
-        return dataclasses.replace(p, steering=s * p.steering, mlp_steering=s * p.mlp_steering,
-                                   pid_steering=s * p.pid_steering)
-
-    def reset(self) -> None:
-        self.predictor.reset()
-
-    def __getattr__(self, name):
-        return getattr(self.predictor, name)
 
 
 def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, model_name: str = "deepipc",
@@ -194,9 +165,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "m/s)")
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
-    p.add_argument("--model-steering-sign", type=float, default=EXTRA_STEERING_SIGN,
-                   help="an extra factor on the model's steering before the inference node (which itself converts "
-                        f"the model's + = left to the bus's + = right); default {EXTRA_STEERING_SIGN:g}")
     p.add_argument("--no-plots", action="store_true")
 
 
@@ -214,7 +182,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         predictor, name = Predictor.load(args.checkpoint, backend=args.backend, num_threads=args.threads), \
             Path(args.checkpoint).stem
-    predictor = SteeringSign(predictor, args.model_steering_sign)
     out = Path(args.out)
     records = []
     for cond in conds:

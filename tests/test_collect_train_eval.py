@@ -233,22 +233,6 @@ def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
     assert (tmp_path / "res" / "online" / "test_02_evening_r1.png").is_file()
 
 
-def test_steering_sign_adapter():
-    from deepipc.inference import Predictor
-    from deepipc.observation import Observation
-    from study.eval_online import SteeringSign
-
-    base = Predictor.untrained("tiny", seed=1)
-    wrapped = SteeringSign(Predictor.untrained("tiny", seed=1), -1.0)
-    rng = np.random.default_rng(0)
-    obs = Observation(rgb=rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8),
-                      point_cloud=rng.uniform(1, 20, (720, 1280, 3)).astype(np.float32),
-                      route_points=np.array([[3.0, 10.0], [6.0, 20.0]]), wheel_speeds=np.array([5.0, 5.0]))
-    a, b = base(obs), wrapped(obs)
-    assert b.steering == pytest.approx(-a.steering) and b.pid_steering == pytest.approx(-a.pid_steering)
-    assert b.throttle == pytest.approx(a.throttle)
-
-
 def test_dead_steering_unit_is_revived(cached, tmp_path):
     tr = _trainer(cached, tmp_path / "r")
     from deepipc.train import _collate
