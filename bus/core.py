@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -217,15 +217,6 @@ class CoreRunner:
         self._log(logging.WARNING, ("reject", name, reason), recv_ns,
                   f"{self.core.name}: rejected a message on {name}: {reason}")
 
-    def inject(self, name: str, msg: Message, recv_ns: int) -> None:
-        """Delivers an already decoded message (lockstep without serialisation)."""
-        mon = self.fresh[name]
-        old_gen = mon.generation
-        if mon.observe(recv_ns, msg.valid, msg.gen):
-            self.core.on_generation_change(name, old_gen, msg.gen)
-        self.latest[name] = msg
-        self.pending[name].append(msg)
-
     # -- stepping ----------------------------------------------------------------------------------------------
     def inputs(self, now_ns: int) -> Inputs:
         status = self.fresh.statuses(now_ns)
@@ -307,5 +298,3 @@ class CoreRunner:
             "note": self.core.note[:200],
         }
 
-
-StepHook = Callable[[str, list[Encoded], int], None]

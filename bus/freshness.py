@@ -66,14 +66,11 @@ class InputMonitor:
         self.valid = False
         self.invalid_reason = "nothing received"
         self.generation: int | None = None
-        self.received = 0
-        self.rejected = 0
 
     def observe(self, recv_ns: int, valid: bool, gen: int | None = None, error: str | None = None) -> bool:
         """Records one arrival. ``error`` is the decode/validation failure of a rejected message (it still
         proves the publisher is alive, but makes the input invalid). Returns True when the publisher's
         generation changed (not on the first message)."""
-        self.received += 1
         changed = gen is not None and self.generation is not None and gen != self.generation
         if self.last_ns is None or changed or recv_ns - self.last_ns > self.gap_ns:
             self.run_ns = recv_ns
@@ -96,7 +93,6 @@ class InputMonitor:
     def reject(self, error: str) -> None:
         """Makes the input invalid for a rejected message, until a good one arrives. ``observe(error=...)`` calls
         it for an arrival; called alone it rejects a message already recorded as one (a step failed on it)."""
-        self.rejected += 1
         self.valid, self.invalid_reason = False, f"rejected: {error}"
 
     def rate_hz(self, now_ns: int) -> float | None:
@@ -145,15 +141,3 @@ class FreshnessSet:
 
     def statuses(self, now_ns: int) -> dict[str, InputStatus]:
         return {n: m.status(now_ns) for n, m in self.monitors.items()}
-
-    def all_ok(self, now_ns: int, names: tuple[str, ...] | None = None) -> bool:
-        return all(self.monitors[n].status(now_ns).ok for n in (names or self.monitors))
-
-    def failures(self, now_ns: int, names: tuple[str, ...] | None = None) -> list[str]:
-        """'name: reason' for every input that is not ok, e.g. 'camera.rgbd: stale (age 0.52 s > 0.35 s)'."""
-        out = []
-        for n in names or self.monitors:
-            st = self.monitors[n].status(now_ns)
-            if not st.ok:
-                out.append(f"{n}: {st.reason}")
-        return out

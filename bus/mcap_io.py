@@ -183,7 +183,6 @@ class McapWriter:
         self.channel_counts: dict[int, int] = {}
         self.start_time = 0
         self.end_time = 0
-        self.uncompressed_bytes = 0
         self.closed = False
         self._write(MAGIC)
         self._write(_record(OP_HEADER, _str(profile) + _str(library)))
@@ -283,7 +282,6 @@ class McapWriter:
                                                                        chunk_start, chunk_len)
                                            + _U32.pack(len(offs)) + offs + struct.pack("<Q", idx_len)
                                            + _str(self.compression) + struct.pack("<QQ", len(data), len(raw))))
-        self.uncompressed_bytes += len(raw)
         self.chunk_count += 1
         self._chunk = bytearray()
         self._chunk_msgs = 0
@@ -338,11 +336,6 @@ class McapWriter:
             import os
 
             os.fsync(self._f.fileno())
-        self._f.close()
-        self.closed = True
-
-    def abandon(self) -> None:
-        """Closes the file as it is (no summary): what a crash leaves, for tests."""
         self._f.close()
         self.closed = True
 

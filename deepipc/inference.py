@@ -44,8 +44,8 @@ from . import prepared as prepared_cache
 from .bev_cells import bev_cell_index, bev_occupancy
 from .config import DeepIPCConfig, get_config
 from .control import ControlConfig, ControlDecision, DeepIPCController, PolicyWeights
-from .observation import FramePreprocessor, NetworkInputs, Observation
-from .runtime import InferenceBackend, OnnxRuntimeBackend, OpenVinoBackend, RawOutputs, resolve_backend_name
+from .observation import FramePreprocessor, Observation
+from .runtime import InferenceBackend, OnnxRuntimeBackend, OpenVinoBackend, resolve_backend_name
 
 if TYPE_CHECKING:  # torch-backed types, imported where they are used (see "Start-up" above)
     from .checkpoint import TrainingMetadata
@@ -262,9 +262,6 @@ class Predictor:
     def reset(self) -> None:
         """Clear the PID histories (new route, source swap, or after the vehicle was driven by someone else)."""
         self.controller.reset()
-
-    def run_network(self, inputs: NetworkInputs) -> RawOutputs:
-        return self.backend.run(inputs)
 
     def compare_with_eager(self, observations) -> BackendDeviation:
         """Run this predictor's backend and the eager reference on ``observations`` and report the worst

@@ -26,7 +26,6 @@
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import signal
@@ -575,6 +574,3 @@ def _read_csv(path: Path) -> list[dict]:
     with open(path) as f:
         return list(csv.DictReader(f))
 
-
-def options_json(opt: TrainOptions) -> str:
-    return json.dumps(asdict(opt), indent=1, default=str)

@@ -111,7 +111,6 @@ class DriveMonitorCore(Core):
         self.condition = condition
         self.frame_every = max(1, frame_every)
         self.video = video
-        self.frames_for_video: list[np.ndarray] = []
         self.strip_pool: list[tuple[int, np.ndarray]] = []  # (tick, frame), thinned as it grows
         self.strip_stride = 1
         self.frames_seen = 0

@@ -126,7 +126,6 @@ class Recorder:
         self.error: str | None = None
         self.started_ns = self.clock()
         self.stopped_by = ""
-        self.bytes_in = 0
         self.closed_bytes = 0  # bytes of the files closed so far (they may be moved away afterwards)
 
     def clock(self) -> int:
@@ -221,7 +220,6 @@ class Recorder:
         fs = self._file_stats.setdefault(key, [0, 0])
         fs[0] += 1
         fs[1] += n
-        self.bytes_in += n
 
     def _run(self) -> None:
         next_stats = self.clock() + self.stats_ns

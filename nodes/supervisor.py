@@ -577,16 +577,6 @@ class Supervisor:
             if p.spec.standby:
                 self._poll_standby(p, now)
 
-    def run(self, duration_s: float | None = None) -> None:
-        self.start_all()
-        t_end = None if duration_s is None else self.t0 + duration_s
-        while not self.stop_event.is_set():
-            if t_end is not None and time.monotonic() >= t_end:
-                self.log(f"duration {duration_s:g} s reached")
-                break
-            self.poll()
-            self.stop_event.wait(0.1)
-
     # -- control (deepipc swap, through the launcher's queryable) ---------------------------------------------------
     def _state(self, p: Proc) -> str:
         alive = p.popen is not None and p.popen.poll() is None

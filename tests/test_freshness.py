@@ -1,7 +1,7 @@
 """Freshness tracker: waiting in the grace period, alive/stale, rate, validity, generation changes."""
 
 from bus import keys as K
-from bus.freshness import FreshnessSet, InputMonitor
+from bus.freshness import InputMonitor
 from units import NS as S
 
 
@@ -54,13 +54,6 @@ def test_generation_change_is_reported_once():
     assert m.observe(2, True, gen=5) is False
     assert m.observe(3, True, gen=6) is True
     assert m.observe(4, True, gen=6) is False
-
-
-def test_set_failures_name_the_input():
-    fs = FreshnessSet({"gnss": K.spec("gnss.fix"), "imu": K.spec("imu.heading")}, start_ns=0, grace_s=0.0)
-    fs["gnss"].observe(S, True, gen=1)
-    assert fs.failures(S) == ["imu: never received"]
-    assert not fs.all_ok(S)
 
 
 def _feed(m, t0, period_ns, n, gen=1):
