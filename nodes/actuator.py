@@ -10,7 +10,8 @@ command after 200 ms and must hear from us at >= 10 Hz. It
   reason it stopped is in its state);
 * clamps steering to [-1, 1] and throttle to [0, max_throttle], and limits the steering change per cycle so a
   jumpy plan cannot jerk the vehicle; ``filter_active`` says when a clamp or limit changed the command;
-* publishes its state (engaged, the reason when not, the command, the plan's age) at 10 Hz.
+* publishes its state (engaged, the reason when not, the command, the plan's age) at least at the key table's
+  rate for ``control.actuator`` (10 Hz).
 
 Pure core; ``main`` is its process.
 """
@@ -22,6 +23,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+from bus import keys as K
 from bus.core import Core, Inputs, Out
 from units import NS
 
@@ -68,6 +70,8 @@ class ActuatorCore(Core):
         self.ticks = 0
         self.reason = "disengaged"
         self.engaged = False
+        # The state goes out every n-th cycle, n rounded down so its rate never falls below the table's.
+        self.state_every = max(1, int(self.rate_hz // K.spec("control.actuator").rate_hz))
 
     # -- the gate ----------------------------------------------------------------------------------------------
     def _hold_reason(self, inp: Inputs) -> str:
@@ -91,7 +95,6 @@ class ActuatorCore(Core):
             self.counters["engage_requests"] += 1
             log.warning("%s", engage_log_line(req, self.cfg.engage_authority))
         reason = self._hold_reason(inp)
-        filter_active = False
         plan = inp.latest.get("plan")
         if reason:
             steer_target, throttle_target = 0.0, 0.0
@@ -121,7 +124,7 @@ class ActuatorCore(Core):
             cmd["plan_stamp_ns"] = int(plan["camera_stamp_ns"])
         outs = [Out("control.cmd", cmd, valid=True)]
         self.ticks += 1
-        if self.ticks % max(1, round(self.rate_hz / 10)) == 1 or self.rate_hz < 20:
+        if (self.ticks - 1) % self.state_every == 0:  # the first cycle, then every n-th
             plan_age = (inp.wall_ns - plan.stamp_ns) / 1e6 if plan is not None else math.nan
             outs.append(Out("control.actuator", {"engaged": self.engaged, "reason": reason,
                                                  "filter_active": filter_active, "steering": st, "throttle": th,
@@ -130,7 +133,9 @@ class ActuatorCore(Core):
         return outs
 
     def on_generation_change(self, input_name: str, old_gen, new_gen) -> None:
-        # A restarted planner starts from scratch: do not carry the old steering into its first plan.
+        # Only counted. The steering is deliberately carried over: a restarted planner's first plan is
+        # rate limited from the steering the vehicle is commanded now (eased towards 0 while the plan was
+        # stale), as any other plan is; resetting it to 0 would make the very jerk the limit prevents.
         if input_name == "plan":
             self.counters["plan_generation_changes"] += 1
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from nodes.actuator import ActuatorConfig, ActuatorCore
+from bus import keys as K
 from bus.codec import decode, encode
 from bus.core import CoreRunner
 from bus.lockstep import Lockstep
@@ -123,6 +124,34 @@ def test_resend_rate_is_20_hz_and_state_10_hz():
     ls.run_for(2.0)
     assert ls.counts["control.cmd"] == 41  # t = 0, 0.05, ..., 2.0
     assert ls.counts["control.actuator"] == 21
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 15.0, 35.0, 100.0])
+def test_state_rate_never_falls_below_the_key_table(rate_hz):
+    """The state goes out every n-th cycle with n rounded down (35 Hz rounded to every 4th would be 8.75 Hz)."""
+    ls = Lockstep()
+    ls.add(ActuatorCore(ActuatorConfig(rate_hz=rate_hz, grace_s=0.5)))
+    ls.run_for(2.0)
+    assert ls.counts["control.actuator"] / 2.0 >= K.spec("control.actuator").rate_hz
+
+
+def test_a_restarted_planner_is_rate_limited_from_the_commanded_steering():
+    """A new plan generation does not reset the steering: its first plan is eased into from the steering commanded
+    now, like any other plan (a reset to 0 would be the jerk the limit prevents)."""
+    f = Feed(ActuatorConfig(engage_at_start=True, max_steer_step=0.2, grace_s=0.5))
+    t = S
+    for _ in range(5):
+        f.sensors(t)
+        f.plan(t, steer=1.0)
+        cmd, _ = f.step(t)
+        t += 50 * MS
+    assert cmd["steering"] == pytest.approx(1.0)
+    f.sensors(t)
+    f.r.receive("plan", *encode("Prediction", _plan(-1.0, 0.5, t), seq=1, stamp_ns=t, source="t", gen=2), t)
+    cmd, core = f.step(t)
+    assert core.counters["plan_generation_changes"] == 1
+    assert core.engaged and cmd["plan_seq"] == 1  # driving on the new generation's plan
+    assert cmd["steering"] == pytest.approx(0.8)
 
 
 def test_bad_config_is_refused():
