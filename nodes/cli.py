@@ -1,5 +1,6 @@
-"""``deepipc``: one command with subcommands. Each subcommand's module is imported only when it runs, so
-``deepipc hz`` does not pay for importing torch."""
+"""``deepipc``: one command with subcommands. Only the subcommand that runs has its arguments built and its module
+imported, so ``deepipc hz`` does not pay for importing torch, the launcher or the simulator
+(``tests/test_cli.py`` checks what ``deepipc keys`` and ``deepipc hz --help`` import)."""
 
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def _keys(p):
 
 
 def _launch(p):
-    from nodes.launch import DEFAULT_PROCESSES
+    from bus.security import DEFAULT_PROCESSES
 
     p.add_argument("--processes", default=str(DEFAULT_PROCESSES), help="the process list (TOML)")
     p.add_argument("--duration", type=float, default=None, help="run headless for S seconds, then stop all")
@@ -138,8 +139,10 @@ DEFAULT_IDENTITY = {"router": "router", "launch": "launcher", "record": "recorde
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser; with ``command`` given, only that plugin's module is imported for its arguments (a plugin's
-    module may import torch, ~2-6 s here: ``deepipc router`` restarted by the launcher must not wait for that)."""
+    """The parser; with ``command`` given, only that subcommand's arguments are built, importing what they need
+    (a plugin's module may import torch, ~2-6 s here: ``deepipc router`` restarted by the launcher must not wait
+    for that), and every other subcommand gets its help line only; ``""`` builds none (``deepipc --help``),
+    ``None`` all of them."""
     # allow_abbrev=False here and in every subcommand: argparse would take --world for --world-seed, or --dur for
     # --duration; an option is spelled out or refused.
     p = argparse.ArgumentParser(
@@ -147,12 +150,14 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, builder, _) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_, allow_abbrev=False)
+        if command is not None and command != name:
+            continue  # not the one that runs: its help line is enough
         builder(sp)
         sp.set_defaults(default_identity=DEFAULT_IDENTITY.get(name, "observer"))
     for name, (help_, module) in PLUGINS.items():
         sp = sub.add_parser(name, help=help_, description=help_, allow_abbrev=False)
         if command is not None and command != name:
-            continue  # not the one that runs: its help line is enough
+            continue
         try:
             importlib.import_module(module).add_arguments(sp)
             sp.set_defaults(default_identity=DEFAULT_IDENTITY.get(name, "observer"))
@@ -183,7 +188,7 @@ def input_error(e: BaseException) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser(argv[0] if argv and not argv[0].startswith("-") else None)
+    parser = build_parser(argv[0] if argv and not argv[0].startswith("-") else "")
     args, extra = parser.parse_known_args(argv)
     if extra:  # refused by the subcommand's own parser, so the message names it: "deepipc launch: error: ..."
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))

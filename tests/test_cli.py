@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -27,6 +28,36 @@ def test_keys_prints_the_table(capsys):
     assert main(["keys", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert {r["name"] for r in rows} >= {"camera.rgbd", "control.cmd", "node.status"}
+
+
+# What a subcommand that needs neither the model, the bus library, the launcher nor the simulator must not import.
+HEAVY = ("torch", "zenoh", "deepipc", "study", "drivers_mock", "drivers", "scipy", "nodes.launch", "nodes.supervisor",
+         "nodes.inspect", "bus.router")
+
+
+def _imported_by(argv: list[str]) -> set[str]:
+    """The modules a fresh interpreter holds after ``deepipc ARGV`` (output and help swallowed)."""
+    code = ("import contextlib, io, sys\nfrom nodes.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    try:\n        main(%r)\n    except SystemExit:\n        pass\n"
+            "print(' '.join(sys.modules))" % (argv,))
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
+    return set(out.stdout.split())
+
+
+def _heavy(mods: set[str]) -> set[str]:
+    return {m for m in mods for h in HEAVY if m == h or m.startswith(h + ".")}
+
+
+@pytest.mark.parametrize("argv", [["keys"], ["hz", "--help"], ["--help"]], ids=" ".join)
+def test_a_subcommand_imports_only_what_it_runs(argv):
+    assert _heavy(_imported_by(argv)) == set()
+
+
+def test_the_import_probe_sees_what_a_subcommand_does_import():
+    """The router's own arguments import it (its access-control options), still without torch or the simulator."""
+    mods = _heavy(_imported_by(["router", "--help"]))
+    assert "bus.router" in mods and not mods & {"torch", "deepipc", "study", "drivers_mock"}
 
 
 def test_default_config_is_loopback_client_without_multicast():
