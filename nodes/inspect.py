@@ -143,6 +143,57 @@ class RateMeter:
         return out
 
 
+class PublishedRates:
+    """Rates of keys that are not received, from the ``published.<name>`` counters of their publishers' heartbeats
+    (pure; fed with decoded NodeStatus messages). Per node, the rate is the counter's rise between its oldest and
+    newest heartbeat in the window over the time between them as the publisher stamped them (a heartbeat delayed
+    on the way does not skew it); a key with several publishers (a make-before-break swap) gets their sum. A new
+    generation, or a counter that went back, starts that node's history over."""
+
+    VIA = "publishers' heartbeats"
+
+    def __init__(self, names: tuple[str, ...], window_s: float = 3.0):
+        self.names = names
+        self.window_ns = int(window_s * NS)
+        self.history: dict[tuple[str, str], deque] = defaultdict(deque)  # (node, name) -> (recv, stamp, count)
+        # (node, name) -> messages counted since the first heartbeat seen (of each life: a new one restarts at 0)
+        self.counted: dict[tuple[str, str], int] = defaultdict(int)
+        self.gens: dict[str, int] = {}
+
+    def add(self, node: str, gen: int, recv_ns: int, stamp_ns: int, counters: dict) -> None:
+        if self.gens.get(node) != gen:
+            self.gens[node] = gen
+            for k in [k for k in self.history if k[0] == node]:
+                self.history[k].clear()
+        for name in self.names:
+            c = counters.get(f"published.{name}")
+            if type(c) is not int:  # a heartbeat's map is whatever its publisher sent
+                continue
+            h = self.history[(node, name)]
+            if h and (c < h[-1][2] or stamp_ns <= h[-1][1]):
+                h.clear()
+            if h:
+                self.counted[(node, name)] += c - h[-1][2]
+            h.append((recv_ns, stamp_ns, c))
+
+    def report(self, now_ns: int, key_of) -> dict[str, dict]:
+        """Rows as ``RateMeter.report``'s, under ``key_of(name)``, with ``via`` saying where they come from."""
+        hz: dict[str, float] = defaultdict(float)
+        count: dict[str, int] = defaultdict(int)
+        for (node, name), h in self.history.items():
+            while h and now_ns - h[0][0] > self.window_ns:
+                h.popleft()
+            if len(h) >= 2:
+                hz[name] += (h[-1][2] - h[0][2]) / ((h[-1][1] - h[0][1]) / NS)
+            count[name] += self.counted[(node, name)]
+        out = {}
+        for name in count:
+            spec, rate = K.spec(name), round(hz[name], 2)
+            out[key_of(name)] = {"hz": rate, "count": count[name], "expected_hz": spec.rate_hz,
+                                 "ok": spec.rate_hz == 0 or rate >= spec.min_rate_hz, "via": self.VIA}
+        return out
+
+
 def run_hz(args: argparse.Namespace) -> int:
     session = _session(args)
     if session is None:

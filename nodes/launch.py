@@ -19,25 +19,35 @@ from bus import keys as K
 from bus.session import ENDPOINT_ENV, BusError, init_logging, open_session
 from bus import messages as M
 from bus.codec import MessageError, decode, encode
-from nodes.inspect import RateMeter
+from nodes.inspect import PublishedRates, RateMeter
 from bus.files import RUN_DIR_ENV, write_json_atomic
-from bus.security import DEFAULT_PROCESSES, LaunchBus, SecurityError
+from bus.security import LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
 
 
+# Keys whose messages are frames (the camera's RGBD, 3.5 MiB at 10 Hz, and the simulator's labels): receiving
+# them would cost the launcher a copy of every frame, so their rates come from the ``published.<name>`` counters
+# in their publishers' heartbeats instead. plan.prediction's small pictures (bounded at 1 MiB) are received.
+FRAME_BYTES = 2 * 1024 * 1024
+FRAME_KEYS = tuple(s.name for s in K.TABLE if s.max_array_bytes > FRAME_BYTES)
+
+
 class BusWatch:
-    """Counts every key of one vehicle and keeps the latest heartbeat of each node, for the summary."""
+    """Measures the key table's rates for one vehicle and keeps the latest heartbeat of each node, for the summary:
+    every key but the frames is received and counted; the frames are counted from their publishers' heartbeats."""
 
     def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None):
         self.meter = RateMeter(window_s=3.0)
+        self.published = PublishedRates(FRAME_KEYS, window_s=3.0)
         self.statuses: dict[str, dict] = {}
         self.lock = threading.Lock()
         self.session = session
         self.supervisor = supervisor
         self.control_seq = 0
-        base = f"{prefix}/{K._vehicle(vehicle)}"
-        self.sub = session.declare_subscriber(f"{base}/**", self._on_sample)
+        self.vehicle, self.prefix = vehicle, prefix
+        self.subs = [session.declare_subscriber(s.pattern(vehicle, prefix), self._on_sample)
+                     for s in K.TABLE if s.name not in FRAME_KEYS]
         self.queryable = None
         if supervisor is not None:
             self.queryable = session.declare_queryable(K.key("launch.control", vehicle, prefix), self._on_query)
@@ -69,18 +79,23 @@ class BusWatch:
                 m = decode(sample.payload.to_bytes(), key=K.spec("node.status"))  # the key's type and limits
             except MessageError:
                 return
+            counters = m.fields["counters"] if isinstance(m.fields["counters"], dict) else {}
             with self.lock:
                 self.statuses[m.fields["node"]] = dict(m.fields)
+                self.published.add(m.fields["node"], m.gen, now, m.stamp_ns, counters)
 
     def report(self) -> tuple[dict, dict]:
+        now = time.monotonic_ns()
         with self.lock:
-            rates = {k: v for k, v in self.meter.report(time.monotonic_ns()).items() if "/node/" not in k}
+            rates = {k: v for k, v in self.meter.report(now).items() if "/node/" not in k}
+            rates.update(self.published.report(now, lambda name: K.key(name, self.vehicle, self.prefix)))
             return rates, dict(self.statuses)
 
     def close(self) -> None:
         if self.queryable is not None:
             self.queryable.undeclare()
-        self.sub.undeclare()
+        for s in self.subs:
+            s.undeclare()
         self.session.close()
 
 

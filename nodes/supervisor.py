@@ -734,7 +734,7 @@ class Supervisor:
             lines.append(f"{'key':<44} {'Hz':>7} {'expected':>8} {'messages':>9}")
             for k, r in sorted(rates.items()):
                 exp = r.get("expected_hz")
-                flag = "" if r.get("ok", True) else "  LOW"
+                flag = ("" if r.get("ok", True) else "  LOW") + (f"  (from {r['via']})" if r.get("via") else "")
                 lines.append(f"{k:<44} {r['hz']:>7.2f} {'-' if exp is None else f'{exp:g}':>8} "
                              f"{r['count']:>9}{flag}")
         return "\n".join(lines)
