@@ -2,6 +2,7 @@
 
 import pytest
 
+from conftest import REPO
 from bus import keys as K
 from bus import messages as M
 
@@ -50,3 +51,12 @@ def test_markdown_lists_every_key():
     md = K.markdown()
     for s in K.TABLE:
         assert f"`{s.suffix}`" in md
+
+
+def test_the_readme_holds_the_key_table_as_deepipc_keys_prints_it():
+    """README.md's table is ``deepipc keys``'s output pasted: a key added, changed or removed shows here first."""
+    readme = (REPO / "README.md").read_text()
+    missing = [ln for ln in K.markdown().splitlines() if ln not in readme.splitlines()]
+    assert not missing, "README.md's key table differs from `deepipc keys`; paste its output. Lines not there:\n" \
+        + "\n".join(missing)
+    assert K.markdown() in readme, "README.md's key table has the rows of `deepipc keys` but not in its order"
