@@ -5,10 +5,28 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
 
 # Set by the launcher for every process it starts: the run's folder (logs, summaries, the nodes' RunState files).
 RUN_DIR_ENV = "DEEPIPC_RUN_DIR"
+
+
+def new_run_dir(parent: str | Path, prefix: str = "") -> Path:
+    """Makes and returns a new folder ``parent/<prefix><YYYYmmdd-HHMMSS>`` (``.1``, ``.2`` ... when one of that
+    second exists already): every launch and evaluation gets its own, so none overwrites another's files. Made with
+    ``mkdir`` so two started in the same second cannot both take one name."""
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    base = prefix + time.strftime("%Y%m%d-%H%M%S")
+    for n in range(1000):
+        path = parent / (base if n == 0 else f"{base}.{n}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{parent}: no free run folder name for {base} after 1000 tries")
 
 
 def write_json_atomic(path: Path, obj) -> None:

@@ -20,7 +20,7 @@ from bus.session import ENDPOINT_ENV, BusError, init_logging, open_session
 from bus import messages as M
 from bus.codec import MessageError, decode, encode
 from nodes.inspect import PublishedRates, RateMeter
-from bus.files import RUN_DIR_ENV, write_json_atomic
+from bus.files import RUN_DIR_ENV, new_run_dir, write_json_atomic
 from bus.security import LaunchBus, SecurityError
 from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 
@@ -133,11 +133,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     bus.apply(specs)
     endpoint = bus.endpoint
-    run_dir = Path(args.run_dir) / time.strftime("%Y%m%d-%H%M%S")
-    n = 1
-    while run_dir.exists():  # two launches in the same second get their own folders
-        run_dir = run_dir.with_name(f"{run_dir.name.split('.')[0]}.{n}")
-        n += 1
+    run_dir = new_run_dir(args.run_dir)
     # Torch's spinning OpenMP threads collapse under contention on a small CPU (measured: lite inference 57 ms ->
     # 2 s with another busy process); passive waiting costs little when idle. A user's own setting wins.
     env = {ENDPOINT_ENV: endpoint, RUN_DIR_ENV: str(run_dir)}

@@ -5,7 +5,8 @@
 Every selected test run (``deepipc collect --split test``: three run seeds per route and condition) is replayed
 sample by sample, in time order, through the network and the control policy (``deepipc.evaluate``); per
 condition the table gives mean +- std over the runs of the total metric, IoU, the waypoint / steering / throttle
-MAE and the latency. Writes ``OUT/offline.md``, ``.json``, ``.csv`` and ``offline_runs.csv``; ``--json`` prints
+MAE and the latency. Writes ``OUT/offline.md``, ``.json``, ``.csv`` and ``offline_runs.csv`` (``--out``; by default a
+new ``runs/eval-offline-<time>/``, so the committed ``results/`` change only with ``--out results``); ``--json`` prints
 one line with, per condition, ``tm_mean``, ``iou_mean``, ``mae_wp``, ``mae_st``, ``mae_th``, ``latency_ms``.
 """
 
@@ -19,6 +20,15 @@ import time
 from pathlib import Path
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "deepipc_lite.pt"
+RUNS = "runs"  # where an evaluation without --out writes, as `deepipc launch` does its runs
+
+
+def out_dir(args: argparse.Namespace, command: str) -> Path:
+    """``--out`` when given, else a new run folder ``runs/<command>-<time>/`` (made now, so it is named at the
+    start of a long evaluation)."""
+    from bus.files import new_run_dir
+
+    return Path(args.out) if args.out is not None else new_run_dir(RUNS, f"{command}-")
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
@@ -30,7 +40,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--routes", default=None, help="test-route names or 0-based indices, comma-separated (default all)")
     p.add_argument("--conditions", default="noon,evening")
     p.add_argument("--runs", type=int, default=3, help="runs per route and condition (default 3)")
-    p.add_argument("--out", default="results", help="folder for the tables (default results/)")
+    p.add_argument("--out", default=None,
+                   help=f"folder for the tables (default a new {RUNS}/<command>-<time>/; the committed tables of "
+                        "the shipped checkpoint are updated only when told, e.g. --out results)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", action="store_true", help="print the per-condition summary as one JSON line, last")
 
@@ -95,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     if not sel:
         print(f"no test recordings for routes {routes} and conditions {conds} in {args.recordings}", file=sys.stderr)
         return 2
+    out = out_dir(args, "eval-offline")
+    print(f"tables will go to {out}/", file=sys.stderr)
     results = []
     for r in sel:
         t0 = time.perf_counter()
@@ -130,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
             f"{f'; first {args.limit} samples per run' if args.limit else ''}.\n\n"
             f"Command: `{command_line()}`")
     print(md)
-    paths = write_results(args.out, "offline", results, summary, md,
+    paths = write_results(out, "offline", results, summary, md,
                           {"note": note, "per_run": run_rows, "checkpoint": str(args.checkpoint),
                            "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)

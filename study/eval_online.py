@@ -11,8 +11,10 @@ after ``--max-s`` simulated seconds, or when the vehicle has made no progress fo
 Per run: interventions (count, seconds), collisions (rising edges of the true pose's collision flag), route
 completion and progress, a trajectory plot (``OUT/online/<route>_<condition>_r<seed>.png``: lane centre line,
 route points, the run's parked vehicles and people near the route, driven path, intervention points). Per
-condition: mean +- std over the runs in a markdown table, JSON and CSV (``OUT/online.*``); ``--json`` prints one
-line with, per condition, ``interventions_mean``, ``intervention_s_mean``, ``completed_fraction``, ``collisions``.
+condition: mean +- std over the runs in a markdown table, JSON and CSV (``OUT/online.*``). ``OUT`` is ``--out``, by
+default a new ``runs/eval-online-<time>/`` (the committed ``results/`` change only with ``--out results/...``);
+``--json`` prints one line with, per condition, ``interventions_mean``, ``intervention_s_mean``,
+``completed_fraction``, ``collisions``.
 
 Steering convention: the model and its controller steer positive = **left** (``deepipc.control``) while the bus and
 the WHILL (mock and real) take positive = right (``vehicle.whill``). The inference node converts, with the one
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study.eval_offline import add_common, command_line, test_routes
+from study.eval_offline import add_common, command_line, out_dir, test_routes
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
 
@@ -215,7 +217,8 @@ def run(args: argparse.Namespace) -> int:
         predictor, name = Predictor.load(args.checkpoint, backend=args.backend, num_threads=args.threads), \
             Path(args.checkpoint).stem
     predictor = SteeringSign(predictor, args.model_steering_sign)
-    out = Path(args.out)
+    out = out_dir(args, "eval-online")
+    print(f"tables and plots will go to {out}/", file=sys.stderr)
     records = []
     for cond in conds:
         for route in routes:

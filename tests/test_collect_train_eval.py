@@ -233,6 +233,23 @@ def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
     assert (tmp_path / "res" / "online" / "test_02_evening_r1.png").is_file()
 
 
+@pytest.mark.parametrize("command", ["eval-offline", "eval-online"])
+def test_an_evaluation_without_out_gets_a_new_run_folder_never_results(command, tmp_path, monkeypatch):
+    """The committed results/ are the shipped checkpoint's: an evaluation writes there only when told to."""
+    from nodes.cli import build_parser
+    from study.eval_offline import out_dir
+
+    monkeypatch.chdir(tmp_path)
+    args = build_parser(command).parse_args([command])
+    first, second = out_dir(args, command), out_dir(args, command)
+    for d in (first, second):
+        assert d.is_dir() and d.parent == Path("runs") and d.name.startswith(f"{command}-"), d
+    assert first != second  # two in the same second get a folder each
+    assert not (tmp_path / "results").exists()
+    told = build_parser(command).parse_args([command, "--out", "results/online_noon"])
+    assert out_dir(told, command) == Path("results/online_noon")
+
+
 def test_steering_sign_adapter():
     from deepipc.inference import Predictor
     from deepipc.observation import Observation
