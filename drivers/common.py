@@ -1,7 +1,9 @@
 """What every serial bridge shares: the base core over an injected link, and the port options.
 
-A bridge is a ``bus.core.Core`` subclass holding a link (``drivers.link``). Its ``step`` drains the link's byte
-chunks through a pure parser, publishes what they hold, writes what the device needs, and reports the link's
+A bridge is a ``bus.core.Core`` subclass holding a link (``drivers.link``). Its ``react`` is pure: given the link's
+status and the byte chunks that arrived, it runs them through a pure parser and returns what to publish and the
+bytes the device needs (a ``Reaction``); ``BridgeCore.step`` is the one place that touches the link (status and
+chunks in, the bytes written out), so a test can drive ``react`` with no port at all. It reports the link's
 health: a port that is down or a device that sent no byte for ``silent_s`` (1 s) makes the core ``degraded()``
 with the reason in ``note``, and the bridge publishes invalid messages (or none) until bytes flow again; the link
 re-opens the port by itself. Link counters (bytes in and out, re-open attempts, refused writes) and the parser's
@@ -11,10 +13,19 @@ counters (frames, bad checksums, resynchronisations) go into the node's status h
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 
-from bus.core import Core
+from bus.core import Core, Inputs, Out
 
-from drivers.link import LinkStatus, Silence
+from drivers.link import Chunk, LinkStatus, Silence
+
+
+@dataclass
+class Reaction:
+    """What a bridge's pure ``react`` returns: the messages to publish and the bytes to write, in order."""
+
+    outs: list[Out] = field(default_factory=list)
+    writes: list[bytes] = field(default_factory=list)
 
 
 class BridgeCore(Core):
@@ -28,9 +39,20 @@ class BridgeCore(Core):
         self._link_gen = 0
         self.link_reason = ""
 
-    def check_link(self, now_ns: int) -> tuple[LinkStatus, bool]:
-        """Updates health and counters; returns (status, whether the port was (re)opened since the last call)."""
-        st = self.link.status()
+    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        r = self.react(inp, now_ns, self.link.status(), self.link.poll())
+        for data in r.writes:
+            self.link.write(data)  # a refused write (port down) is counted by the link: tx_dropped
+        return r.outs
+
+    def react(self, inp: Inputs, now_ns: int, st: LinkStatus, chunks: list[Chunk]) -> Reaction:
+        """The bridge's logic, without I/O: the port's state and what arrived since the last step in, what to
+        publish and what to write out."""
+        raise NotImplementedError
+
+    def check_link(self, st: LinkStatus, now_ns: int) -> bool:
+        """Updates health and counters from the link's status; returns whether the port was (re)opened since the
+        last call."""
         self.link_reason = self.silence.check(st, now_ns)
         self._degraded = bool(self.link_reason)
         c = self.counters
@@ -43,7 +65,7 @@ class BridgeCore(Core):
         opened = st.connected and st.generation != self._link_gen
         if opened:
             self._link_gen = st.generation
-        return st, opened
+        return opened
 
     def degraded(self) -> bool:
         return self._degraded

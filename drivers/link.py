@@ -1,8 +1,9 @@
 """Byte links between a bridge's pure core and its device: a serial port read on its own thread, or a script.
 
-A bridge core never touches the port. It is given a *link* and, at each ``step``, drains the byte chunks that
-arrived (each stamped with the monotonic and wall-clock time it was read) and writes what it has to send. The
-link interface is small on purpose, so tests and lockstep runs hand the core a ``ScriptedLink`` instead:
+A bridge core never touches the port. It is given a *link*, and at each ``step`` ``drivers.common.BridgeCore``
+hands its pure ``react`` the link's status and the byte chunks that arrived (each stamped with the monotonic and
+wall-clock time it was read), then writes the bytes ``react`` returned. The link interface is small on purpose, so
+tests and lockstep runs hand the core a ``ScriptedLink`` instead:
 
     link.poll()        -> list[Chunk]   bytes that arrived since the last poll, oldest first
     link.write(data)   -> bool          queue bytes to the device (False when the port is down)

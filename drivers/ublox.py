@@ -29,8 +29,8 @@ import time
 from bus.core import Inputs, Out
 from bus.shell import node_main
 
-from drivers.common import BridgeCore, add_port_args, parse_baud
-from drivers.link import SerialLink
+from drivers.common import BridgeCore, Reaction, add_port_args, parse_baud
+from drivers.link import Chunk, LinkStatus, SerialLink
 from drivers import ublox_protocol as U
 
 log = logging.getLogger(__name__)
@@ -152,13 +152,13 @@ class UbloxCore(BridgeCore):
         self.last: dict | None = None
         self.undecoded = 0
 
-    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
-        st, opened = self.check_link(now_ns)
-        if opened and self.configure:
-            self.link.write(self.configure)
+    def react(self, inp: Inputs, now_ns: int, st: LinkStatus, chunks: list[Chunk]) -> Reaction:
+        writes: list[bytes] = []
+        if self.check_link(st, now_ns) and self.configure:
+            writes.append(self.configure)
             self.counters["tx.configure"] += 1
         outs: list[Out] = []
-        for ch in self.link.poll():
+        for ch in chunks:
             for fr in self.framer.feed(ch.data):
                 if fr.kind == "RTCM":
                     continue
@@ -189,7 +189,7 @@ class UbloxCore(BridgeCore):
                 rt = f", RTCM {self.rtcm.frames} frames" + (f" ({self.rtcm.error})" if self.rtcm.error else "")
             self.note = (f"{src}: quality {f['fix_quality']} rtk {f['rtk']}, h_acc {f['h_acc_m']:.3f} m, "
                          f"{f['num_sv']} SV{rt}")
-        return outs
+        return Reaction(outs, writes)
 
 
 def configure_message(port: str, rate_hz: float) -> bytes:

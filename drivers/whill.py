@@ -4,7 +4,8 @@ Publishes ``whill.state`` (wheel angular speeds from the motor encoders, the com
 battery, error code, speed mode) and drives the WHILL from ``control.cmd``, with ``control.manual`` overriding it
 while live (valid, younger than 200 ms) -- the same keys and messages as the mock WHILL.
 
-Behaviour (all in the pure ``WhillCore``; the port lives in ``drivers.link.SerialLink``, opened 8N2 at 38400):
+Behaviour (all in the pure ``WhillCore.react``, which returns the command frames to write; the port lives in
+``drivers.link.SerialLink``, opened 8N2 at 38400, and ``drivers.common.BridgeCore.step`` writes them):
 
 * start-up, and again whenever the port is re-opened: SetPower(on) (``--power-on at-start``, the default, only at
   the first open; ``always`` also after a re-open; ``never``), the same 200 ms later as the SDK does, then
@@ -34,8 +35,8 @@ import logging
 from bus.core import Inputs, Out
 from bus.shell import node_main
 
-from drivers.common import BridgeCore, add_port_args, parse_baud
-from drivers.link import SerialLink
+from drivers.common import BridgeCore, Reaction, add_port_args, parse_baud
+from drivers.link import Chunk, LinkStatus, SerialLink
 from drivers import whill_protocol as W
 from units import NS
 from vehicle.whill import COMMAND_HOLD_S, live_command
@@ -79,25 +80,25 @@ class WhillCore(BridgeCore):
         self._power = False
 
     # -- start-up ----------------------------------------------------------------------------------------------
-    def _startup(self, now_ns: int, opened: bool) -> None:
+    def _startup(self, now_ns: int, opened: bool, writes: list[bytes]) -> None:
         """SetPower(on), again 200 ms later (as the SDK does), then StartSendingData; at every (re)open."""
         if opened:
             self._opens += 1
             self.speeds.reset()
             self._power = self.power_on == "always" or (self.power_on == "at-start" and self._opens == 1)
             if self._power:
-                self.link.write(self.codec.power(True))
+                writes.append(self.codec.power(True))
                 self.counters["tx.power_on"] += 1
             self._init_due = now_ns + (self.power_repeat_ns if self._power else 0)
         if self._init_due is not None and now_ns >= self._init_due:
             if self._power:
-                self.link.write(self.codec.power(True))
+                writes.append(self.codec.power(True))
                 self.counters["tx.power_on"] += 1
-            self._send_start(now_ns)
+            self._send_start(now_ns, writes)
             self._init_due = None
 
-    def _send_start(self, now_ns: int) -> None:
-        self.link.write(self.codec.start_data(W.DATASET1, self.interval_ms))
+    def _send_start(self, now_ns: int, writes: list[bytes]) -> None:
+        writes.append(self.codec.start_data(W.DATASET1, self.interval_ms))
         self.counters["tx.start_data"] += 1
         self._last_start_ns = now_ns
 
@@ -109,16 +110,16 @@ class WhillCore(BridgeCore):
         return live_command(inp.latest, inp.status, self.hold_s)
 
     # -- step --------------------------------------------------------------------------------------------------
-    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
-        st, opened = self.check_link(now_ns)
-        self._startup(now_ns, opened)
+    def react(self, inp: Inputs, now_ns: int, st: LinkStatus, chunks: list[Chunk]) -> Reaction:
+        writes: list[bytes] = []
+        self._startup(now_ns, self.check_link(st, now_ns), writes)
 
         steering, throttle, source = self.choose(inp)
         if source == "none" and self.idle == "release":
-            self.link.write(self.codec.joystick(0, 0, user_control=True))  # the chair's own joystick drives
+            writes.append(self.codec.joystick(0, 0, user_control=True))  # the chair's own joystick drives
             self.counters["tx.release"] += 1
         else:
-            self.link.write(self.mapping.encode(self.codec, steering, throttle))
+            writes.append(self.mapping.encode(self.codec, steering, throttle))
             self.counters[f"tx.{self.mapping.mode}"] += 1
         front, side = self.mapping.values(steering, throttle)
         # What the WHILL applies is the clamped command (the mapping clamps and rounds).
@@ -129,7 +130,7 @@ class WhillCore(BridgeCore):
         self.applied = (applied_st, applied_th, source)
 
         outs: list[Out] = []
-        for ch in self.link.poll():
+        for ch in chunks:
             for fr in self.parser.feed(ch.data):
                 outs.extend(self._frame(fr, ch.mono_ns, ch.wall_ns))
         self.counters.update({f"parse.{k}": v for k, v in self.parser.counters().items()})
@@ -137,7 +138,7 @@ class WhillCore(BridgeCore):
         if self.link_reason:
             if self._last_start_ns is None or now_ns - self._last_start_ns >= self.restart_every_ns:
                 if st.connected and self._init_due is None:
-                    self._send_start(now_ns)
+                    self._send_start(now_ns, writes)
             if not outs:
                 outs.append(self._state(None, None, valid=False))
             self.note = f"{self.link_reason}; sending joystick {front}/{side} ({source})"
@@ -148,7 +149,7 @@ class WhillCore(BridgeCore):
             self.note = f"{self.model} ok, {source} -> {self.mapping.mode} {front}/{side}{power}{err}"
             if d is not None and d.error_code:
                 self._degraded = True
-        return outs
+        return Reaction(outs, writes)
 
     def _frame(self, fr: W.Frame, mono_ns: int, wall_ns: int) -> list[Out]:
         kind = fr.kind

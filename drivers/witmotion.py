@@ -34,8 +34,8 @@ import numpy as np
 from bus.core import Inputs, Out
 from bus.shell import node_main
 
-from drivers.common import BridgeCore, add_port_args, parse_baud
-from drivers.link import SerialLink
+from drivers.common import BridgeCore, Reaction, add_port_args, parse_baud
+from drivers.link import Chunk, LinkStatus, SerialLink
 from drivers import witmotion_protocol as P
 from units import NS
 
@@ -193,13 +193,12 @@ class WitmotionCore(BridgeCore):
         self._prev_sample = (monos[-1], walls[-1])
         return monos, walls
 
-    def step(self, inp: Inputs, now_ns: int) -> list[Out]:
-        st, opened = self.check_link(now_ns)
-        if opened:
+    def react(self, inp: Inputs, now_ns: int, st: LinkStatus, chunks: list[Chunk]) -> Reaction:
+        if self.check_link(st, now_ns):
             self.heading.reset()
             self._last_heading_ns = None
         outs: list[Out] = []
-        for ch in self.link.poll():
+        for ch in chunks:
             samples = [x for x in (self.assembler.add(fr) for fr in self.parser.feed(ch.data)) if x is not None]
             for s, mono, wall in zip(samples, *self._times(len(samples), ch.mono_ns, ch.wall_ns)):
                 self.samples += 1
@@ -221,7 +220,7 @@ class WitmotionCore(BridgeCore):
         baud = f" at {st.baud} baud" if st.baud else ""
         self.note = (self.link_reason or
                      f"HWT905{baud}, {self.samples} samples, heading: {getattr(self.heading, 'name', '?')}")
-        return outs
+        return Reaction(outs)  # the HWT905 is only read: nothing to write
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

@@ -15,7 +15,7 @@ from bus.core import CoreRunner
 pytest.importorskip("serial")  # pyserial: the test extras
 
 from drivers import whill_protocol as W
-from drivers.link import ScriptedLink, SerialLink, chunks_of
+from drivers.link import LinkStatus, ScriptedLink, SerialLink, chunks_of
 from drivers.whill import WhillCore
 from procs.drv_fakes import FakeWhill
 from units import NS_PER_MS as MS
@@ -228,6 +228,31 @@ class _Rig:
 
     def joysticks(self):
         return [(t, W._i8(p[2]), W._i8(p[3])) for t, p in self.sent() if p[0] == W.CMD_JOYSTICK]
+
+
+class _NoIO:
+    """A link that fails the test on any use: a core's ``react`` gets the link's status and bytes as arguments."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"the core touched its link: link.{name}")
+
+
+def test_react_returns_the_setjoystick_bytes_and_does_no_io():
+    codec = W.OwnCodec()
+    core = WhillCore(_NoIO(), model="cr2", codec=codec, mapping=W.DriveMapping(steering="joystick"))
+    runner = CoreRunner(core, start_ns=0)
+    status = LinkStatus("scripted", True, 1, 0, None)
+    t, writes = 0, []
+    for seq in range(30):  # 1.5 s of commands at 20 Hz: the input reaches its rate
+        t += 50 * MS
+        runner.receive("cmd", *_cmd(0.3, 0.6, seq), t)
+        r = core.react(runner.inputs(t), t, status, [])
+        writes.append(r.writes)
+    assert [next(W.FrameParser().feed(b)).payload[0] for b in writes[0]] == [W.CMD_POWER, W.CMD_JOYSTICK]
+    assert writes[-1] == [core.mapping.encode(codec, 0.3, 0.6)]  # the drive command, nothing else
+    [frame] = list(W.FrameParser().feed(writes[-1][0]))
+    assert frame.payload[0] == W.CMD_JOYSTICK and (W._i8(frame.payload[2]), W._i8(frame.payload[3])) == (60, 30)
+    assert [o.key for o in r.outs] == ["whill.state"] and not r.outs[0].valid  # no byte from the WHILL yet
 
 
 def test_core_start_up_sequence_then_joystick_every_step():
