@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from drivers_mock.lighting import CONDITIONS
 from drivers_mock.scene import Scene
-from drivers_mock.world import DEFAULT_WORLD_SEED, Route, World, WorldError, resolve_world
+from drivers_mock.world import DEFAULT_WORLD_SEED, WorldRoute, World, WorldError, resolve_world
 
 
 def add_world_args(p: argparse.ArgumentParser, *, route: bool = True, condition: bool = True) -> None:
@@ -49,7 +49,7 @@ def world_from_args(args: argparse.Namespace) -> World:
                          getattr(args, "world_cache", None))
 
 
-def pick_route(world: World, name: str | None) -> Route:
+def pick_route(world: World, name: str | None) -> WorldRoute:
     if name is None:
         names = world.route_names("trainval") or list(world.routes)
         if not names:
@@ -63,14 +63,14 @@ class SimPlace:
     """Where a run happens: the world, the route, the start pose and the scene (world + this run's obstacles)."""
 
     world: World
-    route: Route
+    route: WorldRoute
     start_pose: tuple[float, float, float]
     scene: Scene
 
 
-def place_from(world: World, route: str | Route | None = None, run_seed: int = 0,
+def place_from(world: World, route: str | WorldRoute | None = None, run_seed: int = 0,
                start_pose: tuple[float, float, float] | None = None, cache_dir=None) -> SimPlace:
-    r = route if isinstance(route, Route) else pick_route(world, route)
+    r = route if isinstance(route, WorldRoute) else pick_route(world, route)
     pose = start_pose if start_pose is not None else r.start_pose
     scene = Scene(world, run_seed, keep_clear=[(pose[0], pose[1])], cache_dir=cache_dir)
     return SimPlace(world, r, pose, scene)

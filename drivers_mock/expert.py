@@ -1,6 +1,6 @@
 """The expert: a careful human driver with the map, for data collection.
 
-It follows the route's lane centre line (``Route.path_xy``) with pure pursuit at 1.25 m/s (the paper's speed),
+It follows the lane centre line (``WorldRoute.path_xy``) with pure pursuit at 1.25 m/s (the paper's speed),
 slows for tight turns, steers around obstacles on its path (parked cars on the road side, people) by shifting its
 path sideways onto free drivable ground, stops when no way round is free, and stops at the end of the route. It
 publishes ``control.manual`` the way the WHILL joystick is recorded (steering [-1, 1] + = right, throttle [0, 1]),
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers_mock.scene import WHILL_FOOTPRINT, Scene
-from drivers_mock.world import Route
+from drivers_mock.world import WorldRoute
 from bus.core import Core, Inputs, Out
 from vehicle.whill import CURVATURE_MAX, SPEED_SETTING_MPS, DriveLimits
 
@@ -189,7 +189,7 @@ class ExpertCore(Core):
     rate_hz = 20.0
     grace_s = 5.0
 
-    def __init__(self, route: Route, scene: Scene | None, options: ExpertOptions = ExpertOptions()):
+    def __init__(self, route: WorldRoute, scene: Scene | None, options: ExpertOptions = ExpertOptions()):
         super().__init__()
         self.route = route
         self.follower = PathFollower(route.path_xy, scene, options)

@@ -18,7 +18,7 @@ import numpy as np
 
 from drivers_mock.expert import ExpertOptions, PathFollower
 from drivers_mock.scene import Scene
-from drivers_mock.world import Route
+from drivers_mock.world import WorldRoute
 from bus.core import Core, Inputs, Out
 from units import NS
 from vehicle.whill import DriveLimits, command_to_wheels
@@ -44,7 +44,7 @@ class SafetyDriverCore(Core):
     rate_hz = 20.0
     grace_s = 10.0
 
-    def __init__(self, route: Route, scene: Scene, options: SafetyOptions = SafetyOptions(),
+    def __init__(self, route: WorldRoute, scene: Scene, options: SafetyOptions = SafetyOptions(),
                  limits: DriveLimits = DriveLimits()):
         super().__init__()
         self.route = route

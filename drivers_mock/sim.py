@@ -23,7 +23,7 @@ from drivers_mock.imu import ImuOptions, MagneticField, MockImu
 from drivers_mock.lighting import lighting
 from drivers_mock.render import ZED_HD720, CameraModel, Renderer, RenderOptions
 from drivers_mock.whill import MockWhill
-from drivers_mock.world import Route, World, resolve_world
+from drivers_mock.world import WorldRoute, World, resolve_world
 from bus.core import Core
 
 DEVICES = ("whill", "camera", "gnss", "imu")
@@ -45,7 +45,7 @@ class Sim:
         return self.place.world
 
     @property
-    def route(self) -> Route:
+    def route(self) -> WorldRoute:
         return self.place.route
 
     @property
@@ -53,7 +53,7 @@ class Sim:
         return self.place.scene
 
 
-def build_sim(world: World | None = None, route: str | Route | None = None, condition: str = "noon",
+def build_sim(world: World | None = None, route: str | WorldRoute | None = None, condition: str = "noon",
               run_seed: int = 0, *, world_seed: int | None = None, world_file: str | Path | None = None,
               start_pose: tuple[float, float, float] | None = None, gnss: GnssOptions = GnssOptions(),
               imu: ImuOptions = ImuOptions(), render: RenderOptions = RenderOptions(),
@@ -80,7 +80,7 @@ def build_sim(world: World | None = None, route: str | Route | None = None, cond
     return sim
 
 
-def build_mocks(world: World | None = None, route: str | Route | None = None, condition: str = "noon",
+def build_mocks(world: World | None = None, route: str | WorldRoute | None = None, condition: str = "noon",
                 run_seed: int = 0, **kw) -> list[Core]:
     """The mock cores of a run, the WHILL first (see ``build_sim`` for the parameters)."""
     return build_sim(world, route, condition, run_seed, **kw).cores

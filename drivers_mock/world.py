@@ -192,7 +192,7 @@ class Marking:
 
 
 @dataclass(frozen=True)
-class Route:
+class WorldRoute:
     """A route: route points as lat/lon (what the pipeline is given) and in world metres, plus the lane centre
     line an expert drives along (dense, ~1 m spacing)."""
 
@@ -216,7 +216,7 @@ class Route:
         """The index of the lane centre line's point nearest to route point ``k``."""
         return int(np.argmin(np.linalg.norm(self.path_xy - self.xy[k], axis=1)))
 
-    def section(self, first: int, last: int) -> "Route":
+    def section(self, first: int, last: int) -> "WorldRoute":
         """The part of the route from route point ``first`` to route point ``last`` (0-based, inclusive): a
         drive that starts at standstill somewhere along the route, as after a stop or a safety-driver
         intervention. The lane centre line is cut at its points nearest to the two route points."""
@@ -226,7 +226,7 @@ class Route:
         i0, i1 = self.path_index(first), self.path_index(last)
         if i1 - i0 < 2:
             raise WorldError(f"route {self.name}: route points {first}..{last} cut no lane between them")
-        return Route(self.name, self.region, self.latlon[first:last + 1], self.xy[first:last + 1],
+        return WorldRoute(self.name, self.region, self.latlon[first:last + 1], self.xy[first:last + 1],
                      self.path_xy[i0:i1 + 1])
 
 
@@ -256,12 +256,12 @@ class World:
     person_slots: list[Slot]
     person_probability: float
     person_jitter_m: float
-    routes: dict[str, Route]
+    routes: dict[str, WorldRoute]
     source: str = "<dict>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     # -- routes ----------------------------------------------------------------------------------------------
-    def route(self, name: str) -> Route:
+    def route(self, name: str) -> WorldRoute:
         try:
             return self.routes[name]
         except KeyError:
@@ -343,7 +343,7 @@ class World:
         person_slots = [_slot(s, f"variation.people.slots[{i}]", vehicle=False)
                         for i, s in enumerate(people.get("slots", []))]
 
-        routes: dict[str, Route] = {}
+        routes: dict[str, WorldRoute] = {}
         for i, r in enumerate(_get(d, "routes", "world")):
             w = f"routes[{i}]"
             r = _map(r, w)
@@ -363,7 +363,7 @@ class World:
             if np.any(np.linalg.norm(np.diff(xy, axis=0), axis=1) < 0.5):
                 raise WorldError(f"{w}.points: two consecutive route points closer than 0.5 m")
             path = _points(r["path"], f"{w}.path", 2) if "path" in r else _densify(xy, 1.0)
-            routes[name] = Route(name, region, latlon, xy, path)
+            routes[name] = WorldRoute(name, region, latlon, xy, path)
 
         seed = d.get("seed")
         if seed is not None:

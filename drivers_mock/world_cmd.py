@@ -1,6 +1,7 @@
-"""``deepipc world``: pictures of a simulated world for a person to look at.
+"""``deepipc world``: pictures of a simulated world for a person to look at, and its routes as a file.
 
     deepipc world --out DIR [--world-seed N | --world FILE] [--route NAME] [--at-m M] [--run-seed N]
+    deepipc world --export-routes FILE.geojson [--world-seed N | --world FILE]
 
 writes into DIR:
 
@@ -9,6 +10,13 @@ writes into DIR:
 * ``frame.png``: what the camera sees at ``--at-m`` metres along the route, colour | depth | classes, one row
   for noon and one for the evening;
 * ``world.json``: the world file itself, to read or edit (``--world`` takes an edited one back).
+
+``--export-routes FILE`` writes every route of the world as a GeoJSON FeatureCollection (RFC 7946: LineStrings of
+[lon, lat]), each feature with its ``name``, ``length_m`` (the lane the vehicle drives) and ``split`` (``test`` or
+``trainval``), the collection with where the routes come from (``world_seed`` or ``world_file``, and the world's
+``content_hash``). It is the route file the localization node reads (``--route-file``), written atomically: the
+launcher runs this before the pipeline, so the node follows the same town as the mock devices. With
+``--export-routes`` alone no pictures are made.
 """
 
 from __future__ import annotations
@@ -25,11 +33,15 @@ from drivers_mock.cli_args import place_from, world_from_args
 from drivers_mock.lighting import CONDITIONS, lighting
 from drivers_mock.pictures import frame_row, world_map
 from drivers_mock.render import Renderer
-from drivers_mock.world import DEFAULT_WORLD_SEED, WorldError
+from drivers_mock.world import DEFAULT_WORLD_SEED, World, WorldError
+from bus.files import write_json_atomic
+from deepipc.route_file import geojson_routes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for map.png, frame.png and world.json")
+    p.add_argument("--out", default=None, metavar="DIR", help="folder for map.png, frame.png and world.json")
+    p.add_argument("--export-routes", default=None, metavar="FILE",
+                   help="write every route of the world to FILE as GeoJSON (what localization's --route-file reads)")
     p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED,
                    help=f"procedural town (default {DEFAULT_WORLD_SEED})")
     p.add_argument("--world", metavar="FILE", default=None, help="a world file instead of --world-seed")
@@ -48,9 +60,30 @@ def pose_along(path: np.ndarray, s_m: float) -> tuple[float, float, float]:
     return float(x), float(y), math.atan2(y2 - y, x2 - x)
 
 
+def routes_collection(world: World, world_file: str | None = None) -> dict:
+    """Every route of ``world`` as a GeoJSON FeatureCollection, saying which world they are of."""
+    where = {"world_file": str(world_file)} if world_file else {"world_seed": world.seed}
+    return geojson_routes(((r.name, r.latlon, {"length_m": round(r.length_m, 3), "split": r.region})
+                           for r in world.routes.values()),
+                          {"source": "deepipc world --export-routes", **where, "content_hash": world.content_hash})
+
+
+def export_routes(world: World, path: str | Path, world_file: str | None = None) -> Path:
+    path = Path(path)
+    write_json_atomic(path, routes_collection(world, world_file))
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
+    if not (args.out or args.export_routes):
+        print("deepipc world: give --out DIR (pictures) and/or --export-routes FILE (the routes)", file=sys.stderr)
+        return 2
     try:
         world = world_from_args(args)
+        if args.export_routes:
+            print(export_routes(world, args.export_routes, args.world or None))
+        if not args.out:
+            return 0
         place = place_from(world, args.route, args.run_seed, cache_dir=args.world_cache)
     except WorldError as e:
         print(f"deepipc world: {e}", file=sys.stderr)

@@ -49,7 +49,7 @@ DEVICES = tuple(sorted({s.name.split(".")[0] for s in K.TABLE}))
 
 
 @dataclass
-class Route:
+class ChannelTarget:
     """Where one recorded channel goes."""
 
     topic: str  # recorded key
@@ -101,10 +101,10 @@ def _matcher(items: list[str] | None, vehicle: str | None) -> Callable[[str, K.K
 
 def plan_routes(channels: dict[int, Channel], *, keys: list[str] | None = None, exclude: list[str] | None = None,
                 stand_in: list[str] | None = None, prefix: str = REPLAY_PREFIX, vehicle: str | None = None,
-                gen: str | None = None, stamps: str | None = None) -> dict[int, Route]:
+                gen: str | None = None, stamps: str | None = None) -> dict[int, ChannelTarget]:
     """Which recorded channels are played, and under which key (pure: no bus)."""
     sel, excl, standin = _matcher(keys, vehicle), _matcher(exclude, vehicle), _matcher(stand_in, vehicle)
-    routes: dict[int, Route] = {}
+    routes: dict[int, ChannelTarget] = {}
     for cid, ch in sorted(channels.items()):
         if ch.message_encoding != MESSAGE_ENCODING:
             continue  # the recorder's own JSON counters, foreign channels
@@ -119,7 +119,7 @@ def plan_routes(channels: dict[int, Channel], *, keys: list[str] | None = None, 
             continue
         rest = ch.topic[len(rec_prefix):] if rec_prefix and ch.topic.startswith(rec_prefix + "/") else "/" + ch.topic
         out = (K.PREFIX if is_standin else prefix.rstrip("/")) + rest
-        routes[cid] = Route(ch.topic, out, spec, is_standin,
+        routes[cid] = ChannelTarget(ch.topic, out, spec, is_standin,
                             gen=gen or ("new" if is_standin else "keep"),
                             stamps=stamps or ("shift" if is_standin else "keep"))
     return routes
@@ -179,7 +179,7 @@ def recording_start(path: str | Path) -> int | None:
 class Replayer:
     """Plays recorded samples through ``publish(route, payload, attachment)`` at the recorded timing (no bus)."""
 
-    def __init__(self, paths: list[str | Path], routes_per_file: list[dict[int, Route]], *, rate: float = 1.0,
+    def __init__(self, paths: list[str | Path], routes_per_file: list[dict[int, ChannelTarget]], *, rate: float = 1.0,
                  start_s: float = 0.0, until_s: float | None = None, loop: bool = False,
                  duration_s: float | None = None, sleep: Callable[[float], None] = time.sleep,
                  mono: Callable[[], int] = time.monotonic_ns, wall: Callable[[], int] = time.time_ns):
@@ -194,7 +194,7 @@ class Replayer:
         self.duration_s = duration_s
         self.sleep, self.mono, self.wall = sleep, mono, wall
 
-    def run(self, publish: Callable[[Route, bytes, bytes | None], None],
+    def run(self, publish: Callable[[ChannelTarget, bytes, bytes | None], None],
             stop: threading.Event | None = None) -> ReplaySummary:
         stop = stop or threading.Event()
         summ = ReplaySummary()
@@ -369,7 +369,7 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.01)
         print(f"READY replay keys={len(pubs)} rate={args.rate:g}", flush=True)
 
-        def publish(route: Route, payload: bytes, att: bytes | None) -> None:
+        def publish(route: ChannelTarget, payload: bytes, att: bytes | None) -> None:
             pubs[route.out_key].put(payload, attachment=att)
 
         summ = replayer.run(publish, stop)

@@ -252,7 +252,8 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
 def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, camera_hz, max_s, tail_s,
                       t0) -> dict:
     from drivers_mock.expert import ExpertCore
-    from nodes.localization import LocalizationCore, Route as LocRoute
+    from deepipc.route import GeoRoute
+    from nodes.localization import LocalizationCore
     from bus.mcap_io import RecordingWriter
 
     rw = RecordingWriter(w)
@@ -270,7 +271,7 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
         if core is sim.whill:  # the expert drives with the joystick: no autonomy command comes, by design
             core.intermittent = (*core.intermittent, "cmd")
         ls.add(core)
-    loc = LocalizationCore(LocRoute(spec.route, sim.route.latlon))
+    loc = LocalizationCore(GeoRoute(spec.route, sim.route.latlon))
     ls.add(loc)
     expert = ExpertCore(sim.route, sim.scene)
     ls.add(expert)

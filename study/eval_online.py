@@ -44,7 +44,8 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     from drivers_mock.sim import build_sim
     from nodes.actuator import ActuatorConfig, ActuatorCore
     from nodes.inference import InferenceCore
-    from nodes.localization import LocalizationCore, Route as LocRoute
+    from deepipc.route import GeoRoute
+    from nodes.localization import LocalizationCore
     from bus.lockstep import Lockstep, decoded
 
     t0 = time.perf_counter()
@@ -54,7 +55,7 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     ls = Lockstep()
     for core in sim.cores:
         ls.add(core)
-    ls.add(LocalizationCore(LocRoute(route, sim.route.latlon)))
+    ls.add(LocalizationCore(GeoRoute(route, sim.route.latlon)))
     predictor.reset()
     inf = InferenceCore(predictor, model_name=model_name, publish_images=False)
     ls.add(inf)

@@ -87,9 +87,10 @@ register(ProcessConfig("toytracker", core="tests/procs/rec_cores.py:ToyTracker",
 
 
 def _localization():
-    from nodes.localization import LocalizationCore, Route
+    from deepipc.route_file import read_route
+    from nodes.localization import LocalizationCore
 
-    return LocalizationCore(Route.from_file(REPO / "tests/data/process_replay/route.json"))
+    return LocalizationCore(read_route(REPO / "tests/data/process_replay/route.json"))
 
 
 register(ProcessConfig("localization", core=_localization,

@@ -140,7 +140,8 @@ def test_the_expert_drive_in_lockstep_completes_a_test_route_faster_than_real_ti
     process on the simulated clock."""
     import time
 
-    from nodes.localization import LocalizationCore, Route as LocalRoute
+    from deepipc.route import GeoRoute
+    from nodes.localization import LocalizationCore
     from nodes.monitor import DriveMonitorCore
 
     name = world.route_names("test")[0]
@@ -148,7 +149,7 @@ def test_the_expert_drive_in_lockstep_completes_a_test_route_faster_than_real_ti
     ls = Lockstep()
     for core in sim.cores:
         ls.add(core)
-    ls.add(LocalizationCore(LocalRoute(name, sim.route.latlon)))
+    ls.add(LocalizationCore(GeoRoute(name, sim.route.latlon)))
     ex = ExpertCore(sim.route, sim.scene)
     ls.add(ex)
     mon = DriveMonitorCore(driver="expert", video=False)

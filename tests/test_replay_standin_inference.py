@@ -8,11 +8,12 @@ import time
 
 import pytest
 
+from deepipc.route import GeoRoute
 from drivers_mock.sim import build_sim
 from drivers_mock.world import world_for_seed
 from bus import keys as K
 from bus.codec import decode
-from nodes.localization import LocalizationCore, Route
+from nodes.localization import LocalizationCore
 from bus.lockstep import Lockstep
 from bus.mcap_io import McapWriter, RecordingWriter
 from units import NS as S
@@ -30,7 +31,7 @@ def recording(tmp_path_factory):
     ls = Lockstep(wall_offset_ns=T0, vehicle=K.DEFAULT_VEHICLE)
     for c in sim.cores:
         ls.add(c)
-    ls.add(LocalizationCore(Route(name, sim.route.latlon)))
+    ls.add(LocalizationCore(GeoRoute(name, sim.route.latlon)))
     w = McapWriter(path)
     rw = RecordingWriter(w)
     ls.tap(lambda m, t: rw.write(m.key, m.payload, m.attachment, T0 + t))
