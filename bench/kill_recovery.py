@@ -219,11 +219,12 @@ class KillDrill:
         return self._launcher_up
 
     def process_names(self) -> set[str]:
+        """The processes of the launcher's list that keep running (a oneshot step has ended by then)."""
         lists = sorted(self.root.glob("*/processes.json"))
         if not lists:
             return set()
         try:
-            return {p["name"] for p in json.loads(lists[-1].read_text())}
+            return {p["name"] for p in json.loads(lists[-1].read_text()) if not p.get("oneshot")}
         except (json.JSONDecodeError, KeyError, TypeError):
             return set()  # being written
 

@@ -227,8 +227,8 @@ def identities_of(processes: list[dict], extra: tuple[str, ...] = ("operator", "
     out: dict[str, str] = {}
     for p in processes:
         role = role_of(p)
-        if role == "router":
-            continue
+        if role == "router" or p.get("oneshot") is True:
+            continue  # the router's identity is not a client's; a oneshot step holds no bus session
         if role not in GRANTS:
             raise AclError(f"process {p.get('name')!r}: role {role!r} has no grants in bus/acl.py "
                            f"(known: {', '.join(GRANTS)}); give it a `role = ...` in the process list")

@@ -211,7 +211,8 @@ class LaunchBus:
             if devices and all(s.variant == "real" for s in devices):
                 self.router_args.append("--no-sim")
             for s in specs:
-                self.identities[s.name] = router_id if s.name == "router" else roles.get(s.name, s.name)
+                if not s.oneshot:  # a oneshot step holds no bus session: no certificate to find or give
+                    self.identities[s.name] = router_id if s.name == "router" else roles.get(s.name, s.name)
             missing = []
             for ident in sorted(set(self.identities.values()) | {"launcher"}):
                 try:
@@ -227,7 +228,7 @@ class LaunchBus:
         for s in specs:
             if s.name == "router":
                 s.command = list(s.command) + self.router_args
-            if self.secure_dir:
+            if self.secure_dir and s.name in self.identities:
                 s.env = {**s.env, SECURE_DIR_ENV: self.secure_dir, IDENTITY_ENV: self.identities[s.name]}
             else:  # a certificate folder in the user's environment must not turn children to TLS
                 s.env = {**s.env, SECURE_DIR_ENV: ""}

@@ -73,7 +73,8 @@ def _launch(p):
     p.add_argument("--vehicle", default=None)
     g = p.add_argument_group("the drive (shorthands for --set)")
     g.add_argument("--driver", default=None, help="who drives: deepipc (default) or expert")
-    g.add_argument("--route", default=None, help="route name of the simulated world (default: the list's)")
+    g.add_argument("--route", default=None,
+                   help="route name, of the simulated world or of --set route_file=FILE (default: the list's)")
     g.add_argument("--condition", default=None, choices=("noon", "evening"))
     g.add_argument("--world-seed", default=None, help="world seed of the simulated town")
     g.add_argument("--world", metavar="FILE", default=None,
@@ -166,6 +167,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 # already imported (``deepipc hz`` does not import torch to check for a checkpoint error); anything else is a bug
 # and keeps its traceback.
 INPUT_ERRORS = ("deepipc.checkpoint:CheckpointError", "deepipc.dataset:DatasetError", "drivers_mock.world:WorldError",
+                "deepipc.route_file:RouteFileError",
                 "nodes.supervisor:ProcessListError", "bus.session:BusError", "drivers.link:PortError")
 
 

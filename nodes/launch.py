@@ -101,28 +101,27 @@ def run(args: argparse.Namespace) -> int:
         for name in ("driver", "route", "condition", "world_seed", "world", "checkpoint"):
             if getattr(args, name, None) is not None:
                 variables[name] = str(getattr(args, name))
-        for option, name in (("--world", "world"), ("--checkpoint", "checkpoint")):
+        for option, name in (("--world", "world"), ("--checkpoint", "checkpoint"),
+                             ("--set route_file", "route_file")):
             path = variables.get(name)
-            if path and not Path(path).is_file():  # the processes would say so too, each after its start-up
+            # the processes would say so too, each after its start-up; one spelled with {run_dir} is made in the run
+            if path and "{" not in path and not Path(path).is_file():
                 raise ProcessListError(f"{option} {path}: no such file")
         driver = variables.get("driver")
         devices = _pairs(args.device, "--device")
         for d in (args.real.split(",") if getattr(args, "real", None) else []):
             devices[d.strip()] = "real"
+        run_dir = _new_run_dir(Path(args.run_dir))
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
-                                  profile=driver if driver is not None else _default_profile(args.processes))
+                                  profile=driver if driver is not None else _default_profile(args.processes),
+                                  run_dir=run_dir.resolve())
         bus = LaunchBus(args, specs, args.processes)  # the secure mode, and the refusals of the insecure one
     except (ProcessListError, SecurityError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     bus.apply(specs)
     endpoint = bus.endpoint
-    run_dir = Path(args.run_dir) / time.strftime("%Y%m%d-%H%M%S")
-    n = 1
-    while run_dir.exists():  # two launches in the same second get their own folders
-        run_dir = run_dir.with_name(f"{run_dir.name.split('.')[0]}.{n}")
-        n += 1
     # Torch's spinning OpenMP threads collapse under contention on a small CPU (measured: lite inference 57 ms ->
     # 2 s with another busy process); passive waiting costs little when idle. A user's own setting wins.
     env = {ENDPOINT_ENV: endpoint, RUN_DIR_ENV: str(run_dir)}
@@ -180,6 +179,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {sup.failure}", file=sys.stderr, flush=True)
         return 1
     return 0
+
+
+def _new_run_dir(parent: Path) -> Path:
+    """This run's folder (made by the supervisor): named before the list is loaded, which may use it as
+    ``{run_dir}``."""
+    run_dir = parent / time.strftime("%Y%m%d-%H%M%S")
+    n = 1
+    while run_dir.exists():  # two launches in the same second get their own folders
+        run_dir = run_dir.with_name(f"{run_dir.name.split('.')[0]}.{n}")
+        n += 1
+    return run_dir
 
 
 def _default_profile(path) -> str | None:

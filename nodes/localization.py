@@ -7,8 +7,11 @@ valid and the fix is usable (``--min-fix``: RTK fixed by default would stop the 
 default accepts float too); otherwise it still publishes (invalid) so consumers can tell a dead node from a
 degraded one.
 
-Routes come from a JSON file (``--route-file``: ``{"name": ..., "points": [[lat, lon], ...]}``) on a vehicle,
-or from the simulated world (``--sim-route NAME --world-seed N``).
+The route comes from a file (``--route-file FILE``, with ``--route NAME`` when the file holds several): GeoJSON
+(a FeatureCollection of named LineStrings, one Feature or a LineString; coordinates [lon, lat]) or the project's
+``{"name": ..., "points": [[lat, lon], ...]}`` (``deepipc.route_file``). The node knows nothing of the simulated
+town, so it runs the same with a real GNSS: on a vehicle the file is a route of the real world; in the simulated
+world the launcher gives it the town's routes, exported by ``deepipc world --export-routes`` before the run.
 
 A restart does not send the vehicle back to the route's first point: run by a launcher (``DEEPIPC_RUN_DIR`` set),
 the node keeps how far along the route it is (``route_progress.json`` in the run folder, written when a point is
@@ -20,15 +23,12 @@ restarted node gave the first route point again, behind a vehicle 40 m along, an
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
-from pathlib import Path
 
-import numpy as np
-
-from deepipc.geodesy import latlon_to_offset_m, route_points_to_local
-from deepipc.route import PAPER_REACH_RADIUS_M, RouteProgress
+from deepipc.geodesy import route_points_to_local
+from deepipc.route import PAPER_REACH_RADIUS_M, GeoRoute, RouteProgress
+from deepipc.route_file import read_route
 from bus.core import Core, Inputs, Out
 from bus.files import RunState
 
@@ -38,37 +38,6 @@ log = logging.getLogger(__name__)
 RTK_RANK = {"none": 0, "float": 1, "fixed": 2}
 
 
-class Route:
-    """A named list of (lat, lon) route points with its along-route lengths."""
-
-    def __init__(self, name: str, points_latlon_deg) -> None:
-        pts = np.asarray(points_latlon_deg, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 1:
-            raise ValueError(f"route {name!r}: points must be a non-empty list of [lat, lon], got shape {pts.shape}")
-        if not np.isfinite(pts).all() or (np.abs(pts[:, 0]) > 90).any() or (np.abs(pts[:, 1]) > 180).any():
-            raise ValueError(f"route {name!r}: points must be finite lat/lon degrees")
-        self.name = name
-        self.points = pts
-        e, n = latlon_to_offset_m(pts[:, 0], pts[:, 1], pts[0, 0], pts[0, 1])
-        seg = np.hypot(np.diff(e), np.diff(n))
-        # remaining[i] = along-route length from point i to the last point
-        self.remaining = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]) if len(seg) else np.zeros(1)
-        self.length_m = float(self.remaining[0])
-
-    @classmethod
-    def from_file(cls, path: str | Path) -> "Route":
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"route file not found: {path}")
-        try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"route file {path} is not valid JSON: {e}") from None
-        if not isinstance(doc, dict) or "points" not in doc:
-            raise ValueError(f"route file {path}: expected an object with 'points': [[lat, lon], ...]")
-        return cls(str(doc.get("name", path.stem)), doc["points"])
-
-
 class LocalizationCore(Core):
     name = "localization"
     inputs = {"gnss": "gnss.fix", "heading": "imu.heading"}
@@ -76,7 +45,7 @@ class LocalizationCore(Core):
     rate_hz = 0.0
     wake_on = ("gnss",)
 
-    def __init__(self, route: Route, *, reach_radius_m: float = PAPER_REACH_RADIUS_M, min_fix: str = "float",
+    def __init__(self, route: GeoRoute, *, reach_radius_m: float = PAPER_REACH_RADIUS_M, min_fix: str = "float",
                  mounting_bias_rad: float = 0.0):
         super().__init__()
         if min_fix not in RTK_RANK:
@@ -148,11 +117,11 @@ class LocalizationCore(Core):
 
 def add_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("localization")
-    g.add_argument("--route-file", help="JSON route file: {\"name\": ..., \"points\": [[lat, lon], ...]}")
-    g.add_argument("--sim-route", help="a route of the simulated world by name (with --world-seed)")
-    g.add_argument("--world-seed", type=int, default=0)
-    g.add_argument("--world", metavar="FILE", default=None,
-                   help="with --sim-route: a world file (JSON) instead of the town of --world-seed")
+    g.add_argument("--route-file", required=True, metavar="FILE",
+                   help="the route: GeoJSON (LineStrings, [lon, lat]) or the project's JSON "
+                        "{\"name\": ..., \"points\": [[lat, lon], ...]}")
+    g.add_argument("--route", default=None, metavar="NAME",
+                   help="which route of the file (needed when it holds several; '' is none given)")
     g.add_argument("--reach-radius", type=float, default=PAPER_REACH_RADIUS_M,
                    help="drop a route point once within this many metres (paper: 4)")
     g.add_argument("--min-fix", default="float", choices=tuple(RTK_RANK), help="the worst GNSS fix accepted")
@@ -160,15 +129,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="IMU yaw mounting bias added to the bearing (the authors' vehicle: 7.5)")
 
 
-def load_route(args: argparse.Namespace) -> Route:
-    if bool(args.route_file) == bool(args.sim_route):
-        raise ValueError("give exactly one of --route-file and --sim-route")
-    if args.route_file:
-        return Route.from_file(args.route_file)
-    from drivers_mock.world import resolve_world  # simulation only: the world's routes
-
-    world = resolve_world(getattr(args, "world", None), args.world_seed)
-    return Route(args.sim_route, world.route(args.sim_route).latlon)
+def load_route(args: argparse.Namespace) -> GeoRoute:
+    return read_route(args.route_file, args.route or None)
 
 
 def build(args: argparse.Namespace) -> LocalizationCore:

@@ -7,6 +7,9 @@ placeholder), its restart policy, and whether the others wait for its ``READY`` 
 * writes every process's output to ``<run dir>/<name>.log`` and its own to ``supervisor.log``;
 * starts each process in its own process group with a parent-death signal, so neither Ctrl-C races nor a
   killed supervisor leave orphans;
+* runs a ``oneshot`` step (a preparation, e.g. exporting the simulated town's routes) to its end before starting the
+  next process: it must exit 0 within its ``ready_timeout_s`` or the start stops with its last line; it is never
+  restarted, has no standby and is no dead node once done;
 * restarts a process that exits (per policy) with exponential back-off, reset after a stable period; for a
   process with ``standby = true`` it keeps a warm copy loaded and waiting (``bus/standby.py``) and promotes
   it the moment the running one dies, so that the vehicle does not stand while a model or SciPy loads;
@@ -68,20 +71,30 @@ class ProcessSpec:
     # Keep a warm standby (bus/standby.py): only for a command or a device's mock, never a real bridge, which
     # owns its port.
     standby: bool = False
+    # A step that runs to its end before the next process starts (exit 0, within ready_timeout_s); it holds no bus
+    # session, so it gets no identity in the secure mode.
+    oneshot: bool = False
+    # Why its real variant may not run in this launch (a device's real_needs unmet): refused at load time, and to a
+    # swap (deepipc swap DEVICE --to real) later.
+    real_refused: str | None = None
 
     def restarts_after(self, rc: int | None) -> bool:
         """Whether its restart policy restarts it after an exit with ``rc``."""
         return not (self.restart == "never" or (self.restart == "on-failure" and rc == 0))
 
 
-def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str, ...] = ()) -> list[str]:
+def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str, ...] = (),
+          what: str = "its command") -> list[str]:
     """``{var}`` replaced in every argument; an unknown variable is an error unless it is in ``keep``."""
     def one(m: re.Match) -> str:
         if m.group(1) in variables:
             return variables[m.group(1)]
         if m.group(0) in keep:
             return m.group(0)
-        raise ProcessListError(f"{where}: unknown variable {m.group(0)} in its command")
+        if m.group(1) == "run_dir":
+            raise ProcessListError(f"{where}: {{run_dir}} in {what} is the run folder, known only to a launch "
+                                   f"(load_process_list(..., run_dir=...))")
+        raise ProcessListError(f"{where}: unknown variable {m.group(0)} in {what}")
 
     return [_VAR.sub(one, c) for c in cmd]
 
@@ -94,10 +107,15 @@ def _command(v, where: str, what: str) -> list[str]:
 
 def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None,
                       variables: dict[str, str] | None = None, python: str | None = None,
-                      only: set[str] | None = None, profile: str | None = None) -> list[ProcessSpec]:
+                      only: set[str] | None = None, profile: str | None = None,
+                      run_dir: str | Path | None = None) -> list[ProcessSpec]:
     """Reads and checks a process list. ``devices`` picks mock/real per device (default: the file's
     ``default`` variant, mock); ``variables`` override ``[vars]`` used as ``{name}`` in commands; a process
-    with ``profiles = [...]`` is started only when ``profile`` (who drives: deepipc, expert) is among them."""
+    with ``profiles = [...]`` is started only when ``profile`` (who drives: deepipc, expert) is among them.
+    ``{python}`` and ``{run_dir}`` (the run folder; without one, a list that uses it is refused) are filled in
+    commands and in the values of ``[vars]``. A device's ``real_needs = {var = "what to give"}`` refuses its real
+    variant while one of those variables still has the list's own value (the simulated world's, e.g. its route
+    file)."""
     path = Path(path)
     if not path.is_file():
         raise ProcessListError(f"process list not found: {path}")
@@ -105,12 +123,23 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ProcessListError(f"process list {path} is not valid TOML: {e}") from None
-    variables_all = {k: str(v) for k, v in doc.get("vars", {}).items()}
+    defaults = {k: str(v) for k, v in doc.get("vars", {}).items()}
+    variables_all = dict(defaults)
     for k, v in (variables or {}).items():
         if k not in variables_all:
             raise ProcessListError(f"--set {k}: no such variable in {path} (known: {', '.join(variables_all)})")
         variables_all[k] = str(v)
-    variables_all["python"] = python or sys.executable
+    builtins = {"python": python or sys.executable}
+    if run_dir is not None:
+        builtins["run_dir"] = str(run_dir)
+    for k in builtins:
+        if k in variables_all:
+            raise ProcessListError(f"{path}: [vars] {k} is set by the launcher, not by the list")
+    # A variable may be spelled with the launcher's own ({run_dir}/routes.geojson); not with another variable.
+    variables_all = {k: _fill([v], builtins, f"{path}: [vars] {k}", what="its value")[0]
+                     for k, v in variables_all.items()}
+    defaults = {k: _fill([v], builtins, f"{path}: [vars] {k}", what="its value")[0] for k, v in defaults.items()}
+    variables_all.update(builtins)
     devices = dict(devices or {})
     entries = doc.get("process")
     if not isinstance(entries, list) or not entries:
@@ -131,9 +160,18 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         where = f"{path}: process {name!r}"
         if any(p.name == name for p in out):
             raise ProcessListError(f"{where}: duplicate name")
+        oneshot = e.get("oneshot", False)
+        if type(oneshot) is not bool:
+            raise ProcessListError(f"{where}: oneshot must be true or false, got {oneshot!r}")
+        # It runs once, to its end, before the next process: nothing that keeps a process alive applies.
+        clash = [f for f in ("device", "standby", "restart", "ready") if oneshot and f in e]
+        if clash:
+            raise ProcessListError(f"{where}: a oneshot step takes no {', '.join(clash)} (it runs once, to its "
+                                   f"end, before the next process starts)")
         device = e.get("device")
         variant = None
         variants = {}
+        real_refused = None
         if device is not None:
             seen_devices.add(device)
             for v in VARIANTS:
@@ -147,6 +185,9 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
                 raise ProcessListError(f"{where}: device variant must be mock or real, got {variant!r}")
             if variant not in variants:
                 raise ProcessListError(f"{where}: no {variant!r} command for device {device!r}")
+            real_refused = _unmet_real_needs(e.get("real_needs", {}), defaults, variables_all, device, where)
+            if variant == "real" and real_refused:
+                raise ProcessListError(f"--device {real_refused}")
             cmd = variants[variant]
         else:
             cmd = _fill(_command(e.get("command"), where, "the command"), variables_all, where)
@@ -169,9 +210,12 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         standby = e.get("standby", False)
         if type(standby) is not bool:
             raise ProcessListError(f"{where}: standby must be true or false, got {standby!r}")
+        if oneshot:
+            restart = "never"
         out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
                                float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants, nice,
-                               standby=standby and variant in (None, "mock")))
+                               standby=standby and variant in (None, "mock"), oneshot=oneshot,
+                               real_refused=real_refused))
     if devices:
         raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
                                f"(known: {', '.join(sorted(seen_devices))})")
@@ -179,8 +223,22 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         unknown = only - {p.name for p in out}
         if unknown:
             raise ProcessListError(f"--only names unknown processes: {', '.join(sorted(unknown))}")
-        out = [p for p in out if p.name in only or p.name == "router"]
+        # The router and the oneshot steps (what the others need prepared) always run.
+        out = [p for p in out if p.name in only or p.name == "router" or p.oneshot]
     return out
+
+
+def _unmet_real_needs(needs, defaults: dict[str, str], values: dict[str, str], device: str,
+                      where: str) -> str | None:
+    """A device's ``real_needs = {var = "what to give"}``: variables whose list value is the simulated world's (the
+    simulated town's route file is no route for a real GNSS) must be given for a run with its real variant. The
+    reason its real variant may not run, or None."""
+    if not (isinstance(needs, dict) and all(n in defaults and isinstance(w, str) for n, w in needs.items())):
+        raise ProcessListError(f"{where}: real_needs must map [vars] names to what to give, got {needs!r}")
+    for n, what in needs.items():
+        if values[n] == defaults[n]:
+            return f"{device}=real: {n} is still the simulated world's ({values[n]}); give --set {n}=... ({what})"
+    return None
 
 
 def _pdeathsig() -> None:
@@ -314,7 +372,7 @@ class Supervisor:
                      "promoted one its priority back (run it as root or grant it the capability)")
         (self.run_dir / "processes.json").write_text(json.dumps(
             [{"name": s.name, "command": s.command, "device": s.device, "variant": s.variant,
-              "restart": s.restart, "standby": s.standby} for s in specs], indent=1))
+              "restart": s.restart, "standby": s.standby, "oneshot": s.oneshot} for s in specs], indent=1))
 
     def log(self, msg: str) -> None:
         line = f"{time.strftime('%H:%M:%S')} supervisor {msg}"
@@ -485,6 +543,9 @@ class Supervisor:
         """After an exit (or a failed exec): restart per policy, unless it keeps failing to start."""
         s = p.spec
         p.last_rc = rc
+        if s.oneshot:  # one that could not even be started (exec failed)
+            self._oneshot_ended(p)
+            return
         will_restart = s.restarts_after(rc)
         n = self.start_failures.exited(s.name, came_up)
         if will_restart and n and self.start_failures.exhausted(s.name):
@@ -513,12 +574,39 @@ class Supervisor:
             if self.stop_event.is_set():
                 return
             self._start(p)
-            if p.spec.ready:
+            if p.spec.oneshot:
+                self._wait_done(p)
+            elif p.spec.ready:
                 self._wait_up(p)
         # The standbys load once the list is up, so they do not slow its start.
         for p in self.procs.values():
             if p.spec.standby:
                 p.standby_next = time.monotonic()
+
+    def _wait_done(self, p: Proc) -> None:
+        """Waits for the oneshot ``p`` to end (``poll`` notices it and judges its exit), killing it after
+        ``ready_timeout_s``: what comes next needs what it prepares."""
+        while not self.stop_event.is_set() and p.popen is not None:
+            if time.monotonic() - p.started_mono > p.spec.ready_timeout_s:
+                _signal_group(p.popen, signal.SIGKILL)
+                p.popen.wait()
+                if p.reader is not None:
+                    p.reader.join(timeout=1)  # its last lines first: the reason below is the one reported
+                p.last_error = f"did not finish within {p.spec.ready_timeout_s:g} s"
+            self.poll()
+            self.stop_event.wait(0.05)
+
+    def _oneshot_ended(self, p: Proc) -> None:
+        """A oneshot's exit: done when 0 (never restarted); otherwise the start stops with its last line."""
+        p.gave_up = True  # never restarted, whatever its exit
+        took = time.monotonic() - p.started_mono
+        if p.last_rc == 0:
+            self.log(f"{p.spec.name}: done in {took:.1f} s")
+            return
+        last = p.last_error_line()
+        self.fail(f"{p.spec.name} (a oneshot step) failed with exit {p.last_rc}"
+                  + (f"; last line: {last}" if last else "; it printed nothing")
+                  + f" (see {self.run_dir / (p.spec.name + '.log')})")
 
     def _wait_up(self, p: Proc) -> None:
         """Waits for ``p``'s READY line (through restarts: one that dies before it is noticed by ``poll``, which
@@ -562,6 +650,9 @@ class Supervisor:
                 if p.reader is not None:
                     p.reader.join(timeout=1)
                 p.popen = None
+                if p.spec.oneshot:
+                    self._oneshot_ended(p)
+                    continue
                 came_up = self._came_up(p)
                 tail = " | ".join(p.last_lines[-2:])
                 self.log(f"{p.spec.name}: died (exit {p.last_rc})" + ("" if came_up else " before its READY line")
@@ -595,6 +686,8 @@ class Supervisor:
             return "running" if self._came_up(p) else "starting"
         if p.next_start is not None:
             return "restarting"
+        if p.spec.oneshot and p.last_rc == 0:
+            return "done"  # a step that did its work, not a process that went away
         return "exited" if p.last_rc == 0 else "failed"
 
     def process_table(self) -> list[dict]:
@@ -634,6 +727,8 @@ class Supervisor:
 
     def _start_variant(self, a: StartVariant) -> str:
         base = next(p.spec for p in self.procs.values() if p.spec.device == a.device and p.declared)
+        if a.variant == "real" and base.real_refused:
+            raise RequestRefused(f"{base.real_refused} when launching")
         # A slot holds its driver and at most one replacement being swapped in: repeated requests cannot pile up
         # processes.
         live = [p.spec.name for p in self.procs.values()

@@ -140,7 +140,7 @@ def test_node_and_driver_commands_refuse_abbreviations(capsys):
     from drivers_mock import whill
     from nodes import localization
 
-    for mod, argv in ((localization, ["--sim-rout", "test_01"]), (whill, ["--world-s", "1"])):
+    for mod, argv in ((localization, ["--route-file", "r.geojson", "--rout", "test_01"]), (whill, ["--world-s", "1"])):
         with pytest.raises(SystemExit) as e:
             mod.main(argv)
         assert e.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err

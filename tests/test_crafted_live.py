@@ -14,6 +14,7 @@ import queue
 import signal
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -30,11 +31,15 @@ ROUTE = ["--route", "test_01"]
 
 def _processes(out_dir) -> dict[str, list[str]]:
     """node name -> argv after the interpreter (the nodes of deploy/processes.toml, the camera aside)."""
+    from drivers_mock.world import world_for_seed
+    from drivers_mock.world_cmd import export_routes
+
+    routes = export_routes(world_for_seed(), Path(out_dir) / "routes.geojson")  # the launcher's "routes" step
     return {
         "mock_whill": ["-m", "drivers_mock.whill", *ROUTE],
         "mock_gnss": ["-m", "drivers_mock.gnss", *ROUTE],
         "mock_imu": ["-m", "drivers_mock.imu", *ROUTE],
-        "localization": ["-m", "nodes.localization", "--sim-route", "test_01"],
+        "localization": ["-m", "nodes.localization", "--route-file", str(routes), *ROUTE],
         "inference": ["-m", "nodes.inference", "--untrained", "tiny", "--backend", "eager", "--threads", "1"],
         "actuator": ["-m", "nodes.actuator", "--engage"],
         "safety": ["-m", "drivers_mock.safety", *ROUTE],

@@ -77,7 +77,6 @@ def test_the_bus_knows_no_model_process_simulator_or_device():
     assert _violations("bus", ("deepipc", "torch", "nodes", "study", "drivers", "drivers_mock")) == []
 
 
-@pytest.mark.xfail(strict=True, reason="nodes/localization.py still reads the simulated world's routes (--sim-route)")
 def test_pipeline_processes_never_import_the_simulator_or_the_study():
     assert _violations("nodes", ("drivers_mock", "study", "drivers")) == []
 

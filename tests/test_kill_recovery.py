@@ -50,11 +50,13 @@ def drill(tmp_path_factory):
         d.close()
 
 
-def test_the_list_is_the_one_killed():
-    """Every process of deploy/processes.toml that runs with DeepIPC driving is covered by a test below."""
+def test_the_list_is_the_one_killed(tmp_path):
+    """Every process of deploy/processes.toml that runs with DeepIPC driving is covered by a test below (a oneshot
+    step has ended before the drive: nothing to kill)."""
     from nodes.supervisor import load_process_list
 
-    names = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc")}
+    names = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc",
+                                               run_dir=tmp_path) if not s.oneshot}
     assert names == set(DEFAULT) | set(SLOW) == set(_harness().PROCESSES)
 
 

@@ -11,7 +11,8 @@ import pytest
 from deepipc.geodesy import offset_m_to_latlon
 from bus.codec import decode, encode
 from bus.core import CoreRunner
-from nodes.localization import LocalizationCore, Route
+from deepipc.route import GeoRoute
+from nodes.localization import LocalizationCore
 from bus.messages import example
 from units import NS as S
 
@@ -23,7 +24,7 @@ def ll(east, north):
     return [float(lat), float(lon)]
 
 
-ROUTE = Route("line", [ll(0, 0), ll(0, 12), ll(0, 24), ll(12, 24)])  # north 24 m, then east 12 m
+ROUTE = GeoRoute("line", [ll(0, 0), ll(0, 12), ll(0, 24), ll(12, 24)])  # north 24 m, then east 12 m
 
 
 def fix(east, north, valid=True, rtk="fixed"):
@@ -99,24 +100,51 @@ def test_invalid_inputs_give_an_invalid_output_with_the_reason():
     assert not m.valid
 
 
-def test_route_file_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match="route file not found"):
-        Route.from_file(tmp_path / "nope.json")
-    p = tmp_path / "r.json"
-    p.write_text("{")
-    with pytest.raises(ValueError, match="not valid JSON"):
-        Route.from_file(p)
-    p.write_text(json.dumps({"name": "x", "points": [[91, 0]]}))
-    with pytest.raises(ValueError, match="finite lat/lon"):
-        Route.from_file(p)
-    p.write_text(json.dumps({"name": "ok", "points": [ll(0, 0), ll(0, 12)]}))
-    assert Route.from_file(p).length_m == pytest.approx(12, abs=0.01)
+def _built(argv):
+    import argparse
+
+    from nodes import localization as L
+
+    p = argparse.ArgumentParser()
+    L.add_args(p)
+    return L.build(p.parse_args(argv))
+
+
+def test_the_node_takes_its_route_from_a_file_and_names_a_bad_one(tmp_path):
+    """--route-file is the only source (no simulated world); --route picks one of several, and a wrong name, a
+    missing choice or a missing file stops the start with the file and the reason."""
+    from deepipc.route_file import RouteFileError, geojson_routes
+
+    p = tmp_path / "routes.geojson"
+    p.write_text(json.dumps(geojson_routes([("line", ROUTE.points, {}), ("back", ROUTE.points[::-1], {})])))
+    core = _built(["--route-file", str(p), "--route", "back"])
+    assert core.route.name == "back"
+    np.testing.assert_array_equal(core.route.points, ROUTE.points[::-1])
+    with pytest.raises(RouteFileError, match=f"{p}: holds 2 routes \\(line, back\\)"):
+        _built(["--route-file", str(p)])
+    with pytest.raises(RouteFileError, match=f"{p}: no route named 'test_01'; it has: line, back"):
+        _built(["--route-file", str(p), "--route", "test_01"])
+    with pytest.raises(RouteFileError, match="route file not found"):
+        _built(["--route-file", str(tmp_path / "nope.geojson")])
+    with pytest.raises(SystemExit):  # argparse: --route-file is required
+        _built(["--route", "line"])
+
+
+def test_the_node_refuses_bad_route_files_at_start_with_the_reason(tmp_path):
+    """Run as a process: the error line names the file and the reason, exit 2 before any session (no READY)."""
+    import subprocess
+    import sys
+
+    p = tmp_path / "r.geojson"
+    p.write_text(json.dumps({"type": "LineString", "coordinates": [[34.7, 137.4], [34.71, 137.4]]}))
+    r = subprocess.run([sys.executable, "-m", "nodes.localization", "--route-file", str(p)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "READY" not in r.stdout
+    assert f"cannot start: route file {p}" in r.stdout and "GeoJSON is [lon, lat]" in r.stdout, r.stdout + r.stderr
 
 
 def test_a_restarted_node_resumes_the_route_where_the_last_one_was(tmp_path, monkeypatch):
     """Under a launcher the progress survives a restart: a new life does not give the first point again."""
-    import argparse
-
     from nodes import localization as L
 
     monkeypatch.setenv("DEEPIPC_RUN_DIR", str(tmp_path))
@@ -124,9 +152,7 @@ def test_a_restarted_node_resumes_the_route_where_the_last_one_was(tmp_path, mon
     route_file.write_text(json.dumps({"name": "line", "points": ROUTE.points.tolist()}))
 
     def built():
-        p = argparse.ArgumentParser()
-        L.add_args(p)
-        return L.build(p.parse_args(["--route-file", str(route_file)]))
+        return _built(["--route-file", str(route_file)])
 
     r = CoreRunner(built(), start_ns=0)
     feed(r, S, 0, -3.9, 0.0)
@@ -141,7 +167,5 @@ def test_a_restarted_node_resumes_the_route_where_the_last_one_was(tmp_path, mon
 
     other = tmp_path / "other.json"  # another route: its own first point
     other.write_text(json.dumps({"name": "other", "points": ROUTE.points.tolist()}))
-    p = argparse.ArgumentParser()
-    L.add_args(p)
-    fresh = L.build(p.parse_args(["--route-file", str(other)]))
+    fresh = _built(["--route-file", str(other)])
     assert feed(CoreRunner(fresh, start_ns=0), 3 * S, 0, -10, 0.0)["index"] == 0

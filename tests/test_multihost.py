@@ -95,6 +95,10 @@ def _lists(tmp_path: Path) -> tuple[Path, Path]:
 name = "router"
 command = ['{py}', '-m', 'nodes', 'router']
 restart = "always"
+[[process]]
+name = "routes"
+oneshot = true
+command = ['{py}', '-m', 'drivers_mock.world_cmd', '--export-routes', '{{run_dir}}/routes.geojson']
 """ + "".join(f"""
 [[process]]
 name = "{d}"
@@ -104,7 +108,7 @@ restart = "always"
 """ for d in ("whill", "gnss", "imu", "camera")) + f"""
 [[process]]
 name = "localization"
-command = ['{py}', '-m', 'nodes.localization', '--sim-route', 'test_01']
+command = ['{py}', '-m', 'nodes.localization', '--route-file', '{{run_dir}}/routes.geojson', '--route', 'test_01']
 restart = "always"
 [[process]]
 name = "actuator"

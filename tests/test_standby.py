@@ -90,8 +90,9 @@ def test_standby_is_kept_for_a_command_and_a_mock_never_for_a_real_bridge(tmp_pa
         load_process_list(p)
 
 
-def test_the_shipped_list_keeps_standbys_for_every_node_the_vehicle_needs():
-    specs = {s.name: s for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc")}
+def test_the_shipped_list_keeps_standbys_for_every_node_the_vehicle_needs(tmp_path):
+    specs = {s.name: s for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc",
+                                                  run_dir=tmp_path)}
     assert {n for n, s in specs.items() if s.standby} == {"whill", "gnss", "imu", "camera", "localization",
                                                           "inference", "actuator"}
     assert not specs["router"].standby  # not a node_main process: it would be a second router

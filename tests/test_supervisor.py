@@ -28,14 +28,17 @@ def _write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-def test_the_shipped_process_list_loads_with_every_device_mock():
-    specs = load_process_list(REPO / "deploy" / "processes.toml")
+SHIPPED = REPO / "deploy" / "processes.toml"
+
+
+def test_the_shipped_process_list_loads_with_every_device_mock(tmp_path):
+    specs = load_process_list(SHIPPED, run_dir=tmp_path)
     assert specs[0].name == "router"
     devices = {s.device: s.variant for s in specs if s.device}
     assert devices == {"whill": "mock", "gnss": "mock", "imu": "mock", "camera": "mock"}
     assert all("{" not in c for s in specs for c in s.command)
-    deepipc = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="deepipc")}
-    expert = {s.name for s in load_process_list(REPO / "deploy" / "processes.toml", profile="expert")}
+    deepipc = {s.name for s in load_process_list(SHIPPED, profile="deepipc", run_dir=tmp_path)}
+    expert = {s.name for s in load_process_list(SHIPPED, profile="expert", run_dir=tmp_path)}
     assert {"inference", "actuator", "safety"} <= deepipc and "expert" not in deepipc
     assert "expert" in expert and not {"inference", "actuator", "safety"} & expert
 
@@ -231,18 +234,169 @@ def test_a_refused_variant_is_not_started_and_an_undeclared_one_gets_the_lists_r
 def test_world_file_reaches_every_process_of_the_simulated_world(tmp_path):
     import argparse
 
-    from drivers_mock.world import WorldError
+    from deepipc.route_file import RouteFileError
     from nodes.localization import load_route
 
     bad = tmp_path / "town.json"
     bad.write_text('{"routes": [')
-    specs = load_process_list(REPO / "deploy" / "processes.toml", variables={"world": str(bad)})
+    specs = load_process_list(SHIPPED, variables={"world": str(bad)}, run_dir=tmp_path / "run")
     uses_world = {s.name for s in specs if any(a == "--world-seed" for a in s.command)}
-    assert {"whill", "gnss", "imu", "camera", "localization", "safety"} <= uses_world
+    assert {"routes", "whill", "gnss", "imu", "camera", "safety"} <= uses_world
     for s in specs:
         if s.name in uses_world:
             assert s.command[s.command.index("--world") + 1] == str(bad), s.name
-    # the localization node reads it too (it used to take only --world-seed), and names the file when it is bad
-    args = argparse.Namespace(route_file=None, sim_route="test_01", world_seed=0, world=str(bad))
-    with pytest.raises(WorldError, match=f"{bad}: not valid JSON"):
+    # the localization node follows the routes of the same world: the file its "routes" step exports first
+    by_name = {s.name: s for s in specs}
+    route_file = str(tmp_path / "run" / "routes.geojson")
+    assert by_name["routes"].oneshot and by_name["routes"].command[-2:] == ["--export-routes", route_file]
+    loc = by_name["localization"].command
+    assert loc[loc.index("--route-file") + 1] == route_file and loc[loc.index("--route") + 1] == "test_01"
+    args = argparse.Namespace(route_file=route_file, route="test_01")
+    with pytest.raises(RouteFileError, match=f"route file not found: {route_file}"):
         load_route(args)
+
+
+# -- a oneshot step (the simulated town's routes, exported before the nodes start) ---------------------------------
+def _marker_cmd(path: Path, rc: int = 0, line: str = "exported") -> str:
+    """A step that writes ``path`` (what the next process needs), prints ``line`` and exits ``rc``."""
+    return (f"['{{python}}', '-c', 'import pathlib, sys; pathlib.Path(\"{path}\").write_text(\"x\"); "
+            f"print(\"{line}\"); sys.exit({rc})']")
+
+
+def _needs(path: Path) -> str:
+    """A process that is READY only when ``path`` exists at its start, else it dies at once."""
+    return (f"['{{python}}', '-c', 'import pathlib, sys, time; pathlib.Path(\"{path}\").is_file() or sys.exit(9); "
+            f"print(\"READY after\", flush=True); time.sleep(120)']")
+
+
+def test_a_oneshot_runs_to_its_end_before_the_next_process_and_is_not_a_dead_node(tmp_path):
+    marker = tmp_path / "routes.geojson"
+    p = _write(tmp_path, f"[[process]]\nname = 'routes'\noneshot = true\ncommand = {_marker_cmd(marker)}\n"
+                         f"[[process]]\nname = 'after'\ncommand = {_needs(marker)}\nrestart = 'always'\n")
+    specs = load_process_list(p)
+    assert specs[0].oneshot and specs[0].restart == "never" and not specs[0].standby
+    sup = Supervisor(specs, tmp_path / "run", out=open("/dev/null", "w"))
+    sup.start_all()
+    try:
+        assert sup.failure is None and sup.procs["after"].ready.is_set(), "after started before the file existed"
+        for _ in range(5):
+            sup.poll()
+        table = {r["name"]: r for r in sup.process_table()}
+        assert table["routes"]["state"] == "done" and table["routes"]["restarts"] == 0
+        assert table["routes"]["pid"] is None and table["routes"]["standby"] is None
+        assert table["after"]["state"] == "running"
+        assert sup.procs["routes"].standby_next is None  # no standby is ever scheduled for it
+        log = (tmp_path / "run" / "supervisor.log").read_text()
+        assert re.search(r"routes: done in [\d.]+ s", log) and "routes: died" not in log
+        assert "routes: exited" not in log and "restarting" not in log
+        assert "exported" in (tmp_path / "run" / "routes.log").read_text()
+        assert [e["oneshot"] for e in __import__("json").loads((tmp_path / "run" / "processes.json").read_text())] \
+            == [True, False]
+    finally:
+        sup.stop_all()
+    assert re.search(r"^routes\s+-\s+0\s+0\s+routes.log$", sup.summary(), re.M)
+
+
+def test_a_failing_oneshot_stops_the_start_with_its_last_line_and_is_not_restarted(tmp_path):
+    marker = tmp_path / "routes.geojson"
+    p = _write(tmp_path, f"[[process]]\nname = 'routes'\noneshot = true\n"
+                         f"command = {_marker_cmd(marker, 2, 'deepipc world: town.json: not valid JSON')}\n"
+                         f"[[process]]\nname = 'after'\ncommand = {STAYS_UP}\n")
+    sup = Supervisor(load_process_list(p), tmp_path / "run", out=open("/dev/null", "w"))
+    sup.start_all()
+    try:
+        assert sup.failure == (f"routes (a oneshot step) failed with exit 2; last line: deepipc world: town.json: "
+                               f"not valid JSON (see {tmp_path / 'run' / 'routes.log'})")
+        assert sup.stop_event.is_set() and sup.procs["after"].popen is None, "nothing after it was started"
+        for _ in range(5):
+            sup.poll()
+        assert sup.procs["routes"].restarts == 0 and sup.procs["routes"].popen is None
+        assert sup.procs["routes"].next_start is None and sup.procs["routes"].gave_up  # no restart is scheduled
+        assert (tmp_path / "run" / "routes.log").read_text().count("--- start") == 1
+    finally:
+        sup.stop_all()
+
+
+def test_a_oneshot_that_does_not_finish_in_time_is_killed_and_stops_the_start(tmp_path):
+    p = _write(tmp_path, "[[process]]\nname = 'slow'\noneshot = true\nready_timeout_s = 0.5\n"
+                         "command = ['{python}', '-c', 'import time; print(\"working\", flush=True); time.sleep(60)']\n"
+                         f"[[process]]\nname = 'after'\ncommand = {STAYS_UP}\n")
+    sup = Supervisor(load_process_list(p), tmp_path / "run", out=open("/dev/null", "w"))
+    t0 = time.monotonic()
+    sup.start_all()
+    try:
+        assert sup.failure.startswith("slow (a oneshot step) failed with exit -9; last line: did not finish "
+                                      "within 0.5 s"), sup.failure
+        assert time.monotonic() - t0 < 20 and sup.procs["after"].popen is None
+    finally:
+        sup.stop_all()
+
+
+@pytest.mark.parametrize("extra, match", [
+    ("standby = true\n", "a oneshot step takes no standby"),
+    ("restart = 'always'\n", "a oneshot step takes no restart"),
+    ("device = 'gnss'\n", "a oneshot step takes no device"),
+    ("ready = false\n", "a oneshot step takes no ready"),
+    ("oneshot = 'yes'\n", "oneshot must be true or false"),
+])
+def test_a_oneshot_refuses_what_keeps_a_process_alive(tmp_path, extra, match):
+    text = "[[process]]\nname = 'o'\ncommand = ['x']\n" + ("" if "oneshot" in extra else "oneshot = true\n") + extra
+    with pytest.raises(ProcessListError, match=match):
+        load_process_list(_write(tmp_path, text))
+
+
+def test_run_dir_is_a_variable_of_commands_and_of_vars(tmp_path):
+    p = _write(tmp_path, "[vars]\nf = '{run_dir}/a.json'\n"
+                         "[[process]]\nname = 'a'\ncommand = ['x', '{f}', '{run_dir}', '{python}']\n")
+    assert load_process_list(p, run_dir="/r", python="py")[0].command == ["x", "/r/a.json", "/r", "py"]
+    assert load_process_list(p, run_dir="/r", variables={"f": "{run_dir}/b"})[0].command[1] == "/r/b"
+    with pytest.raises(ProcessListError, match="\\{run_dir\\} in its value is the run folder, known only to a launch"):
+        load_process_list(p)
+    _write(tmp_path, "[vars]\nrun_dir = 'x'\n[[process]]\nname = 'a'\ncommand = ['x']\n")
+    with pytest.raises(ProcessListError, match="\\[vars\\] run_dir is set by the launcher"):
+        load_process_list(p, run_dir="/r")
+
+
+def test_a_real_gnss_is_refused_while_the_route_file_is_the_simulated_towns(tmp_path):
+    with pytest.raises(ProcessListError, match=f"--device gnss=real: route_file is still the simulated world's "
+                                               f"\\({tmp_path}/routes.geojson\\); give --set route_file="):
+        load_process_list(SHIPPED, devices={"gnss": "real"}, run_dir=tmp_path)
+    mine = tmp_path / "campus.geojson"
+    specs = {s.name: s for s in load_process_list(SHIPPED, devices={"gnss": "real"}, run_dir=tmp_path,
+                                                  variables={"route_file": str(mine), "route": "loop"})}
+    assert specs["gnss"].variant == "real"
+    loc = specs["localization"].command
+    assert loc[loc.index("--route-file") + 1:] == [str(mine), "--route", "loop"]
+    # the mocks take the town's routes whatever the GNSS: only the real receiver needs a real route
+    assert load_process_list(SHIPPED, devices={"camera": "real"}, run_dir=tmp_path)
+    p = _write(tmp_path, "[vars]\nr = 'a'\n[[process]]\nname = 'g'\ndevice = 'gnss'\nmock = ['x']\nreal = ['y']\n"
+                         "real_needs = ['r']\n")
+    with pytest.raises(ProcessListError, match="real_needs must map \\[vars\\] names to what to give"):
+        load_process_list(p, devices={"gnss": "real"})
+
+
+def test_a_swap_to_a_real_gnss_is_refused_while_the_route_file_is_the_simulated_towns(tmp_path):
+    p = _write(tmp_path, "[vars]\nroute_file = '{run_dir}/routes.geojson'\n"
+                         f"[[process]]\nname = 'gnss'\ndevice = 'gnss'\nmock = {STAYS_UP}\nreal = {STAYS_UP}\n"
+                         "real_needs = { route_file = 'a real route' }\n")
+    sup = Supervisor(load_process_list(p, run_dir=tmp_path / "run"), tmp_path / "run", out=open("/dev/null", "w"))
+    sup.start_all()
+    try:
+        rep = sup.control({"op": "start", "device": "gnss", "variant": "real"})
+        assert not rep["ok"] and rep["error"] == (f"gnss=real: route_file is still the simulated world's "
+                                                  f"({tmp_path / 'run'}/routes.geojson); give --set route_file=... "
+                                                  f"(a real route) when launching")
+        assert [r["name"] for r in rep["processes"]] == ["gnss"]  # nothing was started
+    finally:
+        sup.stop_all()
+    given = load_process_list(p, run_dir=tmp_path / "run", variables={"route_file": "campus.geojson"})
+    assert given[0].real_refused is None
+
+
+def test_launch_refuses_a_real_gnss_on_the_simulated_route_at_load_time(tmp_path, children):
+    c = children([sys.executable, "-m", "nodes", "launch", "--device", "gnss=real", "--insecure-loopback",
+                  "--port", str(free_port()), "--run-dir", str(tmp_path / "runs")])
+    assert c.popen.wait(60) == 2
+    c.stop()
+    assert "give --set route_file=" in c.lines[-1] and c.lines[-1].startswith("error: --device gnss=real: ")
+    assert not (tmp_path / "runs").exists(), "nothing was started"

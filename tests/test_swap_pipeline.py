@@ -46,6 +46,10 @@ def _process_list(tmp_path):
 name = "router"
 command = ['{py}', '-m', 'nodes', 'router']
 [[process]]
+name = "routes"
+oneshot = true
+command = ['{py}', '-m', 'drivers_mock.world_cmd', '--export-routes', '{{run_dir}}/routes.geojson']
+[[process]]
 name = "whill"
 device = "whill"
 keys = ["whill.state"]
@@ -69,7 +73,7 @@ mock = {mock('camera')}
 replay = ['{py}', '-m', 'nodes', 'replay', '{{recording}}', '--stand-in', 'camera', '--loop']
 [[process]]
 name = "localization"
-command = ['{py}', '-m', 'nodes.localization', '--sim-route', 'test_01']
+command = ['{py}', '-m', 'nodes.localization', '--route-file', '{{run_dir}}/routes.geojson', '--route', 'test_01']
 [[process]]
 name = "inference"
 command = ['{py}', '-m', 'nodes.inference', '--untrained', 'tiny', '--backend', 'eager']
