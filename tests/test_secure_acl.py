@@ -214,3 +214,26 @@ def test_secure_launch_gives_every_process_its_identity(tmp_path, monkeypatch):
                                                            "whill": "whill", "camera": "camera"}
     assert "--secure" in specs[0].command and "tls/10.0.0.1:7447" in specs[0].command
     assert bus.watch_args().identity == "launcher"
+
+
+def test_a_oneshot_step_holds_no_session_so_it_gets_no_identity(tmp_path, monkeypatch):
+    """The process list's 'routes' step exports a file and exits: no role in the ACL, no certificate asked for, and
+    its environment names no certificate folder (a session it opened by mistake would be refused by the router)."""
+    from nodes.cli import build_parser
+    from bus.security import IDENTITY_ENV, SECURE_DIR_ENV, LaunchBus
+    from nodes.supervisor import ProcessSpec
+    from secure_fixtures import make_certs
+
+    assert "routes" in {p["name"] for p in read_processes()} and "routes" not in A.identities_of(read_processes())
+    assert A.identities_of([{"name": "prep", "oneshot": True}]) == A.identities_of([])
+    with pytest.raises(A.AclError, match="no grants"):  # a process that runs on needs its role, as before
+        A.identities_of([{"name": "prep", "oneshot": False}])
+    monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
+    certs = make_certs(tmp_path / "c", ("router", "actuator", "launcher"))  # none for "routes"
+    args = build_parser().parse_args(["launch", "--port", "7500", "--secure", str(certs)])
+    specs = [ProcessSpec("router", ["r"]), ProcessSpec("routes", ["x"], restart="never", oneshot=True),
+             ProcessSpec("actuator", ["a"])]
+    bus = LaunchBus(args, specs, None)
+    bus.apply(specs)
+    assert bus.identities == {"router": "router", "actuator": "actuator"}
+    assert specs[1].env == {SECURE_DIR_ENV: ""} and specs[2].env[IDENTITY_ENV] == "actuator"
