@@ -82,6 +82,8 @@ def processes(path: Path = PROCESSES) -> list[tuple[str, str | None, list[str]]]
         name = proc.get("name")
         if not name:
             raise GenError(f"{path}: a [[process]] has no name")
+        if proc.get("oneshot") is True:
+            continue  # a step that prepares a file and exits (the town's routes): no node, no tables
         if "command" in proc:
             out.append((name, None, _module_of(proc["command"], f"{path}: {name}")))
         for variant in ("mock", "real"):  # the replay template plays a recording: a tool, not a node
