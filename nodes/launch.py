@@ -111,29 +111,37 @@ def _pairs(items: list[str] | None, what: str) -> dict[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING)
+    run_dir, runs_existed = None, Path(args.run_dir).exists()
     try:
         variables = _pairs(args.set, "--set")
         for name in ("driver", "route", "condition", "world_seed", "world", "checkpoint"):
             if getattr(args, name, None) is not None:
                 variables[name] = str(getattr(args, name))
-        for option, name in (("--world", "world"), ("--checkpoint", "checkpoint")):
+        for option, name in (("--world", "world"), ("--checkpoint", "checkpoint"),
+                             ("--set route_file", "route_file")):
             path = variables.get(name)
-            if path and not Path(path).is_file():  # the processes would say so too, each after its start-up
+            # the processes would say so too, each after its start-up; one spelled with {run_dir} is made in the run
+            if path and "{" not in path and not Path(path).is_file():
                 raise ProcessListError(f"{option} {path}: no such file")
         driver = variables.get("driver")
         devices = _pairs(args.device, "--device")
         for d in (args.real.split(",") if getattr(args, "real", None) else []):
             devices[d.strip()] = "real"
+        run_dir = new_run_dir(args.run_dir)  # named before the list is loaded: it may use {run_dir}
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
-                                  profile=driver if driver is not None else _default_profile(args.processes))
+                                  profile=driver if driver is not None else _default_profile(args.processes),
+                                  run_dir=run_dir.resolve())
         bus = LaunchBus(args, specs, args.processes)  # the secure mode, and the refusals of the insecure one
     except (ProcessListError, SecurityError) as e:
         print(f"error: {e}", file=sys.stderr)
+        if run_dir is not None and not any(run_dir.iterdir()):  # a refused launch leaves no empty folder behind
+            run_dir.rmdir()
+            if not runs_existed and not any(run_dir.parent.iterdir()):
+                run_dir.parent.rmdir()
         return 2
     bus.apply(specs)
     endpoint = bus.endpoint
-    run_dir = new_run_dir(args.run_dir)
     # Torch's spinning OpenMP threads collapse under contention on a small CPU (measured: lite inference 57 ms ->
     # 2 s with another busy process); passive waiting costs little when idle. A user's own setting wins.
     env = {ENDPOINT_ENV: endpoint, RUN_DIR_ENV: str(run_dir)}
