@@ -99,6 +99,12 @@ register(ProcessConfig("localization", core=_localization,
                        doc="the localization node: gnss.fix + imu.heading -> route.local (switching rule, eq. 2-4)"))
 
 
+def _callable_name(f) -> str:
+    """A factory's name, the same on every run and however this module was started (a repr carries a memory
+    address; ``__module__`` is ``__main__`` under ``python -m``)."""
+    return getattr(f, "__qualname__", type(f).__name__)
+
+
 # -- running -----------------------------------------------------------------------------------------------------------
 def _path(p: str) -> Path:
     q = Path(p)
@@ -277,7 +283,7 @@ def compare(outputs: list[dict], reference: list[dict], cfg: ProcessConfig, limi
 
 
 def reference_doc(cfg: ProcessConfig, outputs: list[dict]) -> dict:
-    return {"process": cfg.name, "core": cfg.core if isinstance(cfg.core, str) else repr(cfg.core),
+    return {"process": cfg.name, "core": cfg.core if isinstance(cfg.core, str) else _callable_name(cfg.core),
             "log": cfg.log, "log_sha256": _sha256(_path(cfg.log)), "outputs": outputs}
 
 
