@@ -7,5 +7,6 @@
   ``launch_request`` (what the launcher may be asked), ``start_failures`` (the crash-loop rule), ``swap``
   (``deepipc swap``: make-before-break device changes);
 - tools: ``recorder`` (``deepipc record``), ``replay`` (``deepipc replay``), ``inspect`` (``deepipc nodes|hz|echo``),
-  ``foxglove`` (``deepipc export-foxglove``), ``cli`` (the ``deepipc`` command; ``python -m nodes``).
+  ``foxglove`` (``deepipc export-foxglove``), ``view`` (``deepipc view``: the live bus in Foxglove), both through
+  ``foxglove_map`` (the one mapping to Foxglove's schemas), ``cli`` (the ``deepipc`` command; ``python -m nodes``).
 """

@@ -1,9 +1,9 @@
-"""The Foxglove export: expected channels with Foxglove's well-known schemas (JSON encoding), decodable images in
-the right colours, BEV annotations where the grid convention puts them, the GPS track, plots of the controls."""
+"""The Foxglove export: expected channels with Foxglove's well-known schemas (protobuf, written by foxglove-sdk),
+decodable images in the right colours, BEV annotations where the grid convention puts them, the GPS track, the
+plan in the 3D scene, plots of the controls; a failed export leaves no file."""
 
 from __future__ import annotations
 
-import base64
 import json
 
 import numpy as np
@@ -11,9 +11,11 @@ import pytest
 
 from bus import keys as K
 from bus.codec import encode
-from nodes.foxglove import CITYSCAPES, bev_pixel, colorize, export, main
+from deepipc.classes import PALETTE_RGB
+from nodes.foxglove import bev_pixel, colorize, export, main
 from bus.mcap_io import McapWriter, RecordingWriter, STATS_TOPIC
 from bus.messages import example
+from foxglove_proto import ProtoDecoder, roundtrip
 from units import NS
 
 VEH = K.DEFAULT_VEHICLE
@@ -62,9 +64,15 @@ def _read(path):
         r = make_reader(f, validate_crcs=True)
         s = r.get_summary()
         msgs: dict[str, list] = {}
+        proto = ProtoDecoder()
         for sch, ch, m in r.iter_messages():
-            assert ch.message_encoding == "json" and sch.encoding == "jsonschema"
-            msgs.setdefault(ch.topic, []).append((sch.name, json.loads(m.data), m))
+            if ch.message_encoding == "json":
+                assert sch.encoding == "jsonschema"
+                body = json.loads(m.data)
+            else:
+                assert ch.message_encoding == "protobuf" and sch.encoding == "protobuf"
+                body = proto.decode(sch.name, sch.data, m.data)
+            msgs.setdefault(ch.topic, []).append((sch.name, body, m))
         meta = {m.name: m.metadata for m in r.iter_metadata()}
     return s, msgs, meta
 
@@ -73,6 +81,7 @@ def test_export_has_the_foxglove_channels_and_schemas(tmp_path):
     src, out = tmp_path / "in.mcap", tmp_path / "fox.mcap"
     _write_input(src)
     assert main([str(src), str(out), "--json"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fox.mcap", "in.mcap"]  # no partial file beside it
     s, msgs, meta = _read(out)
     k = lambda name: "/" + K.key(name, VEH)  # noqa: E731
     want = {
@@ -82,6 +91,7 @@ def test_export_has_the_foxglove_channels_and_schemas(tmp_path):
         k("plan.prediction") + "/seg": "foxglove.CompressedImage",
         k("plan.prediction") + "/bev": "foxglove.CompressedImage",
         k("plan.prediction") + "/bev_annotations": "foxglove.ImageAnnotations",
+        k("plan.prediction") + "/scene": "foxglove.SceneUpdate",
         k("gnss.fix") + "/location": "foxglove.LocationFix",
         k("control.cmd"): "deepipc.DriveCommand",
         k("plan.prediction"): "deepipc.Prediction",
@@ -92,68 +102,103 @@ def test_export_has_the_foxglove_channels_and_schemas(tmp_path):
         assert {m[0] for m in msgs[topic]} == {schema}
         assert len(msgs[topic]) == (1 if topic == STATS_TOPIC else 3)
     for sch in s.schemas.values():  # JSON schemas Foxglove can parse
-        doc = json.loads(sch.data)
-        assert doc["type"] == "object" and doc["title"] == sch.name
+        if sch.encoding == "jsonschema":
+            doc = json.loads(sch.data)
+            assert doc["type"] == "object"
     assert meta["deepipc.run"] == {"route": "r7"}
+    assert json.loads(meta["deepipc.foxglove"]["topics"])[k("gnss.fix") + "/location"] == 3
 
     # Camera colour: a JPEG of the recorded frame (red, as recorded in bgr order).
     cv2 = pytest.importorskip("cv2")
     name, color, rec = msgs[k("camera.rgbd") + "/color"][0]
-    assert color["format"] == "jpeg" and color["timestamp"] == {"sec": T0 // NS, "nsec": 0}
-    img = cv2.imdecode(np.frombuffer(base64.b64decode(color["data"]), np.uint8), cv2.IMREAD_COLOR)
+    assert color.format == "jpeg" and (color.timestamp.seconds, color.timestamp.nanos) == (T0 // NS, 0)
+    img = cv2.imdecode(np.frombuffer(color.data, np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (24, 32, 3) and abs(int(img[5, 5, 2]) - 200) < 8 and img[5, 5, 0] < 10
-    assert rec.log_time == T0 + 1_000_000 and rec.publish_time == T0  # log/publish time carried over
+    assert rec.log_time == T0 + 1_000_000  # log time carried over
     # Depth: 16-bit millimetres, unknown -> 0.
     _, depth, _ = msgs[k("camera.rgbd") + "/depth"][0]
-    d = np.frombuffer(base64.b64decode(depth["data"]), "<u2").reshape(depth["height"], depth["width"])
-    assert depth["encoding"] == "16UC1" and depth["step"] == 64 and d[5, 5] == 2500 and d[0, 0] == d[0, 1] == 0
-    # Segmentation in the Cityscapes palette (PNG: lossless).
+    d = np.frombuffer(depth.data, "<u2").reshape(depth.height, depth.width)
+    assert depth.encoding == "16UC1" and depth.step == 64 and d[5, 5] == 2500 and d[0, 0] == d[0, 1] == 0
+    # Segmentation in the project's palette (PNG: lossless).
     _, lab, _ = msgs[k("sim.labels") + "/labels"][0]
-    img = cv2.imdecode(np.frombuffer(base64.b64decode(lab["data"]), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
-    assert tuple(img[20, 5]) == (128, 64, 128) and tuple(img[2, 5]) == (70, 130, 180)
+    img = cv2.imdecode(np.frombuffer(lab.data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    assert lab.format == "png" and tuple(img[20, 5]) == (128, 64, 128) and tuple(img[2, 5]) == (70, 130, 180)
     _, seg, _ = msgs[k("plan.prediction") + "/seg"][0]
-    img = cv2.imdecode(np.frombuffer(base64.b64decode(seg["data"]), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    img = cv2.imdecode(np.frombuffer(seg.data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     assert img.shape == (16, 32, 3) and tuple(img[3, 3]) == (0, 0, 142)
     # BEV annotations: on the 64x128 BEV, with the image's timestamp, route points from route.local.
     _, bev, _ = msgs[k("plan.prediction") + "/bev"][1]
     _, ann, _ = msgs[k("plan.prediction") + "/bev_annotations"][1]
-    assert ann["circles"][0]["timestamp"] == bev["timestamp"]
-    centres = [(c["position"]["x"], c["position"]["y"]) for c in ann["circles"]]
+    t = lambda m: (m.timestamp.seconds, m.timestamp.nanos)  # noqa: E731 (each schema has its own classes)
+    assert t(ann) == t(ann.circles[0]) == t(bev)
+    centres = [(c.position.x, c.position.y) for c in ann.circles]
     c1, r1 = bev_pixel(1.0, 4.0, 64, 128)
     assert (c1 + 0.5, r1 + 0.5) in centres
     assert (bev_pixel(0.0, 12.0, 64, 128)[0] + 0.5, bev_pixel(0.0, 12.0, 64, 128)[1] + 0.5) in centres  # rp1
     assert (0.5, 0.5) in centres  # rp2 at (-24, 24): the top-left cell
     assert (127.5, 63.5) in centres  # waypoint (24, 0): the bottom-right cell
-    assert ann["points"][0]["type"] == 3 and len(ann["points"][0]["points"]) == 4
+    assert ann.points[0].type == 3 and len(ann.points[0].points) == 4  # LINE_STRIP from the vehicle
+    # The plan in the 3D scene, in Foxglove's vehicle frame (x forward, y left): waypoint (1, 4) at (4, -1).
+    _, scene, _ = msgs[k("plan.prediction") + "/scene"][0]
+    ents = {e.id: e for e in scene.entities}
+    assert ents["waypoints"].frame_id == "vehicle"
+    assert (ents["waypoints"].spheres[1].pose.position.x, ents["waypoints"].spheres[1].pose.position.y) == (4, -1)
     # GPS track and plots.
     locs = [m[1] for m in msgs[k("gnss.fix") + "/location"]]
-    assert [round(x["latitude"], 6) for x in locs] == [35.0, 35.00001, 35.00002]
-    assert locs[0]["position_covariance_type"] == 2 and locs[0]["position_covariance"][0] == pytest.approx(4e-4)
+    assert [round(x.latitude, 6) for x in locs] == [35.0, 35.00001, 35.00002]
+    assert locs[0].position_covariance_type == 2 and locs[0].position_covariance[0] == pytest.approx(4e-4)
     preds = [m[1] for m in msgs[k("plan.prediction")]]
     assert [p["steering"] for p in preds] == pytest.approx([0.0, 0.1, 0.2])
     assert all(isinstance(p["throttle"], float) for p in preds)
 
 
-def test_raw_images_and_scaling(tmp_path):
-    src, out = tmp_path / "in.mcap", tmp_path / "raw.mcap"
+def test_scaling_and_colour_mapped_depth(tmp_path):
+    src, out = tmp_path / "in.mcap", tmp_path / "small.mcap"
     _write_input(src, n=1)
-    summary = export([src], out, raw_images=True, image_scale=0.5)
+    summary = export([src], out, image_scale=0.5, depth="colormap")
     assert summary["topics"]["/" + K.key("camera.rgbd", VEH) + "/color"] == 1
+    cv2 = pytest.importorskip("cv2")
     _, msgs, _ = _read(out)
     _, color, _ = msgs["/" + K.key("camera.rgbd", VEH) + "/color"][0]
-    assert color["encoding"] == "bgr8" and (color["width"], color["height"]) == (16, 12)
-    px = np.frombuffer(base64.b64decode(color["data"]), np.uint8).reshape(12, 16, 3)
-    assert tuple(px[3, 3]) == (0, 0, 200)
+    assert cv2.imdecode(np.frombuffer(color.data, np.uint8), cv2.IMREAD_COLOR).shape == (12, 16, 3)
+    sch, depth, _ = msgs["/" + K.key("camera.rgbd", VEH) + "/depth"][0]
+    img = cv2.imdecode(np.frombuffer(depth.data, np.uint8), cv2.IMREAD_COLOR)
+    assert sch == "foxglove.CompressedImage" and img.shape == (12, 16, 3)
+    # Near is warm, far is cold, unknown black (blocks of 8x8: JPEG blurs single pixels).
+    from nodes.foxglove_map import Images
+
+    d = np.full((16, 32), np.nan, np.float32)
+    d[:, 8:16], d[:, 16:24], d[:, 24:] = 1.0, 18.0, np.inf
+    img = cv2.imdecode(np.frombuffer(roundtrip(Images().depth(d, 0, "camera")).data, np.uint8), cv2.IMREAD_COLOR)
+    near, far = img[8, 12].astype(int), img[8, 20].astype(int)
+    assert img[8, 3].max() < 16 and img[8, 28].max() < 16
+    assert near[2] > near[0] + 64 and far[0] > far[2] + 64  # bgr: red near, blue far
     _, lab, _ = msgs["/" + K.key("sim.labels", VEH) + "/labels"][0]
-    px = np.frombuffer(base64.b64decode(lab["data"]), np.uint8).reshape(lab["height"], lab["width"], 3)
-    assert lab["encoding"] == "rgb8" and tuple(px[-1, 0]) == (128, 64, 128)
+    px = cv2.imdecode(np.frombuffer(lab.data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    assert px.shape == (12, 16, 3) and tuple(px[-1, 0]) == (128, 64, 128)
+
+
+def test_a_failed_export_leaves_no_file(tmp_path, monkeypatch):
+    import nodes.foxglove_map as fmap
+
+    src, out = tmp_path / "in.mcap", tmp_path / "fox.mcap"
+    _write_input(src, n=1)
+
+    def broken(self, key, m):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(fmap.Mapper, "convert", broken)
+    with pytest.raises(RuntimeError):
+        export([src], out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
 
 
 def test_bev_convention_and_palette():
     assert bev_pixel(-24, 24) == (0, 0) and bev_pixel(24, 0) == (511, 255)
     assert bev_pixel(0, 12) == (round(24 * 511 / 48), round(255 - 127.5))
     assert bev_pixel(-24, 24, 128, 256) == (0, 0) and bev_pixel(24, 0, 128, 256) == (255, 127)
-    assert CITYSCAPES.shape == (20, 3) and tuple(CITYSCAPES[0]) == (0, 0, 0) and tuple(CITYSCAPES[19]) == (119, 11, 32)
+    assert PALETTE_RGB.shape == (20, 3) and tuple(PALETTE_RGB[0]) == (0, 0, 0)
+    assert tuple(PALETTE_RGB[19]) == (119, 11, 32)
     assert tuple(colorize(np.array([[13, 25]], np.uint8))[0, 0]) == (255, 0, 0)
     assert tuple(colorize(np.array([[25]], np.uint8))[0, 0]) == (0, 0, 0)  # out of range -> None
 
@@ -164,3 +209,6 @@ def test_export_cli_errors(tmp_path):
     _write_input(src, n=1)
     assert main([str(src)]) == 2
     assert main([str(src), str(src)]) == 2
+    assert main([str(src), str(tmp_path / "o.mcap"), "--jpeg-quality", "0"]) == 2
+    assert main([str(src), str(tmp_path / "o.mcap"), "--image-scale", "0"]) == 2
+    assert not (tmp_path / "o.mcap").exists()
