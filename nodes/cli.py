@@ -125,6 +125,7 @@ PLUGINS: dict[str, tuple[str, str]] = {
     "record": ("record keys of a running pipeline to MCAP", "nodes.recorder"),
     "replay": ("publish a recording back, under a prefix or standing in for devices", "nodes.replay"),
     "export-foxglove": ("write an MCAP with Foxglove's well-known schemas", "nodes.foxglove"),
+    "view": ("watch the vehicle live in Foxglove (a WebSocket server on port 8765)", "nodes.view"),
     "collect": ("the expert drives the simulated routes in lockstep, recorded as MCAP", "study.collect"),
     "train": ("train DeepIPC from recordings (AdamW, MGN, plateau, early stop; resumable)", "study.train_cmd"),
     "eval-offline": ("the paper's offline test (Table 3) on test recordings", "study.eval_offline"),
