@@ -69,6 +69,8 @@ def _launch(p):
                    help="comma-separated devices to start with their real bridge, e.g. camera,gnss")
     p.add_argument("--set", action="append", metavar="VAR=VALUE", help="override a [vars] entry of the list")
     p.add_argument("--only", default=None, help="comma-separated process names to start (router always)")
+    p.add_argument("--view", action="store_true",
+                   help="also start `deepipc view`: watch in Foxglove at ws://127.0.0.1:8765")
     p.add_argument("--run-dir", default="runs", help="where run folders go (default runs/)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
     p.add_argument("--vehicle", default=None)

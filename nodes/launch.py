@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
                                   profile=driver if driver is not None else _default_profile(args.processes),
-                                  run_dir=run_dir.resolve())
+                                  run_dir=run_dir.resolve(),
+                                  include={"view"} if getattr(args, "view", False) else None)
         bus = LaunchBus(args, specs, args.processes)  # the secure mode, and the refusals of the insecure one
     except (ProcessListError, SecurityError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -108,14 +108,15 @@ def _command(v, where: str, what: str) -> list[str]:
 def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None,
                       variables: dict[str, str] | None = None, python: str | None = None,
                       only: set[str] | None = None, profile: str | None = None,
-                      run_dir: str | Path | None = None) -> list[ProcessSpec]:
+                      run_dir: str | Path | None = None, include: set[str] | None = None) -> list[ProcessSpec]:
     """Reads and checks a process list. ``devices`` picks mock/real per device (default: the file's
     ``default`` variant, mock); ``variables`` override ``[vars]`` used as ``{name}`` in commands; a process
     with ``profiles = [...]`` is started only when ``profile`` (who drives: deepipc, expert) is among them.
     ``{python}`` and ``{run_dir}`` (the run folder; without one, a list that uses it is refused) are filled in
     commands and in the values of ``[vars]``. A device's ``real_needs = {var = "what to give"}`` refuses its real
     variant while one of those variables still has the list's own value (the simulated world's, e.g. its route
-    file)."""
+    file). A process with ``optional = true`` is started only when ``include`` names it
+    (``deploy/run_all.sh --view``)."""
     path = Path(path)
     if not path.is_file():
         raise ProcessListError(f"process list not found: {path}")
@@ -168,6 +169,11 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         if clash:
             raise ProcessListError(f"{where}: a oneshot step takes no {', '.join(clash)} (it runs once, to its "
                                    f"end, before the next process starts)")
+        optional = e.get("optional", False)
+        if type(optional) is not bool:
+            raise ProcessListError(f"{where}: optional must be true or false, got {optional!r}")
+        if optional and name not in (include or set()):
+            continue
         device = e.get("device")
         variant = None
         variants = {}
@@ -219,6 +225,10 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
     if devices:
         raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
                                f"(known: {', '.join(sorted(seen_devices))})")
+    optional_names = {e.get("name") for e in entries if isinstance(e, dict) and e.get("optional") is True}
+    if include and include - optional_names:
+        raise ProcessListError(f"no optional process {', '.join(sorted(include - optional_names))} in {path} "
+                               f"(optional: {', '.join(sorted(map(str, optional_names))) or 'none'})")
     if only:
         unknown = only - {p.name for p in out}
         if unknown:

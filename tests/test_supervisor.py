@@ -41,6 +41,12 @@ def test_the_shipped_process_list_loads_with_every_device_mock(tmp_path):
     expert = {s.name for s in load_process_list(SHIPPED, profile="expert", run_dir=tmp_path)}
     assert {"inference", "actuator", "safety"} <= deepipc and "expert" not in deepipc
     assert "expert" in expert and not {"inference", "actuator", "safety"} & expert
+    # The viewer is optional: started by --view only, reading as the observer.
+    assert "view" not in {s.name for s in specs}
+    view = [s for s in load_process_list(SHIPPED, include={"view"}, run_dir=tmp_path) if s.name == "view"]
+    assert view and view[0].command[-3:] == ["view", "--port", "8765"] and view[0].nice == 10
+    with pytest.raises(ProcessListError, match="no optional process nope"):
+        load_process_list(SHIPPED, include={"nope"}, run_dir=tmp_path)
 
 
 @pytest.mark.parametrize("text, match", [
@@ -51,6 +57,7 @@ def test_the_shipped_process_list_loads_with_every_device_mock(tmp_path):
     ("[[process]]\nname = 'a'\ncommand = ['x']\nrestart = 'sometimes'\n", "restart must be"),
     ("[[process]]\nname = 'a'\ndevice = 'cam'\nmock = ['x']\n[[process]]\nname = 'a'\ncommand = ['y']\n", "duplicate"),
     ("[[process]\n", "not valid TOML"),
+    ("[[process]]\nname = 'a'\ncommand = ['x']\noptional = 'yes'\n", "optional must be true or false"),
 ])
 def test_bad_process_lists_are_named(tmp_path, text, match):
     with pytest.raises(ProcessListError, match=match):

@@ -221,3 +221,36 @@ def test_view_cli_errors(tmp_path):
     assert main(["--jpeg-quality", "101"]) == 2
     assert main(["--loop"]) == 2  # --loop without a recording
     assert main([str(tmp_path / "nope.mcap")]) == 2
+
+
+def test_the_layout_opens_topics_the_view_serves():
+    """Every topic the saved layout names is one the mapping produces: a key of the table under the live prefix,
+    with one of the mapping's suffixes (a plot path adds .field), or one of the view's own."""
+    from conftest import REPO
+
+    doc = json.loads((REPO / "deploy" / "foxglove" / "deepipc.json").read_text())
+    found: list[str] = []
+
+    def walk(v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                if isinstance(k, str) and k.startswith("/"):
+                    found.append(k)
+                walk(x)
+        elif isinstance(v, list):
+            for x in v:
+                walk(x)
+        elif isinstance(v, str) and v.startswith("/"):
+            found.append(v)
+
+    walk(doc["configById"])
+    suffixes = ("", "/color", "/depth", "/labels", "/seg", "/bev", "/bev_annotations", "/scene", "/location", "/tf")
+    assert len(found) >= 10
+    for path in found:
+        topic = path.split(".", 1)[0]
+        if topic in ("/deepipc/nodes", "/deepipc/view/stats"):
+            continue
+        ok = any(topic.endswith(sfx) and K.match(topic[1:len(topic) - len(sfx)], VEH) is not None for sfx in suffixes)
+        assert ok, f"the layout names {path}, which the view does not serve"
+    assert "/" + K.key("camera.rgbd", VEH) + "/color" in found
+    assert "/" + K.key("plan.prediction", VEH) + "/bev_annotations" in found
