@@ -132,15 +132,20 @@ def load_node(process: str, variant: str | None, words: list[str]) -> Node:
     where = f"{PROCESSES.relative_to(REPO)}: {process}" + (f".{variant}" if variant else "")
     module = words[0]
     if module == "nodes":  # a ``deepipc`` subcommand: its argument builder and target live in nodes.cli
-        from nodes.cli import COMMANDS
+        from nodes.cli import COMMANDS, PLUGINS
 
-        if len(words) < 2 or words[1] not in COMMANDS:
+        if len(words) < 2 or (words[1] not in COMMANDS and words[1] not in PLUGINS):
             raise GenError(f"{where}: `python -m nodes {' '.join(words[1:2])}` is not a deepipc subcommand")
-        _, builder, target = COMMANDS[words[1]]
         p = _parser(f"deepipc {words[1]}")
-        with _no_project_env():
-            builder(p)
-        run_module = target.split(":")[0]
+        if words[1] in PLUGINS:  # its arguments live with its module
+            run_module = PLUGINS[words[1]][1]
+            with _no_project_env():
+                importlib.import_module(run_module).add_arguments(p)
+        else:
+            _, builder, target = COMMANDS[words[1]]
+            with _no_project_env():
+                builder(p)
+            run_module = target.split(":")[0]
         return Node(process, variant, f"nodes {words[1]}", run_module.split(".")[0], None, run_module, p)
     try:
         mod = importlib.import_module(module)
@@ -297,9 +302,12 @@ def _shared_note(node: Node) -> str:
 def node_section(node: Node) -> list[str]:
     title = node.process + (f" ({node.variant})" if node.variant else "")
     if node.core is None:
+        # A tool without a core says what it reads and writes in its module's IO_DOC; the router forwards.
+        io = getattr(importlib.import_module(node.doc_module), "IO_DOC", None) or (
+            "none of its own (no core): it forwards every key between the sessions that connect to it and "
+            "publishes only its liveliness token.")
         lines = [f"### {title}: `python -m {node.module}`", "", _first_sentence(node.doc_module), "",
-                 "**Inputs and outputs**: none of its own (no core): it forwards every key between the sessions "
-                 "that connect to it and publishes only its liveliness token."]
+                 f"**Inputs and outputs**: {io}"]
     else:
         c = node.core
         if c.rate_hz > 0:

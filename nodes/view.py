@@ -41,6 +41,9 @@ from nodes.view_feed import Feed
 from units import NS
 
 log = logging.getLogger(__name__)
+# What deploy/gen_readmes.py writes for its inputs and outputs (it has no core to read them from).
+IO_DOC = ("no core: it subscribes to every key of the vehicle (or `--keys`) and publishes nothing on the bus; "
+          "it serves Foxglove's channels on its WebSocket port.")
 STATS_TOPIC = "/deepipc/view/stats"
 STATS_SCHEMA = {"title": "deepipc.ViewStats", "type": "object", "properties": {
     "timestamp": {"type": "object"}, "subscriptions": {"type": "integer"}, "sent": {"type": "integer"},

@@ -4,7 +4,7 @@ A callback runs on Zenoh's own threads: if it encoded a JPEG, or waited for a sl
 behind for every key. So a callback only files the sample and returns:
 
 * a key whose messages carry images (camera, labels, the plan's seg/BEV) keeps its **latest** sample only, at
-  most ``max_hz`` a second: a frame that arrives sooner after the last one kept is skipped (``rate_skipped``), and
+  most ``max_hz`` a second: a frame that arrives before its turn is skipped (``rate_skipped``), and
   a kept frame that the sender has not taken before the next one arrives is replaced (``superseded``: the encoder
   or the viewer's link is slower than ``max_hz``);
 * any other key's samples queue in order (plots want every point), up to ``queue_max``; beyond it the oldest is
@@ -21,9 +21,11 @@ import time
 from collections import Counter, deque
 from typing import Callable
 
-# A frame is kept when this fraction of the period has passed since the last kept one: with a 10 Hz camera and
-# --max-hz 5, frames 0.199 s apart (jitter) would otherwise be skipped in turn and 5 Hz become 3.3 Hz.
-RATE_SLACK = 0.9
+# Frames are kept on a schedule of one per period, each due a period after the last one was *due* (not kept),
+# so a 6.4 Hz camera at --max-hz 5 gives 5 Hz rather than every second frame (3.2 Hz); a frame up to this fraction
+# of the period early still counts as on time, or a 10 Hz camera whose frames arrive 0.199 s apart would also give
+# 3.3 Hz. After a pause of more than a period the schedule starts again from the next frame (no burst).
+RATE_SLACK = 0.1
 
 
 class Feed:
@@ -40,7 +42,7 @@ class Feed:
         self._ready = threading.Event()
         self._slots: dict[str, tuple[str, bytes, bytes | None, int]] = {}
         self._queue: deque[tuple[str, bytes, bytes | None, int]] = deque()
-        self._kept_at: dict[str, float] = {}
+        self._due: dict[str, float] = {}
         self.received: Counter[str] = Counter()
         self.rate_skipped: Counter[str] = Counter()
         self.superseded: Counter[str] = Counter()
@@ -60,11 +62,11 @@ class Feed:
         with self._lock:
             self.received[key] += 1
             if heavy:
-                kept = self._kept_at.get(key)
-                if kept is not None and now - kept < RATE_SLACK * self.period:
+                due = self._due.get(key)
+                if due is not None and now < due - RATE_SLACK * self.period:
                     self.rate_skipped[key] += 1
                     return
-                self._kept_at[key] = now
+                self._due[key] = (due if due is not None and now - due < self.period else now) + self.period
                 if key in self._slots:
                     self.superseded[key] += 1
                 self._slots[key] = item

@@ -210,6 +210,15 @@ def test_feed_keeps_the_latest_frame_and_counts_what_it_drops():
     assert c["rate_skipped"] == {"cam": 1} and c["superseded"] == {"cam": 1} and c["queue_dropped"] == {"gnss": 2}
     assert c["received"] == {"cam": 3, "gnss": 5}
     assert feed.take(timeout=0) == []
+    # The kept rate is max_hz for a faster source, jittered or not, and the source's own rate for a slower one.
+    for hz, jitter, want in ((6.4, 0.0, 5.0), (10.0, 0.002, 5.0), (3.0, 0.0, 3.0)):
+        f = Feed(max_hz=5, heavy=lambda k: True)
+        rng = np.random.default_rng(0)
+        for i in range(int(20 * hz)):
+            f.offer("cam", b"", None, now=i / hz + rng.uniform(-jitter, jitter))
+            f.take(timeout=0)
+        kept = f.received["cam"] - f.rate_skipped["cam"]
+        assert kept / 20 == pytest.approx(want, abs=0.15), (hz, jitter)
     with pytest.raises(ValueError, match="max_hz"):
         Feed(max_hz=0, heavy=lambda k: False)
 
