@@ -198,8 +198,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-scale", type=float, default=1.0, help="scale every image by this factor (default 1)")
     p.add_argument("--depth", choices=("colormap", "raw16"), default="colormap",
                    help="depth as a colour-mapped JPEG (default) or 16-bit millimetres")
-    p.add_argument("--backlog", type=int, default=64,
-                   help="messages buffered per client before the oldest is dropped (default 64)")
+    # ~1-2 s of the whole pipeline (about 400 messages a second, most of them small): a hiccup of the viewer's link
+    # costs nothing, a stalled viewer holds at most this many messages in memory.
+    p.add_argument("--backlog", type=int, default=512,
+                   help="messages buffered per client before the oldest is dropped (default 512)")
     p.add_argument("--rate", type=float, default=1.0, help="with FILE: playback speed (default 1)")
     p.add_argument("--loop", action="store_true", help="with FILE: play again from the start at the end")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import base64
 import json
+import socket
 import struct
 import time
 
@@ -17,12 +18,22 @@ OP_MESSAGE_DATA = 0x01
 
 
 class FoxgloveClient:
-    def __init__(self, url: str, timeout: float = 10.0):
+    def __init__(self, url: str, timeout: float = 10.0, rcvbuf: int | None = None):
         # Entered by hand: the connection outlives this call (closed by close()). The client's reader stops at 16
         # unread frames (websockets' default max_queue), so a client that reads nothing really stalls the socket;
         # its close frame then waits behind them, hence the short close timeout.
+        # ``rcvbuf``: a small kernel receive buffer, so that a client that reads nothing backs up the server
+        # within a fraction of a second instead of after megabytes.
+        sock = None
+        if rcvbuf is not None:
+            host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            sock.settimeout(timeout)
+            sock.connect((host, int(port)))
+            sock.settimeout(None)
         self._connection = connect(url, subprotocols=[SUBPROTOCOL], open_timeout=timeout, max_size=None,
-                                   close_timeout=0.5)
+                                   close_timeout=0.5, sock=sock)
         self.ws = self._connection.__enter__()
         self.server_info: dict | None = None
         self.channels: dict[int, dict] = {}  # id -> advertised channel

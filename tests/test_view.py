@@ -26,11 +26,11 @@ cv2 = pytest.importorskip("cv2")
 
 VEH = K.DEFAULT_VEHICLE
 T0 = 1_800_000_000 * NS
-H, W = 360, 480  # large enough that a stalled client's socket buffers fill within the test
+H, W = 240, 320
 T = lambda name: "/" + K.key(name, VEH)  # noqa: E731
 WANT = {
     T("camera.rgbd") + "/color": ("protobuf", "foxglove.CompressedImage"),
-    T("camera.rgbd") + "/depth": ("protobuf", "foxglove.RawImage"),
+    T("camera.rgbd") + "/depth": ("protobuf", "foxglove.CompressedImage"),
     T("plan.prediction") + "/seg": ("protobuf", "foxglove.CompressedImage"),
     T("plan.prediction") + "/bev": ("protobuf", "foxglove.CompressedImage"),
     T("plan.prediction") + "/bev_annotations": ("protobuf", "foxglove.ImageAnnotations"),
@@ -74,7 +74,7 @@ def write_drive(path, seconds=2.0):
 
 
 def _serve(children, *argv):
-    v = children([sys.executable, "-m", "nodes", "view", "--port", "0", "--depth", "raw16", "--max-hz", "10", *argv])
+    v = children([sys.executable, "-m", "nodes", "view", "--port", "0", "--max-hz", "10", *argv])
     return v, v.wait_for(r"^READY view (ws://\S+)", timeout=30).group(1)
 
 
@@ -104,8 +104,8 @@ def _check_messages(got):
     img = cv2.imdecode(np.frombuffer(color.data, np.uint8), cv2.IMREAD_COLOR)
     assert color.format == "jpeg" and img.shape == (H, W, 3) and abs(int(img[50, 50, 2]) - 200) < 8
     depth = got[T("camera.rgbd") + "/depth"]
-    d = np.frombuffer(depth.data, "<u2").reshape(depth.height, depth.width)
-    assert depth.encoding == "16UC1" and d[10, 10] == 2500
+    img = cv2.imdecode(np.frombuffer(depth.data, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    assert depth.format == "jpeg" and img.shape == (H, W, 3) and img[50, 50, 2] > img[50, 50, 0] + 64  # 2.5 m: warm
     seg = got[T("plan.prediction") + "/seg"]
     img = cv2.imdecode(np.frombuffer(seg.data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     assert seg.format == "png" and img.shape == (64, 128, 3) and tuple(img[3, 3]) == (0, 0, 142)  # car
@@ -147,7 +147,7 @@ def test_live_view_of_a_replay_and_a_stalled_client(tmp_path, children, router, 
 
     # A client that subscribes to everything and then reads nothing: the server drops its backlog, the bus and the
     # other client go on. The camera key's rate is measured on the bus while it stalls.
-    stalled = FoxgloveClient(url)
+    stalled = FoxgloveClient(url, rcvbuf=4096)
     stalled.wait_for_topics(set(WANT), timeout=30)
     stalled.subscribe(sorted(stalled.by_topic()))
     stamps: list[float] = []
