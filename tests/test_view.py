@@ -6,6 +6,7 @@ the camera key; the feed's drop rules on a given clock; the same channels from a
 from __future__ import annotations
 
 import json
+import socket
 import sys
 import threading
 import time
@@ -223,13 +224,20 @@ def test_feed_keeps_the_latest_frame_and_counts_what_it_drops():
         Feed(max_hz=0, heavy=lambda k: False)
 
 
-def test_view_cli_errors(tmp_path):
+def test_view_cli_errors(tmp_path, capsys):
     from nodes.view import main
 
     assert main(["--max-hz", "0"]) == 2
     assert main(["--jpeg-quality", "101"]) == 2
     assert main(["--loop"]) == 2  # --loop without a recording
     assert main([str(tmp_path / "nope.mcap")]) == 2
+    rec = tmp_path / "drive.mcap"
+    write_drive(rec, seconds=0.2)
+    with socket.socket() as busy:  # the port is taken: said so, exit 2
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        assert main([str(rec), "--port", str(busy.getsockname()[1])]) == 2
+    assert "Address already in use" in capsys.readouterr().err
 
 
 def test_the_layout_opens_topics_the_view_serves():
