@@ -84,6 +84,10 @@ class Subscriptions:
             return sum(self.by_topic.values())
 
 
+def _bytes(b) -> bytes:
+    return b if isinstance(b, bytes) else b.to_bytes()
+
+
 class Sender:
     """The one thread that turns filed samples into Foxglove messages."""
 
@@ -105,13 +109,14 @@ class Sender:
         chans = self.channels.channels
         return any(chans[t].has_sinks() for t in topics if t in chans)
 
-    def handle(self, key: str, payload: bytes, attachment: bytes | None, t_ns: int) -> None:
+    def handle(self, key: str, payload, attachment, t_ns: int) -> None:
+        """One filed sample: payload and attachment as bytes or as Zenoh's buffers (copied only here)."""
         tkey = self.topic_key(key)
         if self.feed.heavy(key) and not self._watched(tkey):
             self.unwatched[tkey] = self.unwatched.get(tkey, 0) + 1
             return
         try:
-            m = decode(payload, attachment)
+            m = decode(_bytes(payload), None if attachment is None else _bytes(attachment))
         except (MessageError, ValueError) as e:
             n = self.decode_errors.get(tkey, 0)
             if n == 0:
@@ -303,8 +308,9 @@ def run(args: argparse.Namespace) -> int:
                 return 2
 
             def on_sample(sample) -> None:
-                att = sample.attachment
-                feed.offer(str(sample.key_expr), sample.payload.to_bytes(), None if att is None else att.to_bytes())
+                # Zenoh's buffers, not copies: a camera frame (3.5 MiB) is copied only if the sender takes it,
+                # not for the frames skipped by --max-hz or replaced before their turn.
+                feed.offer(str(sample.key_expr), sample.payload, sample.attachment)
 
             for e in exprs:
                 zsubs.append(session.declare_subscriber(e, on_sample))

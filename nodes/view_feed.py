@@ -19,7 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
-from typing import Callable
+from typing import Any, Callable
 
 # Frames are kept on a schedule of one per period, each due a period after the last one was *due* (not kept),
 # so a 6.4 Hz camera at --max-hz 5 gives 5 Hz rather than every second frame (3.2 Hz); a frame up to this fraction
@@ -40,8 +40,8 @@ class Feed:
         self._heavy: dict[str, bool] = {}
         self._lock = threading.Lock()
         self._ready = threading.Event()
-        self._slots: dict[str, tuple[str, bytes, bytes | None, int]] = {}
-        self._queue: deque[tuple[str, bytes, bytes | None, int]] = deque()
+        self._slots: dict[str, tuple[str, Any, Any, int]] = {}
+        self._queue: deque[tuple[str, Any, Any, int]] = deque()
         self._due: dict[str, float] = {}
         self.received: Counter[str] = Counter()
         self.rate_skipped: Counter[str] = Counter()
@@ -54,8 +54,9 @@ class Feed:
             h = self._heavy[key] = bool(self._heavy_fn(key))
         return h
 
-    def offer(self, key: str, payload: bytes, attachment: bytes | None, now: float | None = None) -> None:
-        """File a sample (never blocks on the sender). ``now``: a monotonic time, for a replayed clock."""
+    def offer(self, key: str, payload: Any, attachment: Any, now: float | None = None) -> None:
+        """File a sample (never blocks on the sender): payload and attachment as bytes or as the transport's own
+        buffers, kept as given. ``now``: a monotonic time, for a replayed clock."""
         now = time.monotonic() if now is None else now
         heavy = self.heavy(key)
         item = (key, payload, attachment, time.time_ns())
@@ -76,7 +77,7 @@ class Feed:
                 self._queue.append(item)
         self._ready.set()
 
-    def take(self, timeout: float) -> list[tuple[str, bytes, bytes | None, int]]:
+    def take(self, timeout: float) -> list[tuple[str, Any, Any, int]]:
         """Everything filed since the last call (queued samples first); [] after ``timeout`` s with nothing."""
         if not self._ready.wait(timeout):
             return []
