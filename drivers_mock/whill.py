@@ -152,9 +152,14 @@ class MockWhill(Core):
                      + ("; COLLISION" if self.collision else "") + ("; off road" if self.off_road else ""))
         return out
 
+    def wheel_targets(self, steering: float, throttle: float) -> tuple[float, float]:
+        """Wheel surface speed targets (left, right) in m/s of the command applied now: what a drive command means
+        (``vehicle.whill``). A plant driven by joystick frames on a wire (``emulators.whill``) maps its own."""
+        return command_to_wheels(steering, throttle, self.drive.limits)
+
     def _integrate(self, steering: float, throttle: float, dt: float) -> None:
         d = self.drive
-        lt, rt = command_to_wheels(steering, throttle, d.limits)
+        lt, rt = self.wheel_targets(steering, throttle)
         left, right = d.wheels_toward(lt, rt, dt)
         v, omega = (left + right) / 2, (right - left) / d.limits.track_m
         x, y, yaw = DiffDrive.advance(d.x, d.y, d.yaw, v, omega, dt)
@@ -221,11 +226,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
                         f"{SPEED_SETTING_MPS}, the paper's speed; at most {V_MAX_MPS})")
 
 
-def build(args: argparse.Namespace) -> MockWhill:
+def build(args: argparse.Namespace, plant: type[MockWhill] = MockWhill) -> MockWhill:
     place = place_from_args(args)
     if not 0.1 <= args.max_speed <= V_MAX_MPS:
         raise ValueError(f"--max-speed must be between 0.1 and {V_MAX_MPS} m/s, got {args.max_speed}")
-    core = MockWhill(place.scene, place.start_pose, limits=DriveLimits(v_max=args.max_speed),
+    core = plant(place.scene, place.start_pose, limits=DriveLimits(v_max=args.max_speed),
                      hold_s=args.command_hold_s, seed=args.run_seed)
     if args.no_collisions:
         core.scene = _OffRoadOnly(place.scene)

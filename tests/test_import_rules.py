@@ -9,6 +9,8 @@
 - real bridges (``drivers``) never import the simulator (``drivers_mock``), and the simulator never imports the
   real bridges: what both need (the vehicle's facts, the heading filter) has its own home; neither imports a
   pipeline process or the study;
+- the emulators (``emulators``) join the simulator and a device's wire format, never the real bridges that read
+  it (their bytes are made independently of the parsers they are tested against), a pipeline process or the study;
 - the study (``study``) is the only layer that joins the model, the cores and the simulator; it never needs a real
   bridge;
 - the homes of shared facts (``vehicle``, ``sensing``, ``units``) import nothing of the project's other packages.
@@ -22,7 +24,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-PROJECT = ("deepipc", "bus", "nodes", "study", "drivers", "drivers_mock", "vehicle", "sensing", "units")
+PROJECT = ("deepipc", "bus", "nodes", "study", "drivers", "drivers_mock", "emulators", "vehicle", "sensing", "units")
 HOMES = ("vehicle", "sensing", "units")
 
 
@@ -88,6 +90,11 @@ def test_real_bridges_never_import_the_simulator():
 
 def test_the_simulator_never_imports_the_real_bridges():
     assert _violations("drivers_mock", ("drivers", "nodes", "study")) == []
+
+
+def test_emulators_never_import_the_real_bridges():
+    assert _violations("emulators", ("drivers", "nodes", "study", "deepipc")) == []
+    assert {_top(n) for n in _imports(REPO / "emulators" / "whill.py")} >= {"drivers_mock", "vehicle"}
 
 
 def test_the_study_never_needs_a_real_bridge():
