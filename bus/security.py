@@ -157,7 +157,8 @@ class LaunchBus:
         cert_dir = getattr(args, "secure", None) or default_cert_dir()
         self.secure_dir = str(Path(cert_dir).resolve()) if cert_dir else None
         self.port = int(args.port)
-        real = sorted(s.device for s in specs if s.device and s.variant == "real")
+        # an emulated device runs its real bridge: the same rule
+        real = sorted(s.device for s in specs if s.device and s.variant in ("real", "emulate"))
         self.real = real
         listen = list(getattr(args, "listen", None) or [])
         connect = list(getattr(args, "connect", None) or [])

@@ -36,8 +36,11 @@ class PtyPort:
         if baud not in _SPEEDS.values():
             raise ValueError(f"baud {baud}: not a standard serial rate ({', '.join(map(str, _SPEEDS.values()))})")
         self.link = Path(link) if link else None
-        if self.link is not None and not self.link.parent.is_dir():
-            raise ValueError(f"--link {self.link}: folder {self.link.parent} does not exist")
+        if self.link is not None:
+            try:
+                self.link.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise ValueError(f"--link {self.link}: cannot make its folder {self.link.parent}: {e}") from None
         self.baud = baud
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0xBAD]))
         self.master = self.slave = -1

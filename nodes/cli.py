@@ -66,6 +66,9 @@ def _launch(p):
     p.add_argument("--device", action="append", metavar="DEVICE=mock|real", help="pick a device variant")
     p.add_argument("--real", default=None, metavar="DEVICES",
                    help="comma-separated devices to start with their real bridge, e.g. camera,gnss")
+    p.add_argument("--emulate", default=None, metavar="DEVICES",
+                   help="comma-separated devices to start as an emulator on a pty read by the real bridge, e.g. "
+                        "gnss,imu,whill")
     p.add_argument("--set", action="append", metavar="VAR=VALUE", help="override a [vars] entry of the list")
     p.add_argument("--only", default=None, help="comma-separated process names to start (router always)")
     p.add_argument("--run-dir", default="runs", help="where run folders go (default runs/)")

@@ -109,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         devices = _pairs(args.device, "--device")
         for d in (args.real.split(",") if getattr(args, "real", None) else []):
             devices[d.strip()] = "real"
+        for d in (args.emulate.split(",") if getattr(args, "emulate", None) else []):
+            devices[d.strip()] = "emulate"
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
                                   profile=driver if driver is not None else _default_profile(args.processes))

@@ -40,6 +40,7 @@ from nodes.start_failures import StartFailures
 
 RESTART_POLICIES = ("always", "on-failure", "never")
 VARIANTS = ("mock", "real", "replay")  # what a device may declare; replay is a template started on request
+EMULATE = "emulate"  # a launch-time variant: the device's emulator on a pty and the real bridge reading it
 RECORDING = "{recording}"  # the replay template's placeholder for the recording's path (one whole argument)
 _VAR = re.compile(r"{(\w+)}")
 # A log line at ERROR or CRITICAL (the nodes' format: "<time> <name> ERROR <message>"): the best "last error".
@@ -55,7 +56,7 @@ class ProcessSpec:
     name: str
     command: list[str]
     device: str | None = None  # the device this process stands for (camera, gnss, imu, whill), if any
-    variant: str | None = None  # "mock" or "real" for a device process
+    variant: str | None = None  # "mock", "real" or "emulate" for a device process
     restart: str = "on-failure"
     ready: bool = True  # wait for its READY line before starting the next process
     ready_timeout_s: float = 60.0
@@ -84,6 +85,15 @@ def _fill(cmd: list[str], variables: dict[str, str], where: str, keep: tuple[str
         raise ProcessListError(f"{where}: unknown variable {m.group(0)} in its command")
 
     return [_VAR.sub(one, c) for c in cmd]
+
+
+def _emulated(table, where: str, variables: dict[str, str]) -> tuple[list[str], list[str]]:
+    """(emulator, bridge) commands of a device's ``[process.emulate]`` table: the device on a pty (``emulators``),
+    started as ``<name>_emu`` before its real bridge, which opens the emulator's link as its port."""
+    if not isinstance(table, dict):
+        raise ProcessListError(f"{where}: no [process.emulate] table (emulator and bridge commands) for this device")
+    return (_fill(_command(table.get("emulator"), where, "the emulate.emulator command"), variables, where),
+            _fill(_command(table.get("bridge"), where, "the emulate.bridge command"), variables, where))
 
 
 def _command(v, where: str, what: str) -> list[str]:
@@ -143,11 +153,16 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
             if "replay" in variants and RECORDING not in variants["replay"]:
                 raise ProcessListError(f"{where}: the 'replay' command needs a {RECORDING} argument")
             variant = devices.pop(device, e.get("default", "mock"))
-            if variant not in ("mock", "real"):
-                raise ProcessListError(f"{where}: device variant must be mock or real, got {variant!r}")
-            if variant not in variants:
+            if variant not in ("mock", "real", EMULATE):
+                raise ProcessListError(f"{where}: device variant must be mock, real or emulate, got {variant!r}")
+            if variant == EMULATE:
+                emulator, cmd = _emulated(e.get(EMULATE), where, variables_all)
+                out.append(ProcessSpec(f"{name}_emu", emulator, None, None, "always", True, 60.0,
+                                       {}, (), {}, int(e.get("nice", 0))))
+            elif variant not in variants:
                 raise ProcessListError(f"{where}: no {variant!r} command for device {device!r}")
-            cmd = variants[variant]
+            else:
+                cmd = variants[variant]
         else:
             cmd = _fill(_command(e.get("command"), where, "the command"), variables_all, where)
         restart = e.get("restart", "on-failure")

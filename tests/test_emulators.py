@@ -175,8 +175,9 @@ def test_bad_wire_options_are_refused_with_what_was_wrong(tmp_path):
         EH.WitmotionEmulator(MockImu(FIELD), PtyPort(baud=9600))
     with pytest.raises(ValueError, match="baud 1234"):
         PtyPort(baud=1234)
-    with pytest.raises(ValueError, match="folder .* does not exist"):
-        PtyPort(tmp_path / "no" / "dev", baud=9600)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="cannot make its folder"):
+        PtyPort(tmp_path / "file" / "dev", baud=9600)
     for bad, what in (("unplug@3", "KIND@START"), ("melt@1+2", "unknown kind 'melt'"), ("silence@1+0", "> 0")):
         with pytest.raises(ValueError, match=what):
             parse_fault(bad)
@@ -371,3 +372,44 @@ def test_whill_emulator_driven_by_the_whill_bridge_moves_like_the_mock(tmp_path)
     m = max(states, key=lambda m: m["left_radps"])
     assert m["right_radps"] * 0.15 == pytest.approx(right, rel=0.05) and (left + right) / 2 == pytest.approx(v)
     assert emu.plant.drive.yaw < 0  # steering + is right: clockwise
+
+
+# -- the launcher: --emulate ---------------------------------------------------------------------------------------
+
+
+def test_emulated_devices_start_their_emulator_then_the_real_bridge_on_its_link():
+    from nodes.supervisor import ProcessListError, load_process_list
+
+    from pathlib import Path
+
+    toml = Path(__file__).resolve().parent.parent / "deploy" / "processes.toml"
+    specs = load_process_list(toml, devices={d: "emulate" for d in ("whill", "gnss", "imu")},
+                              variables={"emu_dir": "/tmp/e"}, python="py")
+    names = [s.name for s in specs]
+    for dev, emu_mod, bridge_mod in (("whill", "emulators.whill", "drivers.whill"),
+                                     ("gnss", "emulators.ublox", "drivers.ublox"),
+                                     ("imu", "emulators.witmotion", "drivers.witmotion")):
+        emu, bridge = specs[names.index(f"{dev}_emu")], specs[names.index(dev)]
+        assert names.index(f"{dev}_emu") == names.index(dev) - 1 and emu.ready and emu.restart == "always"
+        assert emu.command[:3] == ["py", "-m", emu_mod] and bridge.command[:3] == ["py", "-m", bridge_mod]
+        link = emu.command[emu.command.index("--link") + 1]
+        assert link == f"/tmp/e/{dev}" == bridge.command[bridge.command.index("--port") + 1]
+        assert bridge.variant == "emulate" and not bridge.standby and emu.device is None
+    assert specs[names.index("camera")].variant == "mock"
+    with pytest.raises(ProcessListError, match="no \\[process.emulate\\] table"):
+        load_process_list(toml, devices={"camera": "emulate"})
+    with pytest.raises(ProcessListError, match="mock, real or emulate, got 'fake'"):
+        load_process_list(toml, devices={"gnss": "fake"})
+
+
+def test_emulated_devices_count_as_real_for_the_secure_mode():
+    from bus.security import LaunchBus, SecurityError
+    from nodes.supervisor import ProcessSpec
+
+    args = argparse.Namespace(secure=None, port=7447, listen=None, connect=None, config=None, mode=None,
+                              insecure_loopback=False)
+    specs = [ProcessSpec("gnss_emu", ["x"]), ProcessSpec("gnss", ["y"], device="gnss", variant="emulate")]
+    with pytest.raises(SecurityError):
+        LaunchBus(args, specs)
+    args.insecure_loopback = True
+    assert LaunchBus(args, specs).real == ["gnss"]
