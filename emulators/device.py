@@ -10,6 +10,7 @@ drop frames.
 from __future__ import annotations
 
 import argparse
+import os
 
 from bus.core import Core, Inputs, Out
 
@@ -80,8 +81,24 @@ def add_wire_args(p: argparse.ArgumentParser, *, baud: int) -> None:
                    help="a fault on the wire: garbage, unplug, silence or baud, from START for DURATION s")
 
 
-def port_from_args(args: argparse.Namespace, seed: int = 0) -> tuple[PtyPort, FaultSchedule]:
-    faults = FaultSchedule([parse_fault(f) for f in args.fault])
+FAULTS_ENV = "DEEPIPC_WIRE_FAULTS"  # faults for a launched run: "whill=unplug@20+3,gnss=garbage@10+2"
+
+
+def faults_from_env(device: str, text: str | None) -> list[str]:
+    """The fault specs of ``device`` in ``$DEEPIPC_WIRE_FAULTS`` (DEVICE=KIND@START+DURATION, comma-separated)."""
+    out = []
+    for item in filter(None, (t.strip() for t in (text or "").split(","))):
+        dev, sep, spec = item.partition("=")
+        if not sep or not dev or not spec:
+            raise ValueError(f"${FAULTS_ENV} item {item!r}: expected DEVICE=KIND@START+DURATION")
+        if dev == device:
+            out.append(spec)
+    return out
+
+
+def port_from_args(args: argparse.Namespace, device: str, seed: int = 0) -> tuple[PtyPort, FaultSchedule]:
+    specs = list(args.fault) + faults_from_env(device, os.environ.get(FAULTS_ENV))
+    faults = FaultSchedule([parse_fault(f) for f in specs])
     port = PtyPort(args.link, baud=args.baud, seed=seed)
     print(f"PTY {port.path}" + (f" LINK {args.link}" if args.link else ""), flush=True)
     return port, faults

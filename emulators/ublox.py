@@ -156,7 +156,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 def build(args: argparse.Namespace) -> UbloxEmulator:
     mock = build_mock(args)
-    port, faults = port_from_args(args, seed=args.run_seed)
+    port, faults = port_from_args(args, "gnss", seed=args.run_seed)
     return UbloxEmulator(mock, port, faults)
 
 

@@ -267,7 +267,7 @@ def build(args: argparse.Namespace) -> WhillEmulator:
                          "(the WHILL's top speed)")
     plant = build_plant(args, JoystickPlant)
     plant.fwd_mps, plant.turn_mps = args.fwd_kmh / 3.6, args.turn_kmh / 3.6
-    port, faults = port_from_args(args, seed=args.run_seed)
+    port, faults = port_from_args(args, "whill", seed=args.run_seed)
     return WhillEmulator(plant, port, faults, model=args.model, hold_s=args.command_hold_s)
 
 

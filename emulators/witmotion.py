@@ -92,7 +92,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 def build(args: argparse.Namespace) -> WitmotionEmulator:
     mock = build_mock(args)
-    port, faults = port_from_args(args, seed=args.run_seed)
+    port, faults = port_from_args(args, "imu", seed=args.run_seed)
     return WitmotionEmulator(mock, port, faults)
 
 

@@ -413,3 +413,39 @@ def test_emulated_devices_count_as_real_for_the_secure_mode():
         LaunchBus(args, specs)
     args.insecure_loopback = True
     assert LaunchBus(args, specs).real == ["gnss"]
+
+
+def test_faults_for_a_launched_run_come_from_the_environment():
+    from emulators.device import faults_from_env
+
+    assert faults_from_env("whill", "whill=unplug@20+3, gnss=garbage@1+2,whill=silence@40+1") == \
+        ["unplug@20+3", "silence@40+1"]
+    assert faults_from_env("imu", None) == []
+    with pytest.raises(ValueError, match="DEVICE=KIND@START"):
+        faults_from_env("imu", "unplug@20+3")
+
+
+def test_garbage_silence_and_a_baud_change_on_the_wire_degrade_the_bridge_and_it_recovers(tmp_path):
+    live = Live()
+    faults = FaultSchedule([parse_fault("garbage@0.5+1"), parse_fault("silence@2+1.5"), parse_fault("baud@4.5+1.5")])
+    emu = EH.WitmotionEmulator(MockImu(FIELD, seed=3), PtyPort(tmp_path / "imu", baud=115200), faults)
+    seen: list[tuple[float, bool, str]] = []
+    try:
+        live.add(Circle(live.t0))
+        live.add(emu)
+        core = live.add_bridge(bridge_witmotion, ["--port", str(tmp_path / "imu"), "--baud", "115200"])
+        t_on = (time.monotonic_ns() - faults.t0_ns) / NS
+
+        def watch():
+            seen.append(((time.monotonic_ns() - faults.t0_ns) / NS, core.degraded(), core.note))
+            return seen[-1][0] > 7.5 and not core.degraded()
+
+        live.run(12.0, until=watch)
+    finally:
+        live.close()
+    c = core.counters
+    assert c["parse.skipped_bytes"] > 0 or c["parse.bad_checksum"] > 0, dict(c)
+    assert emu.counters["wire.garbled_bytes"] > 0  # the baud fault: the bridge's 115200 is not the device's now
+    silent = [t for t, d, note in seen if d]
+    assert silent and min(silent) > 2.0 and "no bytes" in next(n for t, d, n in seen if d), seen[-3:]
+    assert not seen[-1][1] and seen[-1][0] < 9.0 and t_on < 2.0, (t_on, seen[-1])
