@@ -127,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
         devices = _pairs(args.device, "--device")
         for d in (args.real.split(",") if getattr(args, "real", None) else []):
             devices[d.strip()] = "real"
+        for d in (args.emulate.split(",") if getattr(args, "emulate", None) else []):
+            devices[d.strip()] = "emulate"
         run_dir = new_run_dir(args.run_dir)  # named before the list is loaded: it may use {run_dir}
         specs = load_process_list(args.processes, devices=devices, variables=variables,
                                   only=set(args.only.split(",")) if args.only else None,
