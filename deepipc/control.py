@@ -9,7 +9,8 @@ Sign conventions:
   module holds the one conversion between the two (:func:`model_to_bus_steering`, :func:`bus_to_model_steering`),
   which the inference node applies to what it publishes and the data set to what was recorded.
 - Throttle in [0, 1]; there is no brake (throttle 0 stops the WHILL).
-- Wheel angular speeds in rad/s, positive when that wheel drives the vehicle forward.
+- Wheel angular speeds in rad/s, positive when that wheel drives the vehicle forward. The speed PID takes their
+  magnitudes, as the authors' code does (:func:`measured_speed`).
 
 PID (gains from the authors' code): the integral term is the mean of the last 15 errors and the derivative the
 difference of the last two, with no dt; the history starts as 15 zeros, so the first call's integral is e/15 and
@@ -186,9 +187,15 @@ def desired_speed(waypoints, gain: float = 1.75) -> float:
 
 
 def measured_speed(wheel_speeds, wheel_radius_m: float = WHEEL_RADIUS_M) -> float:
-    """Mean of the two wheels' angular speeds times the wheel radius, m/s."""
+    """Mean of the two wheels' absolute angular speeds times the wheel radius, m/s (never negative).
+
+    The authors' data loader stores |left| and |right| (xr14/data.py: ``np.abs(meta_current[
+    'whill_LR_wheel_angular_velo'][0])``, "LR speeds made all positive") and their controller averages what it is
+    given (xr14/model.py ``mlp_pid_control``: ``np.mean(angular_velo) * wheel_radius``), so a wheel turning
+    backwards in a tight turn still counts as speed; the model's own wheel-speed input is |.| too
+    (``deepipc.model.WaypointDecoder``)."""
     ws = _check_wheels(wheel_speeds)
-    return float(ws.mean()) * wheel_radius_m
+    return float(np.abs(ws).mean()) * wheel_radius_m
 
 
 def combine_agents(mlp_steering: float, mlp_throttle: float, pid_steering: float, pid_throttle: float,

@@ -68,6 +68,9 @@ def test_aim_point_heading_and_speeds():
     assert heading_angle_deg((-1.0, -0.001)) == 0.0  # behind-left also clips to 0 (the paper's clip)
     assert desired_speed([[0.0, 1.0], [0.0, 2.5]]) == pytest.approx(1.75 * 1.5)
     assert measured_speed([4.0, 6.0]) == pytest.approx(5.0 * 0.15)
+    # Magnitudes, as the authors' data loader gives their controller: a wheel turning backwards still adds speed.
+    assert measured_speed([6.0, -2.0]) == pytest.approx(4.0 * 0.15)
+    assert measured_speed([-4.0, -6.0]) == pytest.approx(5.0 * 0.15)
 
 
 def test_policy_weights_from_loss_weights():
@@ -120,6 +123,19 @@ def test_controller_step_hand_computed():
     assert d.pid_throttle == 1.0
     assert d.branch is PolicyBranch.MLP_STEERS
     assert (d.steering, d.throttle) == pytest.approx((0.3, 0.5 * 0.5 + 0.5 * 1.0))
+
+
+def test_controller_speed_pid_takes_the_wheels_magnitudes():
+    # Wheels (6, -2) rad/s (a tight turn), target 1.75 * 0.4 = 0.7 m/s, MLP throttle 0.5, betas 0.5.
+    # Authors' code: measured (6 + 2) / 2 * 0.15 = 0.6, error 0.1 -> PID 1.5 * 0.1 + 0.25 * 0.1 / 15 + 0.5 * 0.1
+    # = 0.2017, final 0.5 * 0.5 + 0.5 * 0.2017 = 0.351. The signed mean (0.3 m/s, error 0.4) would give 0.653.
+    d = DeepIPCController().step([[0.0, 0.0], [0.0, 0.4]], mlp_steering=0.0, mlp_throttle=0.5,
+                                 wheel_speeds=[6.0, -2.0])
+    assert d.desired_speed_mps == pytest.approx(0.7)
+    assert d.measured_speed_mps == pytest.approx(0.6)
+    assert d.pid_throttle == pytest.approx(1.5 * 0.1 + 0.25 * 0.1 / 15 + 0.5 * 0.1)
+    assert d.throttle == pytest.approx(0.351, abs=5e-4)
+    assert d.throttle != pytest.approx(0.653, abs=5e-4)
 
 
 def test_controller_steers_left_for_an_aim_point_on_the_left_and_keeps_state():
