@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from .bev import BEVProjection, class_map_from_logits
-from .config import IMAGENET_MEAN, IMAGENET_STD, DeepIPCConfig
+from .config import IMAGENET_MEAN, IMAGENET_STD, RGB_NORMALIZATIONS, DeepIPCConfig
 from .efficientnet import EfficientNetFeatures, load_torchvision_efficientnet
 from .unet import UNetDecoder
 
@@ -34,27 +34,31 @@ LAST_BLOCK_WIDTH_STAGE = 0
 
 
 class RGBNormalization(nn.Module):
-    """Scales 0..255 pixels for the encoder. The constants are non-persistent buffers: they are set by the config,
-    not learned, and stay out of checkpoints."""
+    """Scales 0..255 pixels for the encoder, in torchvision's own order of operations. The constants are
+    non-persistent buffers: they are set by the config, not learned, and stay out of checkpoints.
+
+    ``imagenet_rgb``: ``ToTensor``'s ``x / 255``, then ``Normalize``'s ``(x - mean) / std``. ``deepipc_code_bgr255``:
+    the authors' quirk, raw 0..255 BGR values straight into ``Normalize`` (xr14/model.py: ``self.rgb_normalizer =
+    transforms.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])`` on the uint8 image cast to float),
+    i.e. ``(x - mean) / std`` with RGB-ordered 0..1 means. The folded ``x * (1 / std) - mean / std`` is the same
+    map but not the same floats: it is up to 2.4e-4 off at the 0..255 scale."""
 
     def __init__(self, mode: str) -> None:
         super().__init__()
-        mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-        if mode == "imagenet_rgb":
-            scale = 1.0 / 255.0
-        elif mode == "deepipc_code_bgr255":
-            # The authors' quirk: raw 0..255 BGR values minus RGB-ordered 0..1 means, divided by std.
-            scale = 1.0
-        else:
-            raise ValueError(f"unknown rgb normalization {mode!r}")
-        # (x * scale - mean) / std == x * (scale / std) - mean / std: one multiply-add.
-        self.register_buffer("gain", scale / std, persistent=False)
-        self.register_buffer("offset", -mean / std, persistent=False)
+        if mode not in RGB_NORMALIZATIONS:
+            raise ValueError(f"unknown rgb normalization {mode!r}, expected one of {RGB_NORMALIZATIONS}")
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.mode = mode
 
     def forward(self, rgb: Tensor) -> Tensor:
-        return rgb * self.gain + self.offset
+        # The first operation makes a fresh tensor, so the rest work in place: the exact form then costs what the
+        # folded multiply-add did (0.22 ms at 256x512 on one core, against 0.39 ms with two more temporaries).
+        if self.mode == "imagenet_rgb":
+            x = (rgb / 255.0).sub_(self.mean)
+        else:
+            x = rgb - self.mean
+        return x.div_(self.std)
 
 
 class FusionBlock(nn.Module):

@@ -32,8 +32,8 @@ from .observation import NetworkInputs
 
 log = logging.getLogger(__name__)
 # Bump EXPORT_VERSION when the exported graph modules (deepipc.backends) or the export layout change
-# (4: files.json); it is part of every cache key.
-EXPORT_VERSION = "deepipc-export-4"
+# (4: files.json; 5: the exact (x - mean) / std input normalisation); it is part of every cache key.
+EXPORT_VERSION = "deepipc-export-5"
 ONNX_OPSET = 17
 BACKENDS = ("eager", "onnxruntime", "openvino")
 FAST_BACKEND_PREFERENCE = ("openvino", "onnxruntime")

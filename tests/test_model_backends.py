@@ -15,7 +15,7 @@ from deepipc.backends import (EagerBackend, PerceptionGraph, create_backend, exp
                               resolve_backend_name)
 from deepipc.config import TINY
 from deepipc.inference import Predictor
-from deepipc.model import DeepIPC
+from deepipc.model import DeepIPC, RGBNormalization
 from deepipc.observation import FramePreprocessor, NetworkInputs
 from deepipc.synthetic import calibrate_batchnorm, synthetic_observation
 
@@ -188,6 +188,45 @@ def test_fast_backends_put_points_on_cell_boundaries_where_eager_does(cache, nam
             _, _, expected = eager(torch.from_numpy(inputs.rgb), torch.from_numpy(inputs.point_cloud))
         expected = expected.numpy()
         assert np.abs(bev_features - expected).max() < 1e-4 * np.abs(expected).max()
+
+
+class _Normalization(torch.nn.Module):
+    """The perception graphs' first step alone: HWC uint8 -> the model's RGB normalisation."""
+
+    def __init__(self, mode: str) -> None:
+        super().__init__()
+        self.normalization = RGBNormalization(mode)
+
+    def forward(self, rgb):
+        return self.normalization(rgb.permute(0, 3, 1, 2).to(torch.float32))
+
+
+@pytest.mark.filterwarnings("ignore")
+@pytest.mark.parametrize("mode", ["imagenet_rgb", "deepipc_code_bgr255"])
+def test_exported_normalization_is_the_eager_one(tmp_path, mode):
+    """The exporter keeps (x - mean) / std as Sub and Div (no fold into a multiply-add) and ONNX Runtime computes the
+    eager floats bit for bit. OpenVINO's CPU plugin folds the constants into a multiply-add by itself (as it turned
+    Z / 24 into Z * (1 / 24)): two float32 ulps of the largest value at most (2.4e-4 at the 0..255 scale), far
+    inside the fp32 tolerances above."""
+    import onnxruntime as ort
+
+    from deepipc.runtime import ONNX_OPSET
+
+    module = _Normalization(mode).eval()
+    rgb = torch.arange(256, dtype=torch.uint8).view(1, 1, 256, 1).expand(1, 2, 256, 3).contiguous()
+    with torch.no_grad():
+        eager = module(rgb).numpy()
+    path = tmp_path / "normalization.onnx"
+    torch.onnx.export(module, (rgb,), path, dynamo=False, opset_version=ONNX_OPSET, input_names=["rgb"])
+    ops = [n.op_type for n in onnx.load(path).graph.node]
+    assert "Div" in ops and "Mul" not in ops
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    np.testing.assert_array_equal(session.run(None, {"rgb": rgb.numpy()})[0], eager)
+    ov = pytest.importorskip("openvino")
+    compiled = ov.Core().compile_model(str(path), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    assert np.abs(compiled({"rgb": rgb.numpy()})[0] - eager).max() <= 2 * np.spacing(np.abs(eager).max())
 
 
 def test_pooled_fusion_equals_the_fusion_block():

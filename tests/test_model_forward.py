@@ -104,6 +104,20 @@ def test_rgb_normalizations():
     code = RGBNormalization("deepipc_code_bgr255")(x).flatten()
     torch.testing.assert_close(code, torch.tensor([(0 - 0.485) / 0.229, (127.5 - 0.456) / 0.224,
                                                    (255 - 0.406) / 0.225]))
+    with pytest.raises(ValueError, match="rgb normalization 'bgr'"):
+        RGBNormalization("bgr")
+
+
+def test_rgb_normalizations_are_torchvisions_floats_exactly():
+    # torchvision's ToTensor divides by 255, then Normalize subtracts the mean and divides by std: the authors'
+    # float32 values bit for bit over every pixel value (the folded x * (1 / std) - mean / std was up to 2.4e-4
+    # off at the 0..255 scale of the authors' BGR mode).
+    x = torch.arange(256, dtype=torch.float32).view(1, 1, 1, 256).expand(2, 3, 1, 256)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    assert torch.equal(RGBNormalization("imagenet_rgb")(x), (x / 255.0 - mean) / std)
+    assert torch.equal(RGBNormalization("deepipc_code_bgr255")(x), (x - mean) / std)
+    assert torch.equal(x, torch.arange(256, dtype=torch.float32).view(1, 1, 1, 256).expand(2, 3, 1, 256))  # input kept
     assert dataclasses.replace(TINY, rgb_normalization="deepipc_code_bgr255").input_channel_order == "bgr"
     assert TINY.input_channel_order == "rgb"
 
