@@ -2,9 +2,10 @@
 
 For each task i with loss L_i and weight w_i (tasks 'seg', 'wp', 'st', 'th'):
 
-    g_i   = || d L_i / d W_i ||             gradient norm at task i's shared layer (detached). DeepIPC measures
-                                            'seg' at the RGB encoder's last 1x1 conv and the three driving tasks
-                                            at the fusion 1x1 conv (``DeepIPC.mgn_shared_parameters``).
+    g_i   = || d L_i / d W_i ||             gradient norm at task i's shared layer, a constant (no graph is kept:
+                                            ``autograd.grad`` without ``create_graph``). DeepIPC measures 'seg' at
+                                            the RGB encoder's last 1x1 conv and the three driving tasks at the
+                                            fusion 1x1 conv (``DeepIPC.mgn_shared_parameters``).
     G_i   = w_i * g_i                       the weighted loss's gradient norm (w enters linearly, so no
                                             second-order graph is needed)
     r_i   = (L_i / L_i(0)) / mean_j (L_j / L_j(0))      relative inverse training rate
@@ -13,8 +14,16 @@ For each task i with loss L_i and weight w_i (tasks 'seg', 'wp', 'st', 'th'):
                                             and renormalised to sum to 4 (the number of tasks).
 
 A task whose loss falls more slowly than the others has r_i > 1, a target above its current G_i, and its weight
-grows. The authors' public code builds L_gn from detached norms, so it has no path to w and the weights never move
-from 1 (every policy beta stays 0.5); here G_i is a differentiable function of w, which is the point of the method.
+grows. L_gn's gradient reaches w only: the network's parameters get no term from it (no second-order gradient),
+as in GradNorm, where L_grad is differentiated with respect to the weights alone.
+
+The authors' public code (xr14/train.py, ``train``, last batch of each epoch) differs, and we do not follow it
+(docs/parity.md): its norms are of the *unweighted* losses, ``G0 = torch.norm(torch.autograd.grad(loss_seg,
+params[config.bottleneck[0]], retain_graph=True, create_graph=True)[0])``, and not detached, so ``Lgrad.backward()``
+has no path to w but adds second-order terms to the network's own gradients before ``optimizer.step()``. Their
+weights move only through ``total_loss.backward()`` (d total / d w_i = L_i, one SGD step of the model's lr) and
+the renormalisation to sum 4 (``renormalize_params_lw``): by about lr * (L_i - mean L) per epoch (lr 1e-4), a
+few thousandths over a training, so every policy beta stays about 0.5; a task with a larger loss even loses weight.
 
 L_i(0) is the first loss seen by :meth:`MGN.update` unless given explicitly (e.g. the first epoch's mean). The model
 itself is trained on :meth:`MGN.weighted_loss`, which uses the weights as constants.

@@ -86,6 +86,25 @@ def test_mgn_update_raises_the_weight_of_the_slower_task():
     assert sum(w.values()) == pytest.approx(2.0)
 
 
+def test_mgn_update_reaches_the_weights_only_with_no_second_order_term():
+    """d L_gn / d w_i = sign(G_i - T_i) * g_i with T constant; the network's parameters get no gradient at all
+    (the authors' ``create_graph=True`` norms would give them second-order terms instead)."""
+    shared = nn.Parameter(torch.tensor([1.0, 2.0]))
+    mgn = MGN(tasks=("a", "b"), alpha=1.0, lr=0.1)
+    mgn.set_initial_losses({"a": 1.0, "b": 1.0})
+    # L_a = 3 x0^2 (g_a = 6), L_b = x1^2 / 4 (g_b = 1); ratios 3 and 1 -> r = 1.5, 0.5; mean G 3.5 -> T = 5.25, 1.75
+    losses = {"a": 3 * shared[0] ** 2, "b": shared[1] ** 2 / 4}
+    seen = []
+    mgn.weights.register_hook(lambda grad: seen.append(grad.clone()))
+    step = mgn.update(losses, {"a": shared, "b": shared})
+    assert step.grad_norms == pytest.approx({"a": 6.0, "b": 1.0})
+    assert step.targets == pytest.approx({"a": 5.25, "b": 1.75})
+    assert shared.grad is None
+    (grad,) = seen
+    assert grad.tolist() == pytest.approx([6.0, -1.0])  # G_a = 6 > 5.25: +g_a; G_b = 1 < 1.75: -g_b
+    assert step.weights["b"] > 1.0 > step.weights["a"]
+
+
 def test_mgn_weights_move_toward_the_slower_training_task_in_real_training():
     """Four regression tasks share a layer; task 'th' has a badly scaled head so it learns slowest."""
     torch.manual_seed(0)
