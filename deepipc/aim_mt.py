@@ -23,9 +23,10 @@ DeepIPC lite's time, see :data:`LITE_CHOICE_NOTE`), ``tiny`` (tests).
 
 Choices beyond the authors' code: the RGB normalisation is switchable like DeepIPC's (their code applies the ImageNet
 mean/std to raw 0..255 BGR values, ``deepipc_code_bgr255``; the default ``imagenet_rgb`` is what the ImageNet weights
-expect); the measured speed for the PID uses signed wheel speeds, as DeepIPC's controller does here (their loader
-takes ``abs()`` first); the decoders' conv biases start at zero (theirs keep PyTorch's default uniform init).
-Parameter names: ``encoder.*`` follow torchvision's ResNet; :func:`convert_authors_state_dict` maps theirs to ours.
+expect); the decoders' conv biases start at zero (theirs keep PyTorch's default uniform init).
+The measured speed for the PID is the mean of the wheels' absolute speeds (``deepipc.control.measured_speed``), as
+in the authors' code (their loader takes ``abs()`` first). Parameter names: ``encoder.*`` follow torchvision's
+ResNet; :func:`convert_authors_state_dict` maps theirs to ours.
 """
 
 from __future__ import annotations
