@@ -83,6 +83,9 @@ def _published_throttle(session) -> float:
 def test_a_step_that_raises_on_one_message_rejects_it_and_the_node_goes_on(caplog):
     shell, session = _shell()
     r = shell.runner
+    arrivals = []
+    observe = r.fresh["cmd"].observe
+    r.fresh["cmd"].observe = lambda *a, **k: arrivals.append(a[0]) or observe(*a, **k)
     r.receive("cmd", *_cmd(0.3, seq=0), S)
     assert shell._step(S) and _published_throttle(session) == 0.3
     r.receive("cmd", *_cmd(0.5, seq=1), 2 * S)
@@ -96,7 +99,7 @@ def test_a_step_that_raises_on_one_message_rejects_it_and_the_node_goes_on(caplo
     st = r.status_fields(2 * S)["inputs"]["cmd"]
     assert not st["valid"] and "rejected: step raised" in st["reason"]
     # a rejection after acceptance is not a second arrival
-    assert r.fresh["cmd"].received == 2
+    assert arrivals == [S, 2 * S]
     # a good message makes the input valid again
     r.receive("cmd", *_cmd(0.4, seq=2), 3 * S)
     assert shell._step(3 * S) and _published_throttle(session) == 0.4
