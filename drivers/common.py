@@ -4,16 +4,19 @@ A bridge is a ``bus.core.Core`` subclass holding a link (``drivers.link``). Its 
 status and the byte chunks that arrived, it runs them through a pure parser and returns what to publish and the
 bytes the device needs (a ``Reaction``); ``BridgeCore.step`` is the one place that touches the link (status and
 chunks in, the bytes written out), so a test can drive ``react`` with no port at all. It reports the link's
-health: a port that is down or a device that sent no byte for ``silent_s`` (1 s) makes the core ``degraded()``
-with the reason in ``note``, and the bridge publishes invalid messages (or none) until bytes flow again; the link
-re-opens the port by itself. Link counters (bytes in and out, re-open attempts, refused writes) and the parser's
+health: a port that is down, or a device that sent no *valid frame* for ``silent_s`` (1 s), makes the core
+``degraded()`` with the reason in ``note`` ("no bytes ...", or "bytes but no valid frame ...: baud or wiring?"),
+and the bridge publishes invalid messages (or none) until frames parse again. Bytes are not life: at a wrong baud
+rate a device sends plenty, none of it a frame. ``react`` calls ``frame_seen`` for every chunk that held a
+checksum-valid frame; ``step`` hands the time of the last one to the link (``note_frames``), which re-opens the
+port (and re-probes the baud) by itself after ``--reopen-after-s`` without one. Link counters (bytes in and out, re-open attempts, refused writes) and the parser's
 counters (frames, bad checksums, resynchronisations) go into the node's status heartbeat.
 """
 
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from bus.core import Core, Inputs, Out
 
@@ -38,11 +41,15 @@ class BridgeCore(Core):
         self._degraded = False
         self._link_gen = 0
         self.link_reason = ""
+        self.last_frame_ns: int | None = None  # arrival of the last chunk that held a valid frame
+        self._checked: tuple[LinkStatus, int] | None = None
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
+        self.link.note_frames(self.last_frame_ns)
         r = self.react(inp, now_ns, self.link.status(), self.link.poll())
         for data in r.writes:
             self.link.write(data)  # a refused write (port down) is counted by the link: tx_dropped
+        self.link.note_frames(self.last_frame_ns)
         return r.outs
 
     def react(self, inp: Inputs, now_ns: int, st: LinkStatus, chunks: list[Chunk]) -> Reaction:
@@ -53,8 +60,8 @@ class BridgeCore(Core):
     def check_link(self, st: LinkStatus, now_ns: int) -> bool:
         """Updates health and counters from the link's status; returns whether the port was (re)opened since the
         last call."""
-        self.link_reason = self.silence.check(st, now_ns)
-        self._degraded = bool(self.link_reason)
+        self._checked = (st, now_ns)
+        self._health()
         c = self.counters
         c["link.rx_bytes"] = st.rx_bytes
         c["link.tx_bytes"] = st.tx_bytes
@@ -66,6 +73,20 @@ class BridgeCore(Core):
         if opened:
             self._link_gen = st.generation
         return opened
+
+    def frame_seen(self, mono_ns: int) -> None:
+        """A chunk read at ``mono_ns`` held a checksum-valid frame: the device is alive at the right baud. Health
+        is re-judged at once, so the step that brings frames back is no longer degraded."""
+        if self.last_frame_ns is None or mono_ns > self.last_frame_ns:
+            self.last_frame_ns = mono_ns
+            if self._checked is not None and self.link_reason:
+                self._health()
+
+    def _health(self) -> None:
+        st, now_ns = self._checked
+        self.link_reason = self.silence.check(replace(st, frames_tracked=True, last_frame_mono_ns=self.last_frame_ns),
+                                              now_ns)
+        self._degraded = bool(self.link_reason)
 
     def degraded(self) -> bool:
         return self._degraded
@@ -83,9 +104,11 @@ def add_port_args(p: argparse.ArgumentParser, *, default_port: str, default_baud
     g.add_argument("--baud", default=str(default_baud),
                    help=baud_help or f"baud rate (default {default_baud})" + ("; 'auto' probes" if allow_auto else ""))
     g.add_argument("--silent-s", type=float, default=1.0,
-                   help="no byte for this long = device silent: degraded, invalid output (default 1)")
+                   help="no valid frame for this long (no byte, or bytes that never parse) = device silent: "
+                        "degraded, invalid output (default 1)")
     g.add_argument("--reopen-after-s", type=float, default=3.0,
-                   help="re-open the port after this long without a byte (default 3; 0 = never)")
+                   help="re-open the port (and probe again with --baud auto) after this long without a valid "
+                        "frame (default 3; 0 = never)")
 
 
 def parse_baud(text: str, allowed: tuple[int, ...] | None = None, auto: tuple[int, ...] | None = None) -> list[int]:

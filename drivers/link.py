@@ -7,7 +7,8 @@ tests and lockstep runs hand the core a ``ScriptedLink`` instead:
 
     link.poll()        -> list[Chunk]   bytes that arrived since the last poll, oldest first
     link.write(data)   -> bool          queue bytes to the device (False when the port is down)
-    link.status()      -> LinkStatus    connected, open generation, last byte time, counters, last error
+    link.status()      -> LinkStatus    connected, open generation, last byte and frame times, counters, last error
+    link.note_frames(mono_ns | None)    the core's word on when the last *valid* frame arrived (None: none yet)
     link.close()
 
 ``SerialLink`` is the real one. Everything about the port lives on its reader thread:
@@ -22,7 +23,9 @@ tests and lockstep runs hand the core a ``ScriptedLink`` instead:
 * A read or write error (the USB adapter was unplugged, the pty's other side closed) closes the port and the
   thread re-opens it with back-off (0.5 s doubling to 5 s), counting ``reopen_attempts``.
 * A port that stays open but goes silent for ``reopen_after_s`` is closed and re-opened too (cheap, and it clears
-  a wedged USB-serial adapter); the core decides separately when silence makes the device ``degraded``.
+  a wedged USB-serial adapter); the core decides separately when silence makes the device ``degraded``. Once the
+  core reports frames (``note_frames``), silence means *no valid frame*, not no byte: bytes that never parse (a
+  baud mismatch, swapped wires, a device in another output mode) re-open the port too, which re-probes the baud.
 * Each successful open increments ``generation``; a core re-sends its start-up commands when it changes.
 * ``baud`` may be a list: the port is then *probed* at every (re)open, each rate for ``probe_s``, and the first one
   whose bytes satisfy ``probe(bytes) -> bool`` (e.g. "holds two checksum-valid frames") is kept. Bytes read while
@@ -69,11 +72,21 @@ class LinkStatus:
     tx_dropped: int = 0  # writes refused while the port was down or timed out
     reopen_attempts: int = 0
     error: str = ""  # the last error, "" when none
+    frames_tracked: bool = False  # the core reports valid frames (note_frames): silence counts frames, not bytes
+    last_frame_mono_ns: int | None = None  # the last valid frame the core found (None: none yet)
 
     def silent_s(self, now_ns: int) -> float | None:
         """Seconds without a byte (since the last byte, or since the port first opened); None when never opened.
         A re-open does not reset it: a device that stays silent through re-opens stays silent."""
         ref = self.last_rx_mono_ns if self.last_rx_mono_ns is not None else self.opened_mono_ns
+        return None if ref is None else (now_ns - ref) / NS
+
+    def frame_silent_s(self, now_ns: int) -> float | None:
+        """Seconds without a valid frame (since the last one, or since the port first opened) when the core
+        tracks frames, else ``silent_s``: bytes that never parse are silence too."""
+        if not self.frames_tracked:
+            return self.silent_s(now_ns)
+        ref = self.last_frame_mono_ns if self.last_frame_mono_ns is not None else self.opened_mono_ns
         return None if ref is None else (now_ns - ref) / NS
 
 
@@ -175,6 +188,13 @@ class SerialLink:
 
     def status(self) -> LinkStatus:
         return self._status
+
+    def note_frames(self, last_frame_mono_ns: int | None) -> None:
+        """The core's parser found its last valid frame in bytes read at ``last_frame_mono_ns`` (None: none yet);
+        from the first call on, the port is re-opened (and re-probed) after ``reopen_after_s`` without one."""
+        st = self._status
+        if not st.frames_tracked or st.last_frame_mono_ns != last_frame_mono_ns:
+            self._update(frames_tracked=True, last_frame_mono_ns=last_frame_mono_ns)
 
     # -- internals ---------------------------------------------------------------------------------------------
     def _update(self, **kw) -> None:
@@ -287,22 +307,26 @@ class SerialLink:
                 self._close_port(f"read failed: {e}")
                 continue
             if data:
-                if quiet:
-                    log.info("%s: %s is talking again", self.name, self.port)
-                    quiet = False
                 self._push(data)
-                continue
             st = self._status
+            if quiet and data and (not st.frames_tracked or (st.last_frame_mono_ns or 0) > self._last_open_ns):
+                log.info("%s: %s is talking again", self.name, self.port)
+                quiet = False
             if self.reopen_after_s is not None:
+                # Checked while bytes flow too: once frames are tracked, bytes that never parse are silence.
                 now = time.monotonic_ns()
-                silent = st.silent_s(now)
+                silent = st.frame_silent_s(now)
                 if (silent is not None and silent > self.reopen_after_s
                         and (now - self._last_open_ns) / NS > self.reopen_after_s):
+                    byte_silent = st.silent_s(now) or 0.0
+                    what = ("bytes but no valid frame" if st.frames_tracked and byte_silent <= self.reopen_after_s
+                            else "no bytes")
                     log.log(logging.DEBUG if quiet else logging.WARNING,
-                            "%s: no bytes from %s for %.1f s; re-opening the port every %.1f s", self.name,
-                            self.port, silent, self.reopen_after_s)
+                            "%s: %s from %s for %.1f s; re-opening the port every %.1f s%s", self.name, what,
+                            self.port, silent, self.reopen_after_s,
+                            " and probing the baud rates again" if len(self.bauds) > 1 else "")
                     quiet = True
-                    self._close_port(f"silent for {silent:.1f} s")
+                    self._close_port(f"{what} for {silent:.1f} s")
 
 
 class ScriptedLink:
@@ -339,6 +363,9 @@ class ScriptedLink:
     def status(self) -> LinkStatus:
         return self._status
 
+    def note_frames(self, last_frame_mono_ns: int | None) -> None:
+        self._status = replace(self._status, frames_tracked=True, last_frame_mono_ns=last_frame_mono_ns)
+
     def close(self) -> None:
         pass
 
@@ -357,15 +384,21 @@ def chunks_of(data: bytes, sizes: Iterable[int]) -> list[bytes]:
 
 @dataclass
 class Silence:
-    """The silence rule every serial bridge shares: a device that sent no byte for ``limit_s`` is silent."""
+    """The silence rule every serial bridge shares: a device that sent no byte for ``limit_s`` is silent, and so
+    is one whose bytes held no valid frame for ``limit_s`` (when the core tracks frames: a baud mismatch, crossed
+    wires, a device in another output mode all send bytes that never parse)."""
 
     limit_s: float = 1.0
 
     def check(self, st: LinkStatus, now_ns: int) -> str:
-        """'' when fine, else the reason (port down, or silent for how long)."""
+        """'' when fine, else the reason (port down, silent, or talking without a valid frame, for how long)."""
         if not st.connected:
             return f"port {st.port} down ({st.error or 'closed'}), re-opening"
         s = st.silent_s(now_ns)
         if s is not None and s > self.limit_s:
             return f"no bytes from {st.port} for {s:.1f} s"
+        f = st.frame_silent_s(now_ns)
+        if f is not None and f > self.limit_s:
+            baud = f" at {st.baud} baud" if st.baud else ""
+            return f"bytes but no valid frame for {f:.1f} s: baud or wiring? ({st.port}{baud})"
         return ""

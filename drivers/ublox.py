@@ -12,7 +12,8 @@ the receiver's port (the same port the bridge reads), so NTRIP/HTTP text or line
 ``--configure uart1|uart2|usb`` sends a CFG-VALSET (RAM layer) at start that turns on NAV-PVT and GGA on that
 receiver port and sets the navigation rate to ``--rate-hz``; by default the receiver is used as configured.
 
-Silent receiver (no byte for 1 s) or port down: ``degraded`` with the reason; nothing is published. Receiver
+Silent receiver (no valid frame for 1 s: no byte, or bytes that never parse, as at a wrong baud rate) or port
+down: ``degraded`` with the reason; nothing is published; the port is re-opened after 3 s without a valid frame. Receiver
 talking but without a fix: ``gnss.fix`` published with ``valid`` false, NaN position and fix quality 0.
 """
 
@@ -160,6 +161,7 @@ class UbloxCore(BridgeCore):
         outs: list[Out] = []
         for ch in chunks:
             for fr in self.framer.feed(ch.data):
+                self.frame_seen(ch.mono_ns)  # any checksum-valid UBX, NMEA or RTCM frame: the right baud
                 if fr.kind == "RTCM":
                     continue
                 msg = U.decode(fr)

@@ -21,8 +21,9 @@ Behaviour (all in the pure ``WhillCore.react``, which returns the command frames
   invalid command becomes a zero joystick within one step (``vehicle.whill.live_command``). Mapping:
   ``drivers.whill_protocol.DriveMapping`` (throttle = speed, steering = path curvature, as on the mock:
   ``vehicle.whill``).
-* no byte for 1 s (or the port down): ``degraded``, note says why, ``whill.state`` published invalid at 20 Hz; the
-  joystick keeps going out (zero unless commanded) so the chair stops as soon as it hears us again.
+* no valid frame for 1 s (no byte, or bytes that never parse: baud or wiring), or the port down: ``degraded``,
+  note says why, ``whill.state`` published invalid at 20 Hz; the joystick keeps going out (zero unless commanded)
+  so the chair stops as soon as it hears us again; the port is re-opened after 3 s without a valid frame.
 * on exit, a last zero joystick.
 """
 
@@ -132,6 +133,7 @@ class WhillCore(BridgeCore):
         outs: list[Out] = []
         for ch in chunks:
             for fr in self.parser.feed(ch.data):
+                self.frame_seen(ch.mono_ns)  # a checksum-valid frame of any kind: the WHILL at the right baud
                 outs.extend(self._frame(fr, ch.mono_ns, ch.wall_ns))
         self.counters.update({f"parse.{k}": v for k, v in self.parser.counters().items()})
 

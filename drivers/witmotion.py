@@ -19,8 +19,9 @@ every second sample; ``--declination-deg``, ``--field-uT`` learnt by default, ``
 importable, else ``device``. Samples that arrive in one burst get times spread back to the previous sample, so
 the filter's dt stays right.
 
-A silent device (no byte for 1 s) or a port that is down: ``degraded`` with the reason, nothing published (the
-consumers see both keys go stale); the port is re-opened after 3 s of silence and probed again with ``--baud auto``.
+A silent device (no valid frame for 1 s: no byte, or bytes that never parse, as at a wrong baud rate) or a port
+that is down: ``degraded`` with the reason, nothing published (the consumers see both keys go stale); the port is
+re-opened after 3 s without a valid frame and, with ``--baud auto``, the rates are probed again.
 """
 
 from __future__ import annotations
@@ -199,7 +200,10 @@ class WitmotionCore(BridgeCore):
             self._last_heading_ns = None
         outs: list[Out] = []
         for ch in chunks:
-            samples = [x for x in (self.assembler.add(fr) for fr in self.parser.feed(ch.data)) if x is not None]
+            frames = list(self.parser.feed(ch.data))
+            if frames:
+                self.frame_seen(ch.mono_ns)
+            samples = [x for x in (self.assembler.add(fr) for fr in frames) if x is not None]
             for s, mono, wall in zip(samples, *self._times(len(samples), ch.mono_ns, ch.wall_ns)):
                 self.samples += 1
                 fields = self.imu_fields(s)

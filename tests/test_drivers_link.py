@@ -12,7 +12,8 @@ import pytest
 pytest.importorskip("serial")  # pyserial: the test extras
 
 from drivers.link import PortError, SerialLink, Silence, open_serial
-from procs.drv_fakes import PtyDevice
+from drivers import witmotion_protocol as H
+from procs.drv_fakes import PtyDevice, hwt905_group
 
 
 def _wait(pred, timeout=5.0):
@@ -131,6 +132,38 @@ def test_a_silent_port_is_reopened_and_reported():
     finally:
         link.close()
         srv.close()
+
+
+def test_bytes_that_never_make_a_frame_are_silence_and_the_baud_is_probed_again():
+    dev = PtyDevice().start()
+    # --baud auto as the HWT905 bridge has it; nothing valid on the line yet, so it listens at the first rate
+    link = SerialLink(dev.path, [115200, 9600], probe=H.probe, probe_s=0.1, reopen_after_s=0.4, name="t").start()
+    sil = Silence(0.2)
+
+    def talking(data, pred):
+        """The device keeps writing ``data`` while we wait for ``pred``."""
+        def check():
+            dev.send(data)
+            return pred(link.status())
+        return check
+
+    try:
+        link.note_frames(None)  # what a bridge core does every step: it parses frames, and has found none
+        noise = b"\x00\xf0 a line read at the wrong baud \xff\r\n"
+        assert _wait(talking(noise, lambda st: st.rx_bytes > 0 and "bytes but no valid frame for" in
+                             sil.check(st, time.monotonic_ns())), timeout=3), link.status()
+        st = link.status()
+        assert "baud or wiring?" in sil.check(st, time.monotonic_ns()) and st.silent_s(time.monotonic_ns()) < 0.2
+        # bytes flow, yet the port is closed and every rate probed again, over and over
+        assert _wait(talking(noise, lambda st: st.reopen_attempts >= 2), timeout=5), link.status()
+        frames = b"".join(hwt905_group(gyro_dps=(0, 0, k)) for k in range(3))
+        assert _wait(talking(frames, lambda st: st.connected and st.generation >= 2 and st.error == ""),
+                     timeout=5), link.status()
+        link.note_frames(time.monotonic_ns())  # the core found a frame again
+        assert sil.check(link.status(), time.monotonic_ns()) == ""
+    finally:
+        link.close()
+        dev.close()
 
 
 def test_a_pty_that_goes_away_is_reported_down_and_writes_are_refused():

@@ -448,4 +448,40 @@ def test_garbage_silence_and_a_baud_change_on_the_wire_degrade_the_bridge_and_it
     assert emu.counters["wire.garbled_bytes"] > 0  # the baud fault: the bridge's 115200 is not the device's now
     silent = [t for t, d, note in seen if d]
     assert silent and min(silent) > 2.0 and "no bytes" in next(n for t, d, n in seen if d), seen[-3:]
+    # at the wrong baud the bytes keep coming, none of them a frame: silence all the same
+    assert any(d and "bytes but no valid frame" in n for t, d, n in seen if 4.5 < t < 6.2), seen
     assert not seen[-1][1] and seen[-1][0] < 9.0 and t_on < 2.0, (t_on, seen[-1])
+
+
+def test_a_baud_change_degrades_the_auto_baud_bridge_and_it_probes_the_rates_again(tmp_path):
+    live = Live()
+    faults = FaultSchedule([parse_fault("baud@1.5+4")])  # the HWT905 at 9600 from 1.5 s to 5.5 s, then 115200
+    emu = EH.WitmotionEmulator(MockImu(FIELD, seed=4), PtyPort(tmp_path / "imu", baud=115200), faults)
+    seen: list[tuple[float, bool, str, int | None, int]] = []
+    try:
+        live.add(Circle(live.t0))
+        live.add(emu)
+        core = live.add_bridge(bridge_witmotion, ["--port", str(tmp_path / "imu"), "--baud", "auto",
+                                                  "--silent-s", "0.5", "--reopen-after-s", "1"])
+        t_on = (time.monotonic_ns() - faults.t0_ns) / NS
+
+        def watch():
+            t = (time.monotonic_ns() - faults.t0_ns) / NS
+            seen.append((t, core.degraded(), core.note, core.link.status().baud, core.samples))
+            return t > 5.5 and not core.degraded() and seen[-1][3] == 115200
+
+        live.run(14.0, until=watch)
+    finally:
+        live.close()
+    assert t_on < 1.5 and seen[0][3] == 115200 and not seen[0][1], (t_on, seen[0])
+    during = [s for s in seen if 1.5 < s[0] < 5.5]
+    degraded = [s for s in during if s[1]]
+    assert degraded and "bytes but no valid frame" in degraded[0][2] and "baud or wiring?" in degraded[0][2], \
+        degraded[:1]
+    assert all("bytes but no valid frame" in s[2] or "down" in s[2] for s in degraded), degraded  # or probing
+    # re-probed: the bridge found the device at 9600 and published again before the fault ended
+    at_9600 = [s for s in during if s[0] > degraded[0][0] and not s[1] and s[3] == 9600]
+    assert at_9600 and at_9600[-1][4] > at_9600[0][4], (degraded[:1], during[-1])
+    # and back: 115200 again after the device returned to it
+    assert seen[-1][3] == 115200 and not seen[-1][1] and seen[-1][0] < 9.0, seen[-1]
+    assert any(s[1] for s in seen if s[0] > 5.5), seen[-5:]
