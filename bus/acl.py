@@ -11,7 +11,11 @@ the authority to move the vehicle is a credential, not a key name:
   and the safety driver, who stand for the human) and queries ``launch/control``; only the launcher serves it;
 * each sensor key is published only by its device's driver (mock or real bridge: the same identity);
 * readers (observer, recorder, monitor, launcher) subscribe to every key and read liveliness, and publish
-  nothing but their own heartbeat.
+  nothing but their own heartbeat;
+* a device's emulator (``--emulate``: the process ``<name>_emu``, ``emulators/``) has a role of its own,
+  ``emu_<device>`` (its node's name), with what its mock has for the simulated world and nothing of the device's
+  keys, which its real bridge publishes: the WHILL emulator is the plant (``sim.pose``, ``sim.reset``), the GNSS
+  and IMU emulators read ``sim.pose``. They exist only in the simulated world.
 
 The grants below are the one place where this is written. They are spelled with key-table names
 (``bus.keys``), and the process list gives each process its role (its ``role`` field, else its device, else
@@ -76,6 +80,11 @@ GRANTS: dict[str, Grant] = {
                     doc="the simulated expert driver"),
     "safety": Grant(publish=("control.manual", "sim.safety", "sim.reset"), subscribe=("sim.pose", "control.cmd"),
                     sim_only=True, doc="the simulated safety driver"),
+    # -- the emulated devices' wire ends (emulators/): the simulated world's part of their mock --------------------
+    "emu_whill": Grant(publish=("sim.pose",), subscribe=("sim.reset",), sim_only=True,
+                       doc="the WHILL emulator: the plant, driven only from its wire"),
+    "emu_gnss": Grant(subscribe=("sim.pose",), sim_only=True, doc="the GNSS emulator"),
+    "emu_imu": Grant(subscribe=("sim.pose",), sim_only=True, doc="the IMU emulator"),
 }
 
 ROUTER_PREFIX = "router"  # an identity whose name starts with this is a router's (see deploy/make_certs.sh)
@@ -95,6 +104,26 @@ def check_identity(name: str) -> str:
 def role_of(process: dict) -> str:
     """The role of one process-list entry: its ``role`` field, else its device, else its name."""
     return str(process.get("role") or process.get("device") or process.get("name"))
+
+
+def emulator_process(name: str) -> str:
+    """The process that runs device process ``name``'s emulator under ``--emulate`` (started before its bridge)."""
+    return f"{name}_emu"
+
+
+def emulator_role(role: str) -> str:
+    """An emulator's role: ``emu_<device role>``, also its core's node name, so its heartbeat is its own."""
+    return f"emu_{role}"
+
+
+def roles_of(process: dict) -> dict[str, str]:
+    """process name -> role for one process-list entry: its own (``role_of``) and, when it has a
+    ``[process.emulate]`` table, its emulator's (``emulator_process`` -> ``emulator_role``)."""
+    name, role = str(process.get("name")), role_of(process)
+    out = {name: role}
+    if isinstance(process.get("emulate"), dict):
+        out[emulator_process(name)] = emulator_role(role)
+    return out
 
 
 def _key_exprs(names, vehicle: str, prefix: str, what: str) -> list[str]:
@@ -226,15 +255,15 @@ def identities_of(processes: list[dict], extra: tuple[str, ...] = ("operator", "
     the people and tools that are not in the list. The router's own identity is not a client's."""
     out: dict[str, str] = {}
     for p in processes:
-        role = role_of(p)
-        if role == "router" or p.get("oneshot") is True:
+        if role_of(p) == "router" or p.get("oneshot") is True:
             continue  # the router's identity is not a client's; a oneshot step holds no bus session
-        if role not in GRANTS:
-            raise AclError(f"process {p.get('name')!r}: role {role!r} has no grants in bus/acl.py "
-                           f"(known: {', '.join(GRANTS)}); give it a `role = ...` in the process list")
-        if GRANTS[role].sim_only and not sim:
-            continue
-        out[role] = role
+        for name, role in roles_of(p).items():  # the entry's process, and its emulator's when it has one
+            if role not in GRANTS:
+                raise AclError(f"process {name!r}: role {role!r} has no grants in bus/acl.py "
+                               f"(known: {', '.join(GRANTS)}); give it a `role = ...` in the process list")
+            if GRANTS[role].sim_only and not sim:
+                continue
+            out[role] = role
     for r in extra:
         out[r] = r
     return out

@@ -199,9 +199,10 @@ class LaunchBus:
             self.router_args += ["--vehicle", args.vehicle]
         self.identities: dict[str, str] = {}
         if self.secure_dir:
-            from bus.acl import role_of
+            from bus.acl import roles_of
 
-            roles = {str(e.get("name")): role_of(e) for e in read_processes(processes_path)}
+            # each entry's process and, for an emulated device, its emulator (<name>_emu: a role of its own)
+            roles = {n: r for e in read_processes(processes_path) for n, r in roles_of(e).items()}
             router_id = getattr(args, "router_identity", None) or "router"
             self.router_args += ["--secure", self.secure_dir, "--identity", router_id]
             if processes_path:

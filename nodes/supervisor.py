@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nodes.launch_request import RequestRefused, StartVariant, StopProcess, check_request
+from bus.acl import emulator_process
 from bus.standby import PROMOTE, STANDBY_ENV, STANDBY_LINE
 from nodes.start_failures import StartFailures
 
@@ -201,7 +202,7 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
                 raise ProcessListError(f"{where}: device variant must be mock, real or emulate, got {variant!r}")
             if variant == EMULATE:
                 emulator, cmd = _emulated(e.get(EMULATE), where, variables_all)
-                out.append(ProcessSpec(f"{name}_emu", emulator, None, None, "always", True, 60.0,
+                out.append(ProcessSpec(emulator_process(name), emulator, None, None, "always", True, 60.0,
                                        {}, (), {}, int(e.get("nice", 0))))
             elif variant not in variants:
                 raise ProcessListError(f"{where}: no {variant!r} command for device {device!r}")

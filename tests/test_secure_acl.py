@@ -54,10 +54,35 @@ def test_only_the_operator_engages_drives_by_hand_and_asks_the_launcher(acl, acl
 
 
 def test_sensor_keys_come_only_from_their_device(acl):
-    owner = {"camera.rgbd": "camera", "gnss.fix": "gnss", "imu.raw": "imu", "imu.heading": "imu",
-             "whill.state": "whill", "sim.pose": "whill", "sim.labels": "camera"}
-    for name, dev in owner.items():
-        assert who(acl, "put", "ingress", K.key(name)) == {dev}, name
+    owner = {"camera.rgbd": {"camera"}, "gnss.fix": {"gnss"}, "imu.raw": {"imu"}, "imu.heading": {"imu"},
+             "whill.state": {"whill"}, "sim.labels": {"camera"},
+             "sim.pose": {"whill", "emu_whill"}}  # the plant: the mock WHILL, or the WHILL emulator (--emulate)
+    for name, devs in owner.items():
+        assert who(acl, "put", "ingress", K.key(name)) == devs, name
+
+
+def test_an_emulator_has_its_mocks_part_of_the_simulated_world_and_none_of_its_devices_keys(acl, acl_real):
+    """The ACL the router gets from the process list: each device with an emulate table brings its emulator's
+    role; the WHILL emulator is the plant, the bridge on its wire keeps the device's keys."""
+    ids = A.identities_of(read_processes())
+    assert {"emu_whill", "emu_gnss", "emu_imu"} <= set(ids)
+    assert not {"emu_whill", "emu_gnss", "emu_imu"} & set(A.identities_of(read_processes(), sim=False))
+    assert not any(i.startswith("emu_") for s in acl_real["subjects"] for i in s["cert_common_names"])
+    assert A.allowed(acl, "emu_whill", "put", "ingress", K.key("sim.pose"))
+    assert A.allowed(acl, "emu_whill", "declare_subscriber", "ingress", K.key("sim.reset"))
+    assert A.allowed(acl, "emu_whill", "put", "ingress", K.key("node.status", node="emu_whill"))
+    assert A.allowed(acl, "emu_whill", "liveliness_token", "ingress", K.liveliness_key("emu_whill", 3, V))
+    assert not A.allowed(acl, "emu_whill", "put", "ingress", K.key("whill.state"))
+    assert not A.allowed(acl, "emu_whill", "declare_subscriber", "ingress", K.key("control.cmd"))
+    assert not A.allowed(acl, "emu_whill", "put", "ingress", K.key("node.status", node="whill"))
+    for emu in ("emu_gnss", "emu_imu"):
+        assert A.allowed(acl, emu, "put", "egress", K.key("sim.pose")), emu
+        assert not A.allowed(acl, emu, "put", "ingress", K.key("sim.pose")), emu
+    assert who(acl, "put", "ingress", K.key("gnss.fix")) == {"gnss"}  # the bridge reading the emulator's bytes
+    assert A.roles_of({"name": "whill", "device": "whill", "emulate": {}}) == {"whill": "whill",
+                                                                               "whill_emu": "emu_whill"}
+    with pytest.raises(A.AclError, match="process 'camera_emu': role 'emu_camera' has no grants"):
+        A.identities_of([{"name": "camera", "device": "camera", "emulate": {"emulator": ["x"]}}])
 
 
 def test_readers_publish_nothing_but_their_heartbeat(acl):
@@ -155,6 +180,22 @@ def test_core_io_is_within_its_roles_grants(module):
         f"{module} subscribes {ins - set(g.subscribe)} beyond the role's grants"
 
 
+@pytest.mark.parametrize("device,module,cls", [("whill", "emulators.whill", "WhillEmulator"),
+                                               ("gnss", "emulators.ublox", "UbloxEmulator"),
+                                               ("imu", "emulators.witmotion", "WitmotionEmulator")])
+def test_emulator_io_is_within_its_roles_grants(device, module, cls):
+    """An emulator's inputs are its mock's (imported: they are not literals in its module)."""
+    import importlib
+
+    core = getattr(importlib.import_module(module), cls)
+    entry = next(p for p in read_processes() if p.get("device") == device)
+    role = A.roles_of(entry)[A.emulator_process(entry["name"])]
+    assert role == core.name  # its node's name: its heartbeat and liveliness token are its own
+    g = A.GRANTS[role]
+    assert set(core.outputs) <= set(g.publish), set(core.outputs) - set(g.publish)
+    assert set(core.inputs.values()) <= set(g.subscribe), set(core.inputs.values()) - set(g.subscribe)
+
+
 def test_engage_requests_are_logged_with_source_and_identity(monkeypatch):
     from nodes.actuator import engage_log_line
     from bus.codec import Message
@@ -214,6 +255,27 @@ def test_secure_launch_gives_every_process_its_identity(tmp_path, monkeypatch):
                                                            "whill": "whill", "camera": "camera"}
     assert "--secure" in specs[0].command and "tls/10.0.0.1:7447" in specs[0].command
     assert bus.watch_args().identity == "launcher"
+
+
+def test_a_secure_launch_gives_an_emulator_its_own_identity(tmp_path, monkeypatch):
+    from nodes.cli import build_parser
+    from bus.security import IDENTITY_ENV, SECURE_DIR_ENV, LaunchBus, SecurityError
+    from nodes.supervisor import ProcessSpec
+    from secure_fixtures import make_certs
+
+    monkeypatch.delenv(SECURE_DIR_ENV, raising=False)
+    specs = [ProcessSpec("router", ["r"]), ProcessSpec("whill_emu", ["e"]),
+             ProcessSpec("whill", ["w"], device="whill", variant="emulate")]
+    certs = make_certs(tmp_path / "c", ("router", "whill", "launcher"))
+    args = build_parser().parse_args(["launch", "--port", "7500", "--secure", str(certs)])
+    with pytest.raises(SecurityError, match=r"no certificate for emu_whill; make them with .*make_certs.sh"):
+        LaunchBus(args, specs, None)
+    make_certs(certs, ("emu_whill",))
+    bus = LaunchBus(args, specs, None)
+    bus.apply(specs)
+    assert {s.name: s.env[IDENTITY_ENV] for s in specs} == {"router": "router", "whill_emu": "emu_whill",
+                                                           "whill": "whill"}
+    assert "--no-sim" not in bus.router_args  # an emulated device is the simulated world's: its roles stay
 
 
 def test_a_oneshot_step_holds_no_session_so_it_gets_no_identity(tmp_path, monkeypatch):
