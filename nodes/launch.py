@@ -162,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
     refusal = bus.refuse_real_swap()  # on an unauthenticated bus, no swap may start a real bridge
     if refusal:
         sup.refused_variants["real"] = refusal
+        sup.refused_variants["emulate"] = refusal  # an emulated device is read by its real bridge
     sup.log(f"run folder {run_dir}; {bus.describe()}; processes: "
             + ", ".join(s.name + (f"({s.variant})" if s.device else "") for s in specs))
     watch = None

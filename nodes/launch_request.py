@@ -5,7 +5,7 @@ declares and nothing more:
 
 * ``list``: no other field;
 * ``start``: a ``device`` of the list and one of the variants the list declares for it (``mock``, ``real``,
-  ``replay``); ``replay`` also names a ``recording``, an existing readable MCAP file, which fills the ``{recording}``
+  ``emulate``, ``replay``); ``replay`` also names a ``recording``, an existing readable MCAP file, which fills the ``{recording}``
   placeholder of the list's replay template as one argument;
 * ``stop``: the ``name`` of a process of this launch.
 

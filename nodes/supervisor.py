@@ -17,6 +17,10 @@ placeholder), its restart policy, and whether the others wait for its ``READY`` 
   it comes up (``nodes/start_failures.py``), instead of restarting it forever;
 * answers control requests (``deepipc swap``): list, start a declared variant of a device, stop a process; a
   request is checked by ``nodes/launch_request.py`` and never carries a command;
+* keeps an emulated device's emulator (``[process.emulate]``) and its bridge together: an emulator lives and dies
+  with the bridge that reads it. A bridge of the ``emulate`` variant started on request gets a fresh emulator
+  first (``<bridge>_emu``) and starts once its emulator is READY; retiring a bridge retires its emulator, so a
+  swap back to the mock leaves one plant. In a launch that emulates a device, its ``real`` is its emulated device;
 * on SIGINT/SIGTERM (or at the end of ``--duration``) stops everything: SIGTERM to each group in reverse start
   order, SIGKILL after a grace period; then prints a one-screen summary (processes, restarts, exit codes, key
   rates measured on the bus against the key table, node states from their heartbeats).
@@ -38,7 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nodes.launch_request import RequestRefused, StartVariant, StopProcess, check_request
-from bus.acl import emulator_process
+from bus.acl import emulator_process, emulator_role
+from bus.security import IDENTITY_ENV
 from bus.standby import PROMOTE, STANDBY_ENV, STANDBY_LINE
 from nodes.start_failures import StartFailures
 
@@ -79,6 +84,9 @@ class ProcessSpec:
     # Why its real variant may not run in this launch (a device's real_needs unmet): refused at load time, and to a
     # swap (deepipc swap DEVICE --to real) later.
     real_refused: str | None = None
+    # The device's emulator (its [process.emulate] table), for its emulate variant: what a bridge of that variant
+    # reads, started as emulator_process(<the bridge's name>) before it.
+    emulator_command: list[str] = field(default_factory=list)
 
     def restarts_after(self, rc: int | None) -> bool:
         """Whether its restart policy restarts it after an exit with ``rc``."""
@@ -188,6 +196,7 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         device = e.get("device")
         variant = None
         variants = {}
+        emulator: list[str] = []
         real_refused = None
         if device is not None:
             seen_devices.add(device)
@@ -200,8 +209,10 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
             variant = devices.pop(device, e.get("default", "mock"))
             if variant not in ("mock", "real", EMULATE):
                 raise ProcessListError(f"{where}: device variant must be mock, real or emulate, got {variant!r}")
+            if e.get(EMULATE) is not None or variant == EMULATE:  # a swap may start it later too
+                emulator, variants[EMULATE] = _emulated(e.get(EMULATE), where, variables_all)
             if variant == EMULATE:
-                emulator, cmd = _emulated(e.get(EMULATE), where, variables_all)
+                cmd = variants[EMULATE]
                 out.append(ProcessSpec(emulator_process(name), emulator, None, None, "always", True, 60.0,
                                        {}, (), {}, int(e.get("nice", 0))))
             elif variant not in variants:
@@ -238,7 +249,7 @@ def load_process_list(path: str | Path, *, devices: dict[str, str] | None = None
         out.append(ProcessSpec(name, cmd, device, variant, restart, bool(e.get("ready", True)),
                                float(e.get("ready_timeout_s", 60.0)), env, tuple(keys), variants, nice,
                                standby=standby and variant in (None, "mock"), oneshot=oneshot,
-                               real_refused=real_refused))
+                               real_refused=real_refused, emulator_command=emulator))
     if devices:
         raise ProcessListError(f"--device names unknown devices: {', '.join(devices)} "
                                f"(known: {', '.join(sorted(seen_devices))})")
@@ -364,6 +375,7 @@ class Proc:
     standby: Standby | None = None
     standby_next: float | None = None  # when to start the next standby (None: not scheduled)
     standby_failures: int = 0  # standbys in a row that died before their STANDBY line
+    waits_for: str | None = None  # started once this process (its emulator) is READY; None: not waiting
 
     def last_error_line(self) -> str | None:
         return self.last_error or next((ln for ln in reversed(self.last_lines) if ln.strip()), None)
@@ -691,6 +703,8 @@ class Supervisor:
             elif p.popen is None and p.next_start is not None and now >= p.next_start and not p.gave_up:
                 p.restarts += 1
                 self._start(p)
+            elif p.popen is None and p.waits_for is not None and not p.gave_up:
+                self._start_when_up(p)
             if p.spec.standby:
                 self._poll_standby(p, now)
 
@@ -701,6 +715,8 @@ class Supervisor:
             return "stopping" if alive else "stopped"
         if alive:
             return "running" if self._came_up(p) else "starting"
+        if p.waits_for is not None and not p.gave_up:
+            return "starting"  # a bridge waiting for its emulator
         if p.next_start is not None:
             return "restarting"
         if p.spec.oneshot and p.last_rc == 0:
@@ -720,7 +736,10 @@ class Supervisor:
         out: dict[str, tuple[str, ...]] = {}
         for p in self.procs.values():
             if p.spec.device and p.declared:
-                out.setdefault(p.spec.device, tuple(v for v in VARIANTS if v in p.spec.variants))
+                declared = [v for v in VARIANTS + (EMULATE,) if v in p.spec.variants]
+                if p.spec.variant == EMULATE and "real" not in declared:
+                    declared.append("real")  # this launch's real device is its emulator
+                out.setdefault(p.spec.device, tuple(declared))
         return out
 
     def control(self, req: dict) -> dict:
@@ -744,7 +763,10 @@ class Supervisor:
 
     def _start_variant(self, a: StartVariant) -> str:
         base = next(p.spec for p in self.procs.values() if p.spec.device == a.device and p.declared)
-        if a.variant == "real" and base.real_refused:
+        variant = a.variant
+        if variant == "real" and base.variant == EMULATE:
+            variant = EMULATE  # the launch emulates this device: the real bridge reads an emulator again
+        if variant == "real" and base.real_refused:
             raise RequestRefused(f"{base.real_refused} when launching")
         # A slot holds its driver and at most one replacement being swapped in: repeated requests cannot pile up
         # processes.
@@ -753,28 +775,70 @@ class Supervisor:
         if len(live) >= 2:
             raise ProcessListError(f"device {a.device!r} already has {', '.join(live)}: a swap is under way; "
                                    f"stop one first")
-        if a.variant == "replay":
+        if variant == "replay":
             # The list's template; the checked recording path fills its {recording} argument, as one argument.
             cmd = [a.recording if c == RECORDING else c for c in base.variants["replay"]]
         else:
-            cmd = list(base.variants[a.variant])
+            cmd = list(base.variants[variant])
         n = 2
         while f"{a.device}-{a.variant}-{n}" in self.procs:
             n += 1
         name = f"{a.device}-{a.variant}-{n}"
         # A driver of the process list is a node: it takes --name (its liveliness and status show the new name).
-        if a.variant != "replay":
+        if variant != "replay":
             cmd += ["--name", name]
-        spec = ProcessSpec(name, cmd, a.device, a.variant, base.restart, False, base.ready_timeout_s,
-                           dict(base.env), base.keys, base.variants, base.nice)  # no standby: a swap's stand-in
+        spec = ProcessSpec(name, cmd, a.device, variant, base.restart, False, base.ready_timeout_s,
+                           dict(base.env), base.keys, base.variants, base.nice,  # no standby: a swap's stand-in
+                           emulator_command=base.emulator_command)
         p = Proc(spec, declared=False)
+        what = f"{a.device}: {variant}" + (f", recording {a.recording}" if a.recording else "")
+        if variant == EMULATE:
+            # Its own emulator first; the bridge opens the emulator's link once the emulator is READY (poll).
+            emu = self._start_emulator(spec)
+            p.waits_for = emu.spec.name
+            self.procs[name] = p
+            self.log(f"{name}: to start on request ({what}) once {emu.spec.name} is ready")
+            return name
         self.procs[name] = p
         self._start(p)
         if p.popen is None:
             raise ProcessListError(f"cannot start {cmd[0]!r} for {name}")
-        self.log(f"{name}: started on request ({a.device}: {a.variant}"
-                 + (f", recording {a.recording}" if a.recording else "") + ")")
+        self.log(f"{name}: started on request ({what})")
         return name
+
+    def _start_emulator(self, bridge: ProcessSpec) -> Proc:
+        """Starts the emulator the bridge ``bridge`` will read, as ``emulator_process(bridge.name)``, with the
+        emulator's identity (its role: ``bus.acl.emulator_role`` of the bridge's) in the secure mode."""
+        env = dict(bridge.env)
+        if env.get(IDENTITY_ENV):
+            env[IDENTITY_ENV] = emulator_role(env[IDENTITY_ENV])
+        spec = ProcessSpec(emulator_process(bridge.name), list(bridge.emulator_command), None, None, "always", True,
+                           bridge.ready_timeout_s, env, (), {}, bridge.nice)
+        emu = Proc(spec, declared=False)
+        self.procs[spec.name] = emu
+        self._start(emu)
+        if emu.popen is None:
+            del self.procs[spec.name]
+            raise ProcessListError(f"cannot start {spec.command[0]!r} for {spec.name}")
+        self.log(f"{spec.name}: started on request (the emulator {bridge.name} reads)")
+        return emu
+
+    def _start_when_up(self, p: Proc) -> None:
+        """Starts the bridge ``p`` once its emulator is READY; gives up on it when the emulator is given up on."""
+        emu = self.procs.get(p.waits_for)
+        if emu is None or emu.gave_up or emu.retiring_since is not None:
+            p.waits_for, p.gave_up, p.last_rc = None, True, None
+            p.last_error = f"its emulator {emulator_process(p.spec.name)} could not start"
+            self.log(f"{p.spec.name}: not started: its emulator did not come up")
+        elif emu.ready.is_set():
+            p.waits_for = None
+            self._start(p)
+            self.log(f"{p.spec.name}: started on request (its emulator is ready)")
+        elif time.monotonic() - emu.started_mono > emu.spec.ready_timeout_s:
+            p.waits_for = None
+            self.log(f"{emu.spec.name}: running but not ready within {emu.spec.ready_timeout_s:g} s; starting "
+                     f"{p.spec.name} anyway")
+            self._start(p)
 
     def _retire(self, name: str) -> None:
         p = self.procs.get(name)
@@ -784,11 +848,17 @@ class Supervisor:
             raise ProcessListError("the router cannot be stopped through itself")
         p.gave_up = True
         p.next_start = None
+        p.waits_for = None
         p.retiring_since = time.monotonic()
         if p.popen is not None and p.popen.poll() is None:
             _signal_group(p.popen, signal.SIGTERM)
         self._drop_standbys([p])
         self.log(f"{name}: stopping for good (requested)")
+        emu = self.procs.get(emulator_process(name)) if p.spec.variant == EMULATE else None
+        if emu is not None and emu.retiring_since is None:
+            # An emulator lives and dies with its bridge: left running, the WHILL's would be a second plant.
+            self.log(f"{emu.spec.name}: stopping with {name}, the bridge that reads it")
+            self._retire(emu.spec.name)
 
     def _drop_standbys(self, procs: list[Proc]) -> None:
         """Ends the standbys of ``procs`` (SIGTERM: each exits 0 without having run; SIGKILL after the grace

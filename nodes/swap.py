@@ -2,9 +2,12 @@
 
 1. ask the launcher (its ``launch.control`` queryable) which process now fills the device's slot and note the
    generations publishing the device's keys;
-2. ask it to start the replacement: a variant the process list declares for the device (``real``, ``mock``, or
-   ``replay`` with a recording: the list's replay template standing in for the device). The request names the
-   variant, never a command: the launcher runs only what its process list declares;
+2. ask it to start the replacement: a variant the process list declares for the device (``real``, ``mock``,
+   ``emulate``: the device's emulator on a pty read by the real bridge, or ``replay`` with a recording: the list's
+   replay template standing in for the device). The request names the variant, never a command: the launcher runs
+   only what its process list declares. In a launch that emulates the device (``--emulate``), ``real`` is its
+   emulated device; an emulator lives and dies with its bridge (``nodes/supervisor.py``), so swapping an emulated
+   device to its mock stops the emulator too (the WHILL's is a plant: no second one stays);
 3. wait until the replacement publishes a *valid* message on every key of the device (a new generation);
 4. only then ask the launcher to stop the old driver for good;
 5. report the overlap, the gap consumers saw on the device's main key and the messages lost to it.
@@ -165,7 +168,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     add_bus_args(p)
     p.add_argument("device", help="the device slot: camera, gnss, imu, whill")
-    p.add_argument("--to", required=True, choices=("real", "mock", "replay"))
+    p.add_argument("--to", required=True, choices=("real", "mock", "emulate", "replay"),
+                   help="the variant to swap in (emulate: the device's emulator read by its real bridge)")
     p.add_argument("--file", help="--to replay: the recording to stand in with")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the new driver (default 30)")
     p.add_argument("--vehicle", default=None)
