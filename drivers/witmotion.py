@@ -14,7 +14,8 @@ The heading filter is pluggable (``--heading``): any object with ``update(imu_fi
 dict | None`` returning Heading fields (``bearing_rad``, ``yaw_rate_radps``, ``std_rad``, ``mag_ok``) and
 ``reset()``. ``kalman`` is the project's filterpy filter, ``sensing.heading_filter.HeadingFilter`` (the one
 the mock IMU runs), fed as the mock feeds it (``KalmanHeading``: gyro prediction every sample, magnetometer update
-every second sample; ``--declination-deg``, ``--field-uT`` learnt by default, ``--field-tolerance``);
+every second sample; ``--declination-deg`` or the ``declination_deg`` of a ``--site-file``, ``--field-uT`` learnt by
+default, ``--field-tolerance``);
 ``device`` uses the HWT905's own fused yaw (``DeviceYawHeading``); ``auto`` (default) takes ``kalman`` when it is
 importable, else ``device``. Samples that arrive in one burst get times spread back to the previous sample, so
 the filter's dt stays right.
@@ -27,6 +28,7 @@ re-opened after 3 s without a valid frame and, with ``--baud auto``, the rates a
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 
@@ -227,6 +229,22 @@ class WitmotionCore(BridgeCore):
         return Reaction(outs)  # the HWT905 is only read: nothing to write
 
 
+def site_declination_deg(path: str) -> float:
+    """The ``declination_deg`` of a site file (a JSON object: a site survey's, or the simulated world's from
+    ``deepipc world --export-site``); ValueError naming the file and what is wrong with it."""
+    try:
+        doc = json.loads(open(path, encoding="utf-8").read())
+    except OSError as e:
+        raise ValueError(f"--site-file {path}: cannot read it: {e.strerror or e}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--site-file {path}: not JSON: {e}") from None
+    d = doc.get("declination_deg") if isinstance(doc, dict) else None
+    if isinstance(d, bool) or not isinstance(d, (int, float)) or not -180.0 <= d <= 180.0:
+        raise ValueError(f"--site-file {path}: expected a JSON object with declination_deg, degrees east "
+                         f"(-180 to 180), got {d!r}")
+    return float(d)
+
+
 def add_args(p: argparse.ArgumentParser) -> None:
     add_port_args(p, default_port="/dev/ttyUSB1", default_baud=9600,
                   baud_help="9600 (factory default), 115200, or auto (probe both at every open)", allow_auto=True)
@@ -238,6 +256,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="heading filter: the project's Kalman filter, the device's own yaw, or auto")
     g.add_argument("--declination-deg", type=float, default=0.0,
                    help="kalman: magnetic declination of the site, east positive (default 0)")
+    g.add_argument("--site-file", default=None, metavar="FILE",
+                   help="kalman: take the declination from FILE's declination_deg (JSON; the simulated world's: "
+                        "deepipc world --export-site) instead of --declination-deg")
     g.add_argument("--field-uT", default="auto",
                    help="kalman: field strength the magnetometer is gated with, uT, or auto (learn it; default)")
     g.add_argument("--field-tolerance", type=float, default=0.15,
@@ -251,13 +272,15 @@ def build(args: argparse.Namespace) -> WitmotionCore:
     bauds = parse_baud(args.baud, allowed=P.BAUDS, auto=(115200, 9600))
     axes = P.AxisMap(args.axes).spec  # validate before opening anything
     field = None if str(args.field_uT).lower() == "auto" else float(args.field_uT)
+    declination = site_declination_deg(args.site_file) if args.site_file else args.declination_deg
     heading = load_heading_filter(args.heading, bearing_offset_rad=math.radians(args.bearing_offset_deg),
-                                  declination_rad=math.radians(args.declination_deg), field_uT=field,
+                                  declination_rad=math.radians(declination), field_uT=field,
                                   field_tolerance=args.field_tolerance)
     link = SerialLink(args.port, bauds if len(bauds) > 1 else bauds[0], probe=P.probe if len(bauds) > 1 else None,
                       reopen_after_s=args.reopen_after_s or None, name="imu").start()
-    log.info("HWT905 on %s at %s baud, axes %s, heading %s", args.port, link.status().baud, axes,
-             getattr(heading, "name", type(heading).__name__))
+    log.info("HWT905 on %s at %s baud, axes %s, heading %s, declination %.2f deg%s", args.port, link.status().baud,
+             axes, getattr(heading, "name", type(heading).__name__), declination,
+             f" (from {args.site_file})" if args.site_file else "")
     return WitmotionCore(link, axes=axes, mag_scale_uT=args.mag_scale_uT, heading=heading,
                          heading_hz=args.heading_hz, silent_s=args.silent_s)
 

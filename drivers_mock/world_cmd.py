@@ -1,7 +1,7 @@
 """``deepipc world``: pictures of a simulated world for a person to look at, and its routes as a file.
 
     deepipc world --out DIR [--world-seed N | --world FILE] [--route NAME] [--at-m M] [--run-seed N]
-    deepipc world --export-routes FILE.geojson [--world-seed N | --world FILE]
+    deepipc world --export-routes FILE.geojson [--export-site FILE.json] [--world-seed N | --world FILE]
 
 writes into DIR:
 
@@ -15,8 +15,13 @@ writes into DIR:
 [lon, lat]), each feature with its ``name``, ``length_m`` (the lane the vehicle drives) and ``split`` (``test`` or
 ``trainval``), the collection with where the routes come from (``world_seed`` or ``world_file``, and the world's
 ``content_hash``). It is the route file the localization node reads (``--route-file``), written atomically: the
-launcher runs this before the pipeline, so the node follows the same town as the mock devices. With
-``--export-routes`` alone no pictures are made.
+launcher runs this before the pipeline, so the node follows the same town as the mock devices.
+
+``--export-site FILE`` writes the world's site facts as JSON (``declination_deg``, ``inclination_deg``,
+``field_uT``, the ``origin``, and which world they are of), atomically: what a real bridge is told about the site
+(``drivers.witmotion --site-file``: its heading filter's declination), so an emulated IMU's bridge uses the
+world's declination, not a number copied by hand. With ``--export-routes`` or ``--export-site`` alone no
+pictures are made.
 """
 
 from __future__ import annotations
@@ -42,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="folder for map.png, frame.png and world.json")
     p.add_argument("--export-routes", default=None, metavar="FILE",
                    help="write every route of the world to FILE as GeoJSON (what localization's --route-file reads)")
+    p.add_argument("--export-site", default=None, metavar="FILE",
+                   help="write the world's site facts (magnetic declination, inclination, field, origin) to FILE as "
+                        "JSON (what drivers.witmotion --site-file reads)")
     p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED,
                    help=f"procedural town (default {DEFAULT_WORLD_SEED})")
     p.add_argument("--world", metavar="FILE", default=None, help="a world file instead of --world-seed")
@@ -74,14 +82,32 @@ def export_routes(world: World, path: str | Path, world_file: str | None = None)
     return path
 
 
+def site_facts(world: World, world_file: str | None = None) -> dict:
+    """What a site survey would say of ``world``: its geomagnetic field and origin, and which world it is."""
+    where = {"world_file": str(world_file)} if world_file else {"world_seed": world.seed}
+    o = world.origin
+    return {"declination_deg": world.declination_deg, "inclination_deg": world.inclination_deg,
+            "field_uT": world.field_uT, "origin": {"lat_deg": o.lat_deg, "lon_deg": o.lon_deg, "alt_m": o.alt_m},
+            "source": "deepipc world --export-site", **where, "content_hash": world.content_hash}
+
+
+def export_site(world: World, path: str | Path, world_file: str | None = None) -> Path:
+    path = Path(path)
+    write_json_atomic(path, site_facts(world, world_file))
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
-    if not (args.out or args.export_routes):
-        print("deepipc world: give --out DIR (pictures) and/or --export-routes FILE (the routes)", file=sys.stderr)
+    if not (args.out or args.export_routes or args.export_site):
+        print("deepipc world: give --out DIR (pictures) and/or --export-routes FILE (the routes) and/or "
+              "--export-site FILE (the site's facts)", file=sys.stderr)
         return 2
     try:
         world = world_from_args(args)
         if args.export_routes:
             print(export_routes(world, args.export_routes, args.world or None))
+        if args.export_site:
+            print(export_site(world, args.export_site, args.world or None))
         if not args.out:
             return 0
         place = place_from(world, args.route, args.run_seed, cache_dir=args.world_cache)

@@ -415,6 +415,44 @@ def test_emulated_devices_count_as_real_for_the_secure_mode():
     assert LaunchBus(args, specs).real == ["gnss"]
 
 
+def test_the_emulated_imus_bridge_takes_the_worlds_declination(tmp_path, capsys):
+    import dataclasses
+    import json
+
+    from pathlib import Path
+
+    from drivers_mock.world import world_for_seed
+    from drivers_mock.world_cmd import export_site, main as world_main
+    from nodes.supervisor import load_process_list
+
+    # the launch: the "routes" step exports the site facts that the emulated IMU's bridge reads
+    toml = Path(__file__).resolve().parent.parent / "deploy" / "processes.toml"
+    specs = {s.name: s for s in load_process_list(toml, devices={"imu": "emulate"}, python="py", run_dir=tmp_path)}
+    site = str(tmp_path / "site.json")
+    routes = specs["routes"].command
+    assert routes[routes.index("--export-site") + 1] == site
+    bridge = specs["imu"].command
+    assert bridge[bridge.index("--site-file") + 1] == site and "--declination-deg" not in bridge
+    assert world_main(["--export-site", site]) == 0 and capsys.readouterr().out.strip() == site
+    town = world_for_seed()
+    doc = json.loads(Path(site).read_text())
+    assert doc["declination_deg"] == town.declination_deg and doc["world_seed"] == town.seed
+    # a world of another declination: the bridge's heading filter follows it, not the town's -7.6
+    other = export_site(dataclasses.replace(town, declination_deg=12.5), tmp_path / "other.json", "other.json")
+    port = PtyPort(tmp_path / "imu", baud=115200)
+    try:
+        core = _bridge(bridge_witmotion, ["--port", str(tmp_path / "imu"), "--baud", "115200", "--heading", "kalman",
+                                          "--site-file", str(other)])
+        assert core.heading.declination == pytest.approx(math.radians(12.5))
+        core.close()
+    finally:
+        port.close()
+    (tmp_path / "bad.json").write_text('{"declination_deg": "east"}')
+    for path, reason in ((tmp_path / "none.json", "cannot read it"), (tmp_path / "bad.json", "declination_deg")):
+        with pytest.raises(ValueError, match=f"--site-file {path}: .*{reason}"):
+            bridge_witmotion.site_declination_deg(str(path))
+
+
 def test_faults_for_a_launched_run_come_from_the_environment():
     from emulators.device import faults_from_env
 
