@@ -45,11 +45,10 @@ class BridgeCore(Core):
         self._checked: tuple[LinkStatus, int] | None = None
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
-        self.link.note_frames(self.last_frame_ns)
+        self.link.note_frames(self.last_frame_ns)  # what the steps so far found: the link re-opens on no frames
         r = self.react(inp, now_ns, self.link.status(), self.link.poll())
         for data in r.writes:
             self.link.write(data)  # a refused write (port down) is counted by the link: tx_dropped
-        self.link.note_frames(self.last_frame_ns)
         return r.outs
 
     def react(self, inp: Inputs, now_ns: int, st: LinkStatus, chunks: list[Chunk]) -> Reaction:

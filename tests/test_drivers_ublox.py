@@ -154,6 +154,23 @@ def test_core_on_a_scripted_link():
     assert runner.step(1500 * MS) == [] and core.degraded()
 
 
+def test_bytes_without_a_valid_frame_are_silence_for_the_core():
+    """A receiver at another baud rate: bytes keep coming, none of them a frame."""
+    link = ScriptedLink()
+    core = UbloxCore(link)
+    runner = CoreRunner(core, start_ns=0)
+    noise = bytes((k * 37 + 11) % 256 for k in range(64)).replace(b"\xb5", b"\x00").replace(b"$", b"\x00")
+    for k in range(1, 16):  # 1.5 s of noise at 10 Hz
+        link.feed(noise, k * 100 * MS)
+        assert runner.step(k * 100 * MS) == []
+    assert core.degraded() and core.note.startswith("bytes but no valid frame for 1.") and "baud or wiring?" in \
+        core.note, core.note
+    assert link.status().frames_tracked and link.status().last_frame_mono_ns is None  # the link re-opens on it
+    link.feed(pvt() + gga(), 1600 * MS)
+    [e] = runner.step(1600 * MS)
+    assert decoded(e).valid and not core.degraded() and "NAV-PVT" in core.note  # the step that brings frames back
+
+
 def test_rtcm_file_is_forwarded_as_valid_frames_only(tmp_path):
     frames = [U.rtcm_frame(bytes([0x3E, i]) + bytes(40)) for i in range(10)]
     p = tmp_path / "corr.rtcm3"

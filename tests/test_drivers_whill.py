@@ -325,6 +325,23 @@ def test_core_publishes_state_per_frame_and_goes_degraded_when_silent():
     assert m["error_code"] == 17 and "error 17" in r.core.note and r.core.degraded()
 
 
+def test_bytes_without_a_valid_frame_are_silence_for_the_core():
+    """A WHILL heard at the wrong baud rate or through a bad cable: bytes, never a checksum-valid frame."""
+    from bus.lockstep import decoded
+
+    r = _Rig(model="cr2")
+    outs = []
+    for k in range(30):  # 1.5 s of noise that never holds a frame start
+        r.link.feed(bytes((k + i) % 0xAF for i in range(40)), r.t)
+        outs += [decoded(e) for e in r.step()]
+    assert r.core.degraded() and "bytes but no valid frame" in r.core.note and "baud or wiring?" in r.core.note
+    assert outs and not any(m.valid for m in outs)
+    assert len([p for _, p in r.sent() if p[0] == W.CMD_START]) >= 1  # the start command is repeated meanwhile
+    r.link.feed(W.encode_dataset1(counter=0) + W.encode_dataset1(counter=5), r.t)
+    r.step()
+    assert not r.core.degraded(), r.core.note
+
+
 def test_core_reinitialises_after_the_port_reopens():
     r = _Rig(power_on="at-start")
     for _ in range(6):
