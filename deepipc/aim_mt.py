@@ -108,13 +108,15 @@ class AIMMTConfig:
 
 # The authors' model: ResNet-34, 256x512, 4 waypoints. 27,967,063 parameters.
 PAPER = AIMMTConfig(name="paper")
+# lite and tiny predict 3 waypoints (+1..+3 s), the horizons the data set records (deepipc.dataset.HORIZONS_S), so
+# they train on the same data as DeepIPC; the GRU and its head do not depend on the count.
 # CPU-trainable: ResNet-18 (torchvision's resnet18 ImageNet weights load into it) at DeepIPC lite's 128x256, both
 # decoders at half the skips' widths. See LITE_CHOICE_NOTE.
 LITE = AIMMTConfig(name="lite", input_height=128, input_width=256, encoder=RESNET18,
-                   decoder_channels=(128, 64, 32, 32))
+                   decoder_channels=(128, 64, 32, 32), num_waypoints=3)
 # Unit tests: 64x128, a ResNet-18 layout at a quarter of the width.
 TINY = AIMMTConfig(name="tiny", input_height=64, input_width=128,
-                   encoder=ResNetSpec("basic", (1, 1, 1, 1), base_width=16))
+                   encoder=ResNetSpec("basic", (1, 1, 1, 1), base_width=16), num_waypoints=3)
 PRESETS: dict[str, AIMMTConfig] = {c.name: c for c in (PAPER, LITE, TINY)}
 
 LITE_CHOICE_NOTE = """

@@ -2,12 +2,16 @@
 
 Format (a dict, loadable with ``torch.load(weights_only=True)``, so opening a checkpoint never runs pickled code):
 
-    {"format": "deepipc-checkpoint", "format_version": 1,
-     "config": DeepIPCConfig.to_dict(), "state_dict": {...}, "metadata": TrainingMetadata.to_dict()}
+    {"format": "deepipc-checkpoint", "format_version": 1, "model": "deepipc" | "aim-mt" | "huang",
+     "config": <the model's config>.to_dict(), "state_dict": {...}, "metadata": TrainingMetadata.to_dict()}
+
+``model`` names the registry entry (:mod:`deepipc.models`) that builds the network, so a checkpoint alone says what
+it is. Checkpoints written before there was a registry have no ``model`` entry; they hold DeepIPC and load as
+``deepipc`` (hence the format version stayed 1: every old file is still a valid one).
 
 Loading checks, in order, and raises :class:`CheckpointError` (a ValueError) naming the problem: file missing,
-unreadable or truncated; not a DeepIPC checkpoint; unsupported format version; config not valid; config different
-from the one the caller expects (listing the differing fields); state-dict keys missing or unexpected; tensor shapes
+unreadable or truncated; not a DeepIPC checkpoint; unsupported format version; unknown model name; model other than
+the one the caller expects; config not valid; config different from the one the caller expects (listing the differing fields); state-dict keys missing or unexpected; tensor shapes
 that do not fit the config. Saving is atomic (write to a temporary file, then rename), so a crash mid-save never
 leaves a truncated checkpoint under the final name.
 """
@@ -25,7 +29,7 @@ import torch
 
 from .config import DeepIPCConfig
 from .control import PolicyWeights
-from .model import DeepIPC
+from .models import DEFAULT_MODEL, UnknownModelError, config_differences, get_spec, spec_of
 
 FORMAT_NAME = "deepipc-checkpoint"
 FORMAT_VERSION = 1
@@ -86,20 +90,22 @@ class TrainingMetadata:
 
 @dataclass
 class Checkpoint:
-    model: DeepIPC
-    config: DeepIPCConfig
+    model: torch.nn.Module  # the network of the registry entry ``model_name`` (DeepIPC, AIMMT, Huang)
+    config: Any  # that model's config (DeepIPCConfig, AIMMTConfig, HuangConfig)
     metadata: TrainingMetadata
     path: Path | None = None
+    model_name: str = DEFAULT_MODEL
 
 
-def save_checkpoint(path: str | os.PathLike, model: DeepIPC, metadata: TrainingMetadata | None = None) -> Path:
-    """Write ``model``'s weights, config and ``metadata`` to ``path`` atomically; returns the path."""
+def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, metadata: TrainingMetadata | None = None) -> Path:
+    """Write ``model``'s name, weights, config and ``metadata`` to ``path`` atomically; returns the path."""
     path = Path(path)
     metadata = metadata or TrainingMetadata()
     metadata.validate()
     payload = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
+        "model": spec_of(model).name,
         "config": model.config.to_dict(),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "metadata": metadata.to_dict(),
@@ -139,19 +145,37 @@ def read_checkpoint_file(path: str | os.PathLike) -> dict[str, Any]:
     return payload
 
 
-def load_checkpoint(path: str | os.PathLike, expected_config: DeepIPCConfig | None = None) -> Checkpoint:
-    """Build the model from the checkpoint's config and load its weights (CPU, eval mode).
+def checkpoint_model_name(payload: Mapping[str, Any], path: Path) -> str:
+    """The registry name a checkpoint payload holds (``deepipc`` when it names none: the files before the registry)."""
+    name = payload.get("model", DEFAULT_MODEL)
+    try:
+        get_spec(name)
+    except UnknownModelError as exc:
+        raise CheckpointError(f"{path} holds model {name!r}, which this code does not know: {exc}") from None
+    return name
+
+
+def load_checkpoint(path: str | os.PathLike, expected_config: Any | None = None,
+                    expected_model: str | None = None) -> Checkpoint:
+    """Build the model the checkpoint names from its config and load its weights (CPU, eval mode).
 
     ``expected_config``: if given, the checkpoint's config must equal it (e.g. a node configured for ``paper``
-    refuses a ``lite`` checkpoint)."""
+    refuses a ``lite`` checkpoint). ``expected_model``: if given, the checkpoint must hold that model."""
     path = Path(path)
     payload = read_checkpoint_file(path)
+    model_name = checkpoint_model_name(payload, path)
+    if expected_model is not None and model_name != expected_model:
+        raise CheckpointError(f"{path} holds model {model_name!r}, expected {expected_model!r}")
+    spec = get_spec(model_name)
     try:
-        config = DeepIPCConfig.from_dict(payload["config"])
+        config = spec.config_from_dict(payload["config"])
     except (ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path} holds an invalid config: {exc}") from exc
+        raise CheckpointError(f"{path} holds an invalid {model_name} config: {exc}") from exc
+    if expected_config is not None and not isinstance(expected_config, spec.config_class):
+        raise CheckpointError(f"{path} holds model {model_name!r}, expected a {type(expected_config).__name__} "
+                              f"model")
     if expected_config is not None and config != expected_config:
-        diffs = "; ".join(expected_config.differences(config))
+        diffs = "; ".join(config_differences(expected_config, config))
         raise CheckpointError(f"{path} was saved for config {config.name!r}, expected {expected_config.name!r}: "
                               f"expected != checkpoint for {diffs}")
     try:
@@ -162,7 +186,7 @@ def load_checkpoint(path: str | os.PathLike, expected_config: DeepIPCConfig | No
     state = payload["state_dict"]
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: state_dict is a {type(state).__name__}, not a dict")
-    model = DeepIPC(config)
+    model = spec.build(config)
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -182,4 +206,4 @@ def load_checkpoint(path: str | os.PathLike, expected_config: DeepIPCConfig | No
         raise CheckpointError(f"{path} has NaN/inf weights in {non_finite[:5]}")
     model.load_state_dict(state, strict=True)
     model.eval()
-    return Checkpoint(model=model, config=config, metadata=metadata, path=path)
+    return Checkpoint(model=model, config=config, metadata=metadata, path=path, model_name=model_name)

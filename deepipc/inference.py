@@ -23,7 +23,13 @@ this code (:mod:`deepipc.prepared` records its export): it starts the runtime on
 of ~4-6 s, which is most of what a restarted inference node stands still for. ``predictor.model`` (the PyTorch
 network) is then loaded from the checkpoint on first use only.
 
-``Predictor.untrained(config)`` builds a randomly initialised predictor for pipeline smoke runs; every
+Models: a checkpoint names its model (:mod:`deepipc.models`: ``deepipc``, ``aim-mt``, ``huang``) and
+``Predictor.load`` builds that one, with its controller (DeepIPC: Algorithm 1; AIM-MT: the PIDs; Huang: the branch
+of Algorithm 2). DeepIPC runs on every backend; the baselines run eager only (``fast`` gives them eager, a named
+fast backend raises :class:`~deepipc.models.BackendUnavailableError`). A model without waypoints (Huang) gives an
+empty (0, 2) ``waypoints``; one without a BEV (both baselines) has ``has_bev`` False.
+
+``Predictor.untrained(config, model=...)`` builds a randomly initialised predictor for pipeline smoke runs; every
 :class:`Prediction` it returns has ``untrained=True`` and a ``warning`` string, so nothing downstream can mistake
 it for a real model.
 """
@@ -87,9 +93,15 @@ class Prediction:
     config_name: str
     untrained: bool
     warning: str | None = None
+    model_name: str = "deepipc"
     # For the lazily computed BEV map.
     _point_cloud: np.ndarray | None = field(default=None, repr=False)
     _bev_grid: DeepIPCConfig | None = field(default=None, repr=False)
+
+    @property
+    def has_bev(self) -> bool:
+        """Whether this prediction's model has a BEV map (DeepIPC) to show."""
+        return self._bev_grid is not None
 
     @cached_property
     def bev_occupancy(self) -> np.ndarray:
@@ -97,7 +109,8 @@ class Prediction:
         the network's projection (NumPy, bit-identical to :class:`~deepipc.bev.BEVProjection`), on first access
         only."""
         if self._point_cloud is None or self._bev_grid is None:
-            raise ValueError("this prediction carries no point cloud to build the BEV map from")
+            raise ValueError(f"this prediction ({self.model_name}) carries no BEV grid and point cloud to build the BEV "
+                             f"map from")
         c = self._bev_grid
         cells = bev_cell_index(self._point_cloud[0], c.bev_height, c.bev_width, c.bev_lateral_range_m,
                                c.bev_forward_range_m)
@@ -144,29 +157,44 @@ class Predictor:
         import torch
 
         from .backends import create_backend
+        from .models import EagerModelBackend, resolve_model_backend, spec_of
 
+        spec = spec_of(model)
+        if spec.name != "deepipc":
+            backend = resolve_model_backend(spec, backend)
         if num_threads and backend == "eager":
             torch.set_num_threads(int(num_threads))
         self._model = model.eval()
         self._setup(model.config, control_config, policy_weights, untrained, source,
-                    metadata.to_dict() if metadata is not None else {}, policy_weights_origin)
+                    metadata.to_dict() if metadata is not None else {}, policy_weights_origin, spec.name)
         self._metadata = metadata
-        self.backend: InferenceBackend = create_backend(backend, self._model, cache_dir=cache_dir,
-                                                        num_threads=num_threads, precision=precision,
-                                                        warmup_runs=warmup_runs)
+        if spec.name == "deepipc":
+            self.backend: InferenceBackend = create_backend(backend, self._model, cache_dir=cache_dir,
+                                                            num_threads=num_threads, precision=precision,
+                                                            warmup_runs=warmup_runs)
+        else:
+            self.backend = EagerModelBackend(self._model)
+            self.backend.warmup(warmup_runs)
         if untrained:
             log.warning("%s (config %r, backend %s)", UNTRAINED_WARNING, self.config.name, self.backend.name)
 
     def _setup(self, config: DeepIPCConfig, control_config: ControlConfig | None,
                policy_weights: PolicyWeights | None, untrained: bool, source: str | None,
-               metadata: dict[str, Any], policy_weights_origin: str | None) -> None:
+               metadata: dict[str, Any], policy_weights_origin: str | None, model_name: str = "deepipc") -> None:
         self.config: DeepIPCConfig = config
+        self.model_name = model_name
         self.untrained_weights = untrained
         self.source = source
         self._metadata_dict = metadata
-        self.policy_weights_origin = policy_weights_origin or ("caller" if policy_weights else "default 0.5")
         self.preprocessor = FramePreprocessor(self.config)
-        self.controller = DeepIPCController(control_config, policy_weights)
+        if model_name == "deepipc":
+            self.policy_weights_origin = policy_weights_origin or ("caller" if policy_weights else "default 0.5")
+            self.controller = DeepIPCController(control_config, policy_weights)
+        else:  # the baselines have no MLP policy to weigh (deepipc.models)
+            from .models import get_spec
+
+            self.policy_weights_origin = f"none ({model_name} has no PID+MLP policy)"
+            self.controller = get_spec(model_name).controller(control_config, None)
 
     @property
     def model(self) -> DeepIPC:
@@ -174,7 +202,8 @@ class Predictor:
         if self._model is None:
             from .checkpoint import load_checkpoint
 
-            self._model = load_checkpoint(self.source, expected_config=self.config).model.eval()
+            self._model = load_checkpoint(self.source, expected_config=self.config,
+                                          expected_model=self.model_name).model.eval()
         return self._model
 
     @property
@@ -204,6 +233,11 @@ class Predictor:
         from .checkpoint import load_checkpoint
 
         ckpt = load_checkpoint(path, expected_config=expected_config)
+        if ckpt.model_name != "deepipc":
+            log.info("loaded %s (model %s, config %r, epoch %s)", path, ckpt.model_name, ckpt.config.name,
+                     ckpt.metadata.epoch)
+            return cls(ckpt.model, backend, control_config=control_config, source=str(path), metadata=ckpt.metadata,
+                       **kwargs)
         weights, origin = (policy_weights, "caller") if policy_weights is not None else \
             ckpt.metadata.resolved_policy_weights()
         log.info("loaded %s (config %r, epoch %s); policy betas from %s: %s", path, ckpt.config.name,
@@ -242,21 +276,24 @@ class Predictor:
         return self
 
     @classmethod
-    def untrained(cls, config: str | DeepIPCConfig = "tiny", backend: str = "eager", *, seed: int = 0,
-                  **kwargs) -> "Predictor":
-        """A randomly initialised predictor (seeded) for smoke runs; its predictions are flagged untrained."""
+    def untrained(cls, config: str | Any = "tiny", backend: str = "eager", *, seed: int = 0,
+                  model: str = "deepipc", **kwargs) -> "Predictor":
+        """A randomly initialised predictor (seeded) of registry model ``model`` for smoke runs; its predictions are
+        flagged untrained."""
         import torch
 
-        from .model import DeepIPC
+        from .models import get_spec
 
-        config = get_config(config) if isinstance(config, str) else config
+        spec = get_spec(model)
+        config = get_config(config) if isinstance(config, str) and model == "deepipc" else spec.get_config(config)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            model = DeepIPC(config)
+            model = spec.build(config)
         return cls(model, backend, untrained=True, source=f"untrained(seed={seed})", **kwargs)
 
     @property
-    def policy_weights(self) -> PolicyWeights:
+    def policy_weights(self) -> PolicyWeights | None:
+        """Algorithm 1's betas (None for a model without a PID+MLP policy)."""
         return self.controller.weights
 
     def reset(self) -> None:
@@ -268,14 +305,16 @@ class Predictor:
         deviation. Use it at startup (e.g. on a few recorded frames) to check a fast backend on *your* weights:
         bf16 error depends on the weights, so no fixed tolerance holds for every model."""
         from .backends import EagerBackend
+        from .models import EagerModelBackend
 
-        reference = self.backend if isinstance(self.backend, EagerBackend) else EagerBackend(self.model)
+        reference = self.backend if isinstance(self.backend, (EagerBackend, EagerModelBackend)) else \
+            EagerBackend(self.model)
         wp = st = th = seg = 0.0
         frames = 0
         for obs in observations:
             inputs = self.preprocessor(obs)
             mine, ref = self.backend.run(inputs), reference.run(inputs)
-            wp = max(wp, float(np.abs(mine.waypoints - ref.waypoints).max()))
+            wp = max(wp, float(np.abs(mine.waypoints - ref.waypoints).max(initial=0.0)))
             st = max(st, abs(mine.mlp_steering - ref.mlp_steering))
             th = max(th, abs(mine.mlp_throttle - ref.mlp_throttle))
             seg = max(seg, float(np.mean(mine.seg_class != ref.seg_class)))
@@ -310,6 +349,7 @@ class Predictor:
             config_name=self.config.name,
             untrained=self.untrained_weights,
             warning=UNTRAINED_WARNING if self.untrained_weights else None,
+            model_name=self.model_name,
             _point_cloud=inputs.point_cloud,
-            _bev_grid=self.config,
+            _bev_grid=self.config if self.model_name == "deepipc" else None,
         )
