@@ -4,7 +4,8 @@ Offline (per test run, in time order, batch 1, as the vehicle would see it): the
 waypoints (MAE, metres) and the **final policy** steering and throttle (Algorithm 1: the PID agents on the
 predicted waypoints mixed with the MLP; the PID histories persist along the run and are reset at its start);
 latency = network forward + control per sample. Total metric (paper eq. 9) = (1 - IoU) + MAE_st + MAE_th; the
-authors' code's variant adds MAE_wp (``tm_with_wp``). Runs are then summarised per condition as mean +- std
+authors' code's variant adds MAE_wp (``tm_with_wp``). Any registered model (:mod:`deepipc.models`) is evaluated the
+same way with its own controller; a model without waypoints (Huang) has no MAE_wp (NaN, "-" in the tables). Runs are then summarised per condition as mean +- std
 (population std over the runs, ``ddof=0``; with one run the std is 0).
 
 Online: per run, interventions, their total time, collisions and route completion come from the closed-loop drive
@@ -23,9 +24,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .control import ControlConfig, DeepIPCController, PolicyWeights
+from .control import ControlConfig, PolicyWeights
 from .metrics import OfflineMetrics
-from .model import DeepIPC
+from .models import spec_of
+
+SAMPLE_INPUTS = ("rgb", "point_cloud", "route_points", "wheel_speeds")
 
 OFFLINE_COLUMNS = (("tm", "total metric"), ("iou", "IoU"), ("mae_wp", "MAE wp (m)"), ("mae_st", "MAE steering"),
                    ("mae_th", "MAE throttle"), ("latency_ms", "latency (ms)"), ("tm_with_wp", "TM + MAE wp"))
@@ -35,21 +38,25 @@ ONLINE_COLUMNS = (("interventions", "interventions"), ("intervention_s", "interv
 
 
 @torch.no_grad()
-def evaluate_offline_run(model: DeepIPC, dataset, *, policy_weights: PolicyWeights | None = None,
+def evaluate_offline_run(model: torch.nn.Module, dataset, *, policy_weights: PolicyWeights | None = None,
                          control_config: ControlConfig | None = None, limit: int | None = None) -> dict:
-    """Table 3's numbers for one run (``dataset``: a ``DrivingDataset`` over that run's samples, in time order)."""
+    """Table 3's numbers for one run (``dataset``: a ``DrivingDataset`` over that run's samples, in time order).
+    ``model``: any registered network; ``policy_weights`` apply to DeepIPC's policy only."""
     model.eval()
-    ctrl = DeepIPCController(control_config, policy_weights)
+    spec = spec_of(model)
+    ctrl = spec.controller(control_config, policy_weights)
     metrics = OfflineMetrics(model.config.num_classes)
     n = len(dataset) if limit is None else min(limit, len(dataset))
     for i in range(n):
         s = dataset[i]
         t0 = time.perf_counter()
-        out = model(s["rgb"][None], s["point_cloud"][None], s["route_points"][None], s["wheel_speeds"][None])
-        wp = out.waypoints[0].numpy()
-        dec = ctrl.step(wp, float(out.mlp_steering[0]), float(out.mlp_throttle[0]), s["wheel_speeds"].numpy())
+        out = spec.outputs(spec.forward(model, {k: s[k][None] for k in SAMPLE_INPUTS}))
+        wp = out.waypoints[0].numpy() if out.waypoints is not None else None
+        dec = ctrl.step(wp, float(out.steering[0]) if out.steering is not None else math.nan,
+                        float(out.throttle[0]) if out.throttle is not None else math.nan, s["wheel_speeds"].numpy())
         metrics.latency.add((time.perf_counter() - t0) * 1e3)
-        metrics.update(out.seg_probs, s["seg"][None], out.waypoints, s["waypoints"][None],
+        metrics.update(out.seg_probs, s["seg"][None], out.waypoints,
+                       s["waypoints"][None] if out.waypoints is not None else None,
                        [dec.steering], [float(s["steering"])], [dec.throttle], [float(s["throttle"])])
     r = metrics.result()
     return {"tm": r.total_metric, "iou": r.iou, "mae_wp": r.mae_waypoints, "mae_st": r.mae_steering,

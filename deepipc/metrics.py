@@ -113,9 +113,11 @@ class OfflineMetrics:
 
     def update(self, seg_probs: Tensor, seg_target: Tensor, waypoints, waypoints_target, steering, steering_target,
                throttle, throttle_target) -> None:
-        """``steering``/``throttle``: the final policy commands (after Algorithm 1), one per sample."""
+        """``steering``/``throttle``: the final policy commands (after Algorithm 1), one per sample. ``waypoints``
+        None: a model without waypoints (its MAE_wp stays NaN)."""
         self.iou.update(seg_probs, seg_target)
-        self.waypoints.update(waypoints, waypoints_target)
+        if waypoints is not None:
+            self.waypoints.update(waypoints, waypoints_target)
         self.steering.update(np.ravel(_as_numpy(steering)), np.ravel(_as_numpy(steering_target)))
         self.throttle.update(np.ravel(_as_numpy(throttle)), np.ravel(_as_numpy(throttle_target)))
         self.num_samples += int(seg_probs.shape[0])

@@ -1,5 +1,9 @@
 """Training DeepIPC (paper section "Training"): AdamW, MGN loss weights, plateau lr halving, early stop.
 
+Any registered model (:mod:`deepipc.models`, ``TrainOptions.model``: ``deepipc``, ``aim-mt``, ``huang``) trains with
+the same loop, data, optimiser and schedule; each with its own losses. DeepIPC's loss weights are adapted by MGN,
+the baselines' stay at their authors' fixed weights (:class:`FixedLossWeights`).
+
     trainer = Trainer(TrainOptions(config="lite", out="runs/train_lite"), train_set, val_set)
     trainer.fit()
 
@@ -38,17 +42,18 @@ import numpy as np
 import torch
 
 from .checkpoint import TrainingMetadata, save_checkpoint
-from .config import DeepIPCConfig, get_config
 from .dataset import START_S
-from .losses import TASKS, DrivingTargets, task_losses
+from .losses import DrivingTargets
 from .mgn import MGN
 from .model import DeepIPC, count_parameters
+from .models import get_spec
 
 STATE_FORMAT = "deepipc-train-state"
 
 
 @dataclass
 class TrainOptions:
+    model: str = "deepipc"  # a registry name (deepipc.models)
     config: str = "lite"
     out: str = "runs/train"
     epochs: int = 200
@@ -80,7 +85,7 @@ class TrainOptions:
     log_every: int = 10
     num_workers: int = 0
     threads: int | None = None
-    imagenet: str | None = None  # torchvision EfficientNet weights file for the RGB encoder
+    imagenet: str | None = None  # torchvision ImageNet weights for the RGB encoder (EfficientNet / ResNet)
     # Fine-tune: start from this checkpoint's weights and MGN loss weights (a fresh optimiser and lr schedule),
     # e.g. the shipped model on new recordings (another day, a real vehicle). A resumed state.pt takes precedence.
     init: str | None = None
@@ -89,8 +94,35 @@ class TrainOptions:
     command: str = ""
     data_note: dict = field(default_factory=dict)
 
-    def model_config(self) -> DeepIPCConfig:
-        return get_config(self.config)
+    def model_config(self):
+        return get_spec(self.model).get_config(self.config)
+
+
+class FixedLossWeights:
+    """The loss weights of a model trained without MGN (the baselines' authors' weights): the part of
+    :class:`~deepipc.mgn.MGN`'s interface the trainer uses, constant."""
+
+    def __init__(self, weights: dict[str, float]) -> None:
+        self.tasks = tuple(weights)
+        self._weights = dict(weights)
+
+    @property
+    def loss_weights(self) -> dict[str, float]:
+        return dict(self._weights)
+
+    def weighted_loss(self, losses) -> torch.Tensor:
+        return sum(self._weights[t] * losses[t] for t in self.tasks)
+
+    def policy_weights(self):
+        return None
+
+    def state_dict(self) -> dict:
+        return {"fixed_weights": dict(self._weights)}
+
+    def load_state_dict(self, state) -> None:
+        if state.get("fixed_weights") != self._weights:
+            raise ValueError(f"training state has loss weights {state.get('fixed_weights')}, this model "
+                             f"{self._weights}")
 
 
 def _collate(items: list[dict]) -> dict:
@@ -151,13 +183,15 @@ class Trainer:
             raise ValueError(f"training set has {len(train_set)} samples, fewer than one batch of "
                              f"{opt.batch_size} per rank")
         torch.manual_seed(opt.seed)
+        self.spec = get_spec(opt.model)
+        self.tasks = self.spec.tasks
         self.config = opt.model_config()
-        self.model = DeepIPC(self.config)
+        self.model = self.spec.build(self.config)
         if opt.imagenet and opt.init:
             raise ValueError("init and imagenet exclude each other: the init checkpoint replaces every weight, the "
                              "ImageNet RGB encoder included")
         if opt.imagenet:
-            self.model.load_imagenet_rgb_encoder(opt.imagenet)
+            self.spec.load_imagenet(self.model, opt.imagenet)
         init_loss_weights = self._load_init(opt.init) if opt.init else None
         self.model.to(self.device)
         self.net = self.model
@@ -167,10 +201,12 @@ class Trainer:
         self.optim = torch.optim.AdamW(self.model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
         self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(self.optim, mode="min", factor=opt.lr_factor,
                                                                 patience=opt.plateau_patience, min_lr=opt.min_lr)
-        self.mgn = MGN(TASKS, alpha=opt.mgn_alpha, lr=opt.mgn_lr)
-        if init_loss_weights:
+        # self.mgn: DeepIPC's adaptive weights, or a model's fixed ones behind the same interface
+        self.mgn = MGN(self.tasks, alpha=opt.mgn_alpha, lr=opt.mgn_lr) if self.spec.adaptive_loss_weights else \
+            FixedLossWeights(dict(self.spec.loss_weights))
+        if init_loss_weights and self.spec.adaptive_loss_weights:
             with torch.no_grad():  # the weights the checkpoint was trained to (renormalised as MGN keeps them)
-                w = torch.tensor([init_loss_weights[t] for t in TASKS], dtype=torch.float64)
+                w = torch.tensor([init_loss_weights[t] for t in self.tasks], dtype=torch.float64)
                 self.mgn.weights.copy_(w * (self.mgn.total / w.sum()))
         self.epoch = 0
         self.batch_pos = 0  # batches done in the current epoch
@@ -194,11 +230,11 @@ class Trainer:
         from .checkpoint import load_checkpoint
 
         # a clear CheckpointError on a wrong file; its metadata's loss weights are checked positive and finite there
-        ck = load_checkpoint(path, expected_config=self.config)
+        ck = load_checkpoint(path, expected_config=self.config, expected_model=self.spec.name)
         self.model.load_state_dict(ck.model.state_dict())
         lw = ck.metadata.loss_weights or None
-        if lw is not None and set(lw) != set(TASKS):
-            raise ValueError(f"{path}: loss weights {lw} are not weights of the tasks {list(TASKS)}")
+        if lw is not None and set(lw) != set(self.tasks):
+            raise ValueError(f"{path}: loss weights {lw} are not weights of the tasks {list(self.tasks)}")
         if self.rank == 0:
             print(f"initialised from {path}" + (f" (loss weights {', '.join(f'{k} {v:.2f}' for k, v in lw.items())})"
                                                   if lw else ""), file=sys.stderr)
@@ -214,7 +250,8 @@ class Trainer:
             return
         self.out.mkdir(parents=True, exist_ok=True)
         state = {
-            "format": STATE_FORMAT, "options": asdict(self.opt), "config": self.config.to_dict(),
+            "format": STATE_FORMAT, "options": asdict(self.opt), "model": self.spec.name,
+            "config": self.config.to_dict(),
             "model": self.model.state_dict(), "optim": self.optim.state_dict(), "sched": self.sched.state_dict(),
             "mgn": self.mgn.state_dict(), "epoch": self.epoch, "batch_pos": self.batch_pos, "step": self.step,
             "best_val": self.best_val, "best_epoch": self.best_epoch, "bad_epochs": self.bad_epochs,
@@ -231,6 +268,9 @@ class Trainer:
         s = torch.load(self.state_path, map_location="cpu", weights_only=False)
         if s.get("format") != STATE_FORMAT:
             raise ValueError(f"{self.state_path} is not a training state file")
+        if s.get("model", "deepipc") != self.spec.name:
+            raise ValueError(f"{self.state_path} was written for model {s.get('model', 'deepipc')!r}, "
+                             f"not {self.spec.name!r}")
         if s["config"] != self.config.to_dict():
             raise ValueError(f"{self.state_path} was written for config {s['config'].get('name')!r}, "
                              f"not {self.config.name!r}")
@@ -258,7 +298,7 @@ class Trainer:
     def metadata(self, epoch: int, val_loss: float) -> TrainingMetadata:
         return TrainingMetadata(
             epoch=epoch, best_val_loss=float(val_loss), loss_weights=self.mgn.loss_weights,
-            policy_weights=self.mgn.policy_weights().to_dict(),
+            policy_weights=self.mgn.policy_weights().to_dict() if self.spec.adaptive_loss_weights else None,
             extra={"step": self.step, "train_time_s": round(self.train_time_s, 1),
                    "train_samples": len(self.train_set), "val_samples": len(self.val_set),
                    "seed": self.opt.seed, "command": self.opt.command, "data": self.opt.data_note,
@@ -316,6 +356,13 @@ class Trainer:
         return (b["rgb"].to(d), b["point_cloud"].to(d), b["route_points"].to(d), b["wheel_speeds"].to(d)), \
             DrivingTargets(b["seg"].to(d), b["waypoints"].to(d), b["steering"].to(d), b["throttle"].to(d))
 
+    def _on_device(self, b: dict) -> dict:
+        return {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+
+    def forward_losses(self, b: dict) -> dict:
+        """The model's unweighted task losses on batch ``b`` (the data set's layout, on the device)."""
+        return self.spec.losses(self.spec.forward(self.net, b), b)
+
     @torch.no_grad()
     def revive_control_head(self, inputs, targets: DrivingTargets) -> list[str]:
         """The paper's control head ends in a ReLU (steering = 2*out0 - 1, throttle = out1). A unit whose
@@ -344,8 +391,8 @@ class Trainer:
 
     def train_step(self, batch: dict) -> dict[str, float]:
         self.net.train()
-        inputs, targets = self._batch(batch)
-        if not self._head_checked:
+        if not self._head_checked and isinstance(self.model, DeepIPC):
+            inputs, targets = self._batch(batch)
             self._head_checked = True
             revived = self.revive_control_head(inputs, targets)
             if revived and self.distributed:
@@ -354,9 +401,8 @@ class Trainer:
             if revived and self.main:
                 print(f"control head: revived dead ReLU unit(s) {revived} (bias set to the batch's mean target)",
                       file=sys.stderr)
-        out = self.net(*inputs)
-        losses = task_losses(out, targets)
-        if self.step % max(1, self.opt.mgn_every) == 0:
+        losses = self.forward_losses(self._on_device(batch))
+        if self.spec.adaptive_loss_weights and self.step % max(1, self.opt.mgn_every) == 0:
             self.mgn.update(losses, self.model.mgn_shared_parameters())
             if self.distributed:
                 with torch.no_grad():
@@ -376,25 +422,25 @@ class Trainer:
     def validate(self) -> dict[str, float]:
         self.model.eval()
         idx = list(range(0, len(self.val_set), max(1, self.opt.val_every)))[self.rank::self.world]
-        sums = {t: 0.0 for t in TASKS}
+        tasks = self.tasks
+        sums = {t: 0.0 for t in tasks}
         n = 0
         bs = self.opt.batch_size
         for i in range(0, len(idx), bs):
-            b = _collate([self.val_set[j] for j in idx[i:i + bs]])
-            inputs, targets = self._batch(b)
-            losses = task_losses(self.model(*inputs), targets)
+            b = self._on_device(_collate([self.val_set[j] for j in idx[i:i + bs]]))
+            losses = self.spec.losses(self.spec.forward(self.model, b), b)
             k = len(b["steering"])
-            for t in TASKS:
+            for t in tasks:
                 sums[t] += float(losses[t]) * k
             n += k
         if self.distributed:
-            v = torch.tensor([sums[t] for t in TASKS] + [n], dtype=torch.float64, device=self.device)
+            v = torch.tensor([sums[t] for t in tasks] + [n], dtype=torch.float64, device=self.device)
             torch.distributed.all_reduce(v)
-            sums = {t: float(v[i]) for i, t in enumerate(TASKS)}
+            sums = {t: float(v[i]) for i, t in enumerate(tasks)}
             n = int(v[-1])
-        means = {t: sums[t] / max(n, 1) for t in TASKS}
+        means = {t: sums[t] / max(n, 1) for t in tasks}
         w = self.mgn.loss_weights
-        means["total"] = sum(w[t] * means[t] for t in TASKS)
+        means["total"] = sum(w[t] * means[t] for t in tasks)
         means["samples"] = n
         return means
 
@@ -414,7 +460,7 @@ class Trainer:
         except ValueError:  # not the main thread
             old = {}
         if self.main:
-            print(f"training {self.config.name} ({count_parameters(self.model):,} parameters) on {self.device}: "
+            print(f"training {self.spec.name} {self.config.name} ({count_parameters(self.model):,} parameters) on {self.device}: "
                   f"{len(self.train_set)} train / {len(self.val_set)} val samples, batch {opt.batch_size}"
                   f"{f' x {self.world} ranks' if self.distributed else ''}", file=sys.stderr)
         steps_started = self.step
@@ -428,7 +474,7 @@ class Trainer:
                                                      collate_fn=_collate, num_workers=opt.num_workers,
                                                      drop_last=True)
                 bar = _Progress(nb, f"epoch {self.epoch + 1}", self.main)
-                sums = {t: 0.0 for t in (*TASKS, "total")}
+                sums = {t: 0.0 for t in (*self.tasks, "total")}
                 count = 0
                 t_epoch = time.perf_counter()
                 for batch in loader:
@@ -440,14 +486,14 @@ class Trainer:
                         sums[k] += vals[k]
                     count += 1
                     w = self.mgn.loss_weights
-                    bar.update(self.batch_pos, f"loss {vals['total']:.3f} (seg {vals['seg']:.3f} wp {vals['wp']:.3f} "
-                               f"st {vals['st']:.3f} th {vals['th']:.3f}) w " + "/".join(f"{w[t]:.2f}" for t in TASKS),
-                               count * opt.batch_size * self.world)
+                    bar.update(self.batch_pos, f"loss {vals['total']:.3f} ("
+                               + " ".join(f"{t} {vals[t]:.3f}" for t in self.tasks) + ") w "
+                               + "/".join(f"{w[t]:.2f}" for t in self.tasks), count * opt.batch_size * self.world)
                     if self.main and self.step % max(1, opt.log_every) == 0:
                         self._append_csv(self.out / "steps.csv", {
                             "step": self.step, "epoch": self.epoch + 1, "lr": self.optim.param_groups[0]["lr"],
                             **{f"loss_{k}": round(v, 6) for k, v in vals.items()},
-                            **{f"w_{t}": round(w[t], 5) for t in TASKS},
+                            **{f"w_{t}": round(w[t], 5) for t in self.tasks},
                             "train_time_s": round(self.train_time_s, 1)})
                     if time.perf_counter() - last_save > opt.save_every_s:
                         self.save_state()
@@ -496,8 +542,8 @@ class Trainer:
         w = self.mgn.loss_weights
         row = {"epoch": epoch_no, "partial": partial, "step": self.step, "lr": lr,
                **{f"train_{k}": round(v / max(count, 1), 6) for k, v in sums.items()},
-               **{f"val_{t}": round(val[t], 6) for t in (*TASKS, "total")},
-               **{f"w_{t}": round(w[t], 5) for t in TASKS},
+               **{f"val_{t}": round(val[t], 6) for t in (*self.tasks, "total")},
+               **{f"w_{t}": round(w[t], 5) for t in self.tasks},
                "best": improved, "samples_per_s": round(count * opt.batch_size * self.world / max(wall, 1e-9), 2),
                "train_time_s": round(self.train_time_s, 1)}
         self.history.append(row)
@@ -505,8 +551,8 @@ class Trainer:
             self._append_csv(self.out / "log.csv", row)
             self.plot()
             print(f"epoch {epoch_no}{' (partial)' if partial else ''}: train {row['train_total']:.4f} val "
-                  f"{val['total']:.4f} (seg {val['seg']:.3f} wp {val['wp']:.3f} st {val['st']:.3f} "
-                  f"th {val['th']:.3f}) lr {lr:.2e} weights " + "/".join(f"{w[t]:.2f}" for t in TASKS)
+                  f"{val['total']:.4f} (" + " ".join(f"{t} {val[t]:.3f}" for t in self.tasks)
+                  + f") lr {lr:.2e} weights " + "/".join(f"{w[t]:.2f}" for t in self.tasks)
                   + (" best" if improved else f" (no improvement for {self.bad_epochs})"), file=sys.stderr)
         self.epoch += 1
         self.batch_pos = 0
@@ -543,15 +589,15 @@ class Trainer:
         fig, axes = plt.subplots(1, 3, figsize=(15, 4))
         if steps:
             x = [int(r["step"]) for r in steps]
-            for t in (*TASKS, "total"):
+            for t in (*self.tasks, "total"):
                 axes[0].plot(x, [float(r[f"loss_{t}"]) for r in steps], label=t, lw=0.8)
             axes[0].set_yscale("log")
             axes[0].set_title("training losses (per step)")
             axes[0].set_xlabel("step")
             axes[0].legend()
-            for t in TASKS:
+            for t in self.tasks:
                 axes[2].plot(x, [float(r[f"w_{t}"]) for r in steps], label=t)
-            axes[2].set_title("MGN loss weights")
+            axes[2].set_title("MGN loss weights" if self.spec.adaptive_loss_weights else "loss weights (fixed)")
             axes[2].set_xlabel("step")
             axes[2].legend()
         if self.history:

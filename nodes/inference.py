@@ -9,8 +9,11 @@ skipped too (the plan would repeat the last one). When the camera or the route s
 restart or a swap), the PID histories are reset.
 
 Model choice: ``--checkpoint PATH`` (the default is the project's shipped checkpoint when there is one), or
-``--untrained CONFIG`` for a clearly labelled random model (pipeline smoke runs). ``--backend`` picks the CPU
-runtime (``fast``: OpenVINO if installed, else ONNX Runtime; ``eager`` is the PyTorch reference).
+``--untrained CONFIG`` (with ``--model``) for a clearly labelled random model (pipeline smoke runs). The checkpoint
+names its model (``deepipc``, ``aim-mt``, ``huang``: ``deepipc.models``), and the node runs whichever it is; the
+baselines have no BEV image and Huang et al. no waypoints (:func:`plan_waypoints`). ``--backend`` picks the CPU
+runtime (``fast``: OpenVINO if installed, else ONNX Runtime, for DeepIPC; the baselines run eager; ``eager`` is the
+PyTorch reference).
 """
 
 from __future__ import annotations
@@ -41,6 +44,18 @@ def block_max(class_map: np.ndarray, max_hw: tuple[int, int] = MONITOR_MAX) -> n
         return class_map
     hh, ww = h // f * f, w // f * f
     return class_map[:hh, :ww].reshape(hh // f, f, ww // f, f).max(axis=(1, 3))
+
+
+def plan_waypoints(waypoints: np.ndarray) -> np.ndarray:
+    """The (3, 2) waypoints a plan carries (bus.messages' Prediction: +1, +2, +3 s). A model with more (AIM-MT
+    paper, +1..+4 s) sends the first three; a model without waypoints (Huang et al.) sends the vehicle's origin
+    three times, which the displays draw as nothing ahead: the plan's schema needs finite numbers there."""
+    wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
+    if len(wp) == 0:
+        return np.zeros((3, 2))
+    if len(wp) < 3:
+        raise ValueError(f"a plan needs 3 waypoints, the model gave {len(wp)}")
+    return wp[:3]
 
 
 class InferenceCore(Core):
@@ -104,12 +119,13 @@ class InferenceCore(Core):
         arrays = {}
         if self.publish_images:
             arrays["seg"] = block_max(pred.seg_class_map.astype(np.uint8))
-            arrays["bev"] = block_max(np.clip(pred.bev_class_map, 0, None).astype(np.uint8))
+            if pred.has_bev:  # the baselines have no BEV map
+                arrays["bev"] = block_max(np.clip(pred.bev_class_map, 0, None).astype(np.uint8))
         compute_ms = (self.timer() - t0) * 1e3
         self.counters["plans"] += 1
         self.note = f"{self.model_name}: {compute_ms:.0f} ms" + (" (UNTRAINED model)" if pred.untrained else "")
         return [Out("plan.prediction", {
-            "waypoints": np.asarray(pred.waypoints, dtype=np.float64).tolist(),
+            "waypoints": plan_waypoints(pred.waypoints).tolist(),
             "mlp_steering": to_bus(float(pred.mlp_steering)), "mlp_throttle": float(pred.mlp_throttle),
             "pid_steering": to_bus(float(pred.pid_steering)), "pid_throttle": float(pred.pid_throttle),
             "steering": to_bus(float(pred.steering)), "throttle": float(pred.throttle),
@@ -130,6 +146,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help=f"model checkpoint (default: {SHIPPED_CHECKPOINT.relative_to(REPO)} when present)")
     g.add_argument("--untrained", default=None, metavar="CONFIG",
                    help="run a randomly initialised model of this config (paper, lite, tiny): smoke runs only")
+    g.add_argument("--model", default="deepipc",
+                   help="registry model (deepipc, aim-mt, huang) of --untrained; a --checkpoint names its own")
     g.add_argument("--backend", default="fast", help="eager | onnxruntime | openvino | fast (default)")
     g.add_argument("--threads", type=int, default=None, help="threads for the backend")
     # fp32 by default: the live model then equals the one the evaluations scored (OpenVINO fp32 is within 1.4e-6 m
@@ -154,7 +172,8 @@ def build_predictor(args: argparse.Namespace):
     if args.untrained and args.checkpoint:
         raise ValueError("give --checkpoint or --untrained, not both")
     if args.untrained:
-        return Predictor.untrained(args.untrained, backend=args.backend, **kw), f"untrained-{args.untrained}"
+        return Predictor.untrained(args.untrained, backend=args.backend, model=args.model, **kw), \
+            f"untrained-{args.untrained}" if args.model == "deepipc" else f"untrained-{args.model}-{args.untrained}"
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     if not path.is_file():
         if args.checkpoint:

@@ -8,6 +8,8 @@ condition the table gives mean +- std over the runs of the total metric, IoU, th
 MAE and the latency. Writes ``OUT/offline.md``, ``.json``, ``.csv`` and ``offline_runs.csv`` (``--out``; by default a
 new ``runs/eval-offline-<time>/``, so the committed ``results/`` change only with ``--out results``); ``--json`` prints
 one line with, per condition, ``tm_mean``, ``iou_mean``, ``mae_wp``, ``mae_st``, ``mae_th``, ``latency_ms``.
+The checkpoint may hold any registered model (``deepipc``, ``aim-mt``, ``huang``: :mod:`deepipc.models`); a model
+without waypoints (Huang) has no MAE_wp (NaN in the JSON, "-" in the table).
 """
 
 from __future__ import annotations
@@ -82,8 +84,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    ckpt = load_checkpoint(args.checkpoint)
-    weights, origin = ckpt.metadata.resolved_policy_weights()
+    ckpt = load_checkpoint(args.checkpoint)  # any registered model: the checkpoint names it
+    if ckpt.model_name == "deepipc":
+        weights, origin = ckpt.metadata.resolved_policy_weights()
+        policy_note = f"policy betas from {origin}: {weights}"
+    else:
+        weights, policy_note = None, f"{ckpt.model_name} drives with its own controller (deepipc.models)"
     routes = test_routes(args)
     conds = [c for c in args.conditions.split(",") if c]
     runs = build_cache(args.recordings, args.cache, log=lambda s: print(s, file=sys.stderr))
@@ -135,8 +141,8 @@ def run(args: argparse.Namespace) -> int:
     summary = summarize(run_rows, [c for c, _ in OFFLINE_COLUMNS])
     name = Path(args.checkpoint).stem
     md = markdown_table(summary, OFFLINE_COLUMNS, "Offline test (paper Table 3)", name)
-    note = (f"Checkpoint `{args.checkpoint}` (config {ckpt.config.name}, epoch {ckpt.metadata.epoch}); policy betas "
-            f"from {origin}: {weights}. Routes: {', '.join(routes)}; runs per condition: "
+    note = (f"Checkpoint `{args.checkpoint}` (model {ckpt.model_name}, config {ckpt.config.name}, epoch "
+            f"{ckpt.metadata.epoch}); {policy_note}. Routes: {', '.join(routes)}; runs per condition: "
             f"{sorted({r['run_seed'] for r in run_rows})}. TM = (1 - IoU) + MAE_st + MAE_th (paper eq. 9); "
             f"steering/throttle errors on the final policy output; latency = eager CPU forward + control, batch 1 "
             f"(sample-weighted means over the routes of each run, then mean +- std over runs)"
@@ -146,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     paths = write_results(out, "offline", results, summary, md,
                           {"note": note, "per_run": run_rows, "checkpoint": str(args.checkpoint),
+                           "model": ckpt.model_name,
                            "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     if args.json:

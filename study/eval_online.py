@@ -163,6 +163,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p)
     p.add_argument("--backend", default="eager", help="inference backend: eager | onnxruntime | openvino | fast")
     p.add_argument("--untrained", default=None, metavar="CONFIG", help="drive an untrained model (smoke tests)")
+    p.add_argument("--model", default="deepipc", help="registry model of --untrained (a checkpoint names its own)")
     p.add_argument("--max-s", type=float, default=None,
                    help=f"simulated seconds per run at most (default 3x the route's length at {SPEED_SETTING_MPS:g} "
                         "m/s)")
@@ -180,8 +181,8 @@ def run(args: argparse.Namespace) -> int:
     routes = test_routes(args)
     conds = [c for c in args.conditions.split(",") if c]
     if args.untrained:
-        predictor, name = Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads), \
-            f"untrained-{args.untrained}"
+        predictor, name = Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads,
+                                              model=args.model), f"untrained-{args.model}-{args.untrained}"
     else:
         predictor, name = Predictor.load(args.checkpoint, backend=args.backend, num_threads=args.threads), \
             Path(args.checkpoint).stem
@@ -231,6 +232,7 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     slim = [{k: v for k, v in r.items() if k != "path"} for r in records]
     paths = write_results(out, "online", slim, summary, md, {"note": note, "per_run": run_rows, "model": name,
+                                                            "architecture": predictor.model_name,
                                                             "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     if args.json:

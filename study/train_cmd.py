@@ -1,6 +1,10 @@
 """``deepipc train``: recordings -> sample cache -> a trained checkpoint (``deepipc.train``).
 
     deepipc train --config lite --recordings runs/recordings --out runs/train_lite
+    deepipc train --model aim-mt --config lite --recordings runs/recordings --out runs/train_aim_mt_lite
+
+``--model`` picks the registry model (``deepipc``, ``aim-mt``, ``huang``; :mod:`deepipc.models`), trained on the same
+recordings with the same optimiser and schedule and its own losses (AIM-MT's depth targets: the recorded depth).
 
 Train and validation sets come from the train-val recordings, split by route (``--val-routes``, default every
 fourth train-val route: trainval_04, trainval_08, trainval_12, both conditions), as the paper keeps its val set
@@ -23,7 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from deepipc.train import TrainOptions
 
     d = TrainOptions()
-    p.add_argument("--config", default="lite", choices=("paper", "lite", "tiny"))
+    from deepipc.models import MODEL_NAMES
+
+    p.add_argument("--model", default="deepipc", choices=MODEL_NAMES,
+                   help="which model to train (deepipc.models; each trains with its own losses); default deepipc")
+    p.add_argument("--config", default="lite", choices=("paper", "lite", "tiny"), help="the model's preset")
     p.add_argument("--recordings", nargs="*", default=["runs/recordings/trainval"],
                    help="MCAP files or folders (default runs/recordings/trainval)")
     p.add_argument("--cache", default="runs/cache", help="sample cache folder (default runs/cache)")
@@ -55,7 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-every-s", type=float, default=d.save_every_s)
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--imagenet", default=None, help="torchvision EfficientNet weights for the RGB encoder")
+    p.add_argument("--imagenet", default=None, help="torchvision ImageNet weights for the RGB encoder (EfficientNet "
+                   "for deepipc, ResNet for the baselines)")
     p.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="fine-tune: start from this checkpoint's weights and MGN loss weights (fresh optimiser; "
                         "a --resume state takes precedence)")
@@ -72,12 +81,12 @@ def run(args: argparse.Namespace) -> int:
     import json
     import shutil
 
-    from deepipc.config import get_config
     from deepipc.dataset import DrivingDataset, cache_bytes, split_runs
+    from deepipc.models import get_spec
     from deepipc.train import TrainOptions, Trainer
     from study.dataset_build import build_cache
 
-    cfg = get_config(args.config)
+    cfg = get_spec(args.model).get_config(args.config)
     conds = [c for c in args.conditions.split(",") if c]
     val_routes = [r for r in args.val_routes.split(",") if r]
 
@@ -107,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     note = {"train": train_set.describe(), "val": val_set.describe(), "cache_bytes": cache_bytes(runs),
             "recordings": [str(r) for r in args.recordings]}
     opt = TrainOptions(
-        config=args.config, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        model=args.model, config=args.config, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         weight_decay=args.weight_decay, plateau_patience=args.plateau_patience, early_stop=args.early_stop,
         seed=args.seed, mgn_every=args.mgn_every, mgn_lr=args.mgn_lr, epoch_samples=args.epoch_samples,
         manoeuvre_oversample=args.manoeuvre_oversample, start_oversample=args.start_oversample,
