@@ -170,7 +170,7 @@ def load_checkpoint(path: str | os.PathLike, expected_config: Any | None = None,
     try:
         config = spec.config_from_dict(payload["config"])
     except (ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path} holds an invalid {model_name} config: {exc}") from exc
+        raise CheckpointError(f"{path} holds an invalid config ({model_name}): {exc}") from exc
     if expected_config is not None and not isinstance(expected_config, spec.config_class):
         raise CheckpointError(f"{path} holds model {model_name!r}, expected a {type(expected_config).__name__} "
                               f"model")

@@ -139,7 +139,8 @@ def test_aim_mt_tiny_forward_shapes():
         out = model(rgb, torch.tensor([[[1.0, 10.0], [2.0, 20.0]], [[-3.0, 9.0], [-6.0, 18.0]]]))
     assert tuple(out.seg_logits.shape) == (2, 20, 64, 128)
     assert tuple(out.depth.shape) == (2, 1, 64, 128) and float(out.depth.min()) >= 0.0
-    assert tuple(out.waypoints.shape) == (2, 4, 2)
+    # tiny and lite predict the data set's 3 waypoints (+1..+3 s); paper the authors' 4
+    assert tuple(out.waypoints.shape) == (2, 3, 2) and aim_mt.PAPER.num_waypoints == 4
     assert torch.all(torch.isfinite(out.waypoints))
     with pytest.raises(ValueError, match="rgb must have shape"):
         model(rgb[:, :, :32], torch.zeros(2, 2, 2))
