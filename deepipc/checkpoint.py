@@ -11,9 +11,10 @@ it is. Checkpoints written before there was a registry have no ``model`` entry; 
 
 Loading checks, in order, and raises :class:`CheckpointError` (a ValueError) naming the problem: file missing,
 unreadable or truncated; not a DeepIPC checkpoint; unsupported format version; unknown model name; model other than
-the one the caller expects; config not valid; config different from the one the caller expects (listing the differing fields); state-dict keys missing or unexpected; tensor shapes
-that do not fit the config. Saving is atomic (write to a temporary file, then rename), so a crash mid-save never
-leaves a truncated checkpoint under the final name.
+the one the caller expects; config not valid; config different from the one the caller expects (listing the
+differing fields); state-dict keys missing or unexpected; tensor shapes that do not fit the config. Saving is atomic
+(write to a temporary file, then rename), so a crash mid-save never leaves a truncated checkpoint under the final
+name.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from typing import Any, Mapping
 
 import torch
 
-from .config import DeepIPCConfig
 from .control import PolicyWeights
 from .models import DEFAULT_MODEL, UnknownModelError, config_differences, get_spec, spec_of
 

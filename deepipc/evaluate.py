@@ -1,12 +1,12 @@
 """The paper's evaluations as math: the offline test of one recorded run (Table 3) and the tables of both tests.
 
 Offline (per test run, in time order, batch 1, as the vehicle would see it): the network's segmentation (IoU),
-waypoints (MAE, metres) and the **final policy** steering and throttle (Algorithm 1: the PID agents on the
-predicted waypoints mixed with the MLP; the PID histories persist along the run and are reset at its start);
-latency = network forward + control per sample. Total metric (paper eq. 9) = (1 - IoU) + MAE_st + MAE_th; the
-authors' code's variant adds MAE_wp (``tm_with_wp``). Any registered model (:mod:`deepipc.models`) is evaluated the
-same way with its own controller; a model without waypoints (Huang) has no MAE_wp (NaN, "-" in the tables). Runs are then summarised per condition as mean +- std
-(population std over the runs, ``ddof=0``; with one run the std is 0).
+waypoints (MAE, metres) and the **final policy** steering and throttle (Algorithm 1: the PID agents on the predicted
+waypoints mixed with the MLP; the PID histories persist along the run and are reset at its start); latency = network
+forward + control per sample. Total metric (paper eq. 9) = (1 - IoU) + MAE_st + MAE_th; the authors' code's variant
+adds MAE_wp (``tm_with_wp``). Any registered model (:mod:`deepipc.models`) is evaluated the same way with its own
+controller; a model without waypoints (Huang) has no MAE_wp (NaN, "-" in the tables). Runs are then summarised per
+condition as mean +- std (population std over the runs, ``ddof=0``; with one run the std is 0).
 
 Online: per run, interventions, their total time, collisions and route completion come from the closed-loop drive
 (``study.eval_online``); :func:`summarize` and :func:`markdown_table` make the same kind of table.

@@ -109,8 +109,8 @@ class Prediction:
         the network's projection (NumPy, bit-identical to :class:`~deepipc.bev.BEVProjection`), on first access
         only."""
         if self._point_cloud is None or self._bev_grid is None:
-            raise ValueError(f"this prediction ({self.model_name}) carries no BEV grid and point cloud to build the BEV "
-                             f"map from")
+            raise ValueError(f"this prediction ({self.model_name}) carries no BEV grid and point cloud to build "
+                             f"the BEV map from")
         c = self._bev_grid
         cells = bev_cell_index(self._point_cloud[0], c.bev_height, c.bev_width, c.bev_lateral_range_m,
                                c.bev_forward_range_m)
@@ -157,11 +157,13 @@ class Predictor:
         import torch
 
         from .backends import create_backend
-        from .models import EagerModelBackend, resolve_model_backend, spec_of
+        from .models import BackendUnavailableError, EagerModelBackend, resolve_model_backend, spec_of
 
         spec = spec_of(model)
         if spec.name != "deepipc":
             backend = resolve_model_backend(spec, backend)
+            if precision not in (None, "fp32"):
+                raise BackendUnavailableError(f"model {spec.name!r} runs eager in fp32 only, not {precision!r}")
         if num_threads and backend == "eager":
             torch.set_num_threads(int(num_threads))
         self._model = model.eval()

@@ -250,7 +250,7 @@ class Trainer:
             return
         self.out.mkdir(parents=True, exist_ok=True)
         state = {
-            "format": STATE_FORMAT, "options": asdict(self.opt), "model": self.spec.name,
+            "format": STATE_FORMAT, "options": asdict(self.opt), "model_name": self.spec.name,
             "config": self.config.to_dict(),
             "model": self.model.state_dict(), "optim": self.optim.state_dict(), "sched": self.sched.state_dict(),
             "mgn": self.mgn.state_dict(), "epoch": self.epoch, "batch_pos": self.batch_pos, "step": self.step,
@@ -268,8 +268,8 @@ class Trainer:
         s = torch.load(self.state_path, map_location="cpu", weights_only=False)
         if s.get("format") != STATE_FORMAT:
             raise ValueError(f"{self.state_path} is not a training state file")
-        if s.get("model", "deepipc") != self.spec.name:
-            raise ValueError(f"{self.state_path} was written for model {s.get('model', 'deepipc')!r}, "
+        if s.get("model_name", "deepipc") != self.spec.name:  # states before the registry hold DeepIPC
+            raise ValueError(f"{self.state_path} was written for model {s.get('model_name', 'deepipc')!r}, "
                              f"not {self.spec.name!r}")
         if s["config"] != self.config.to_dict():
             raise ValueError(f"{self.state_path} was written for config {s['config'].get('name')!r}, "
@@ -460,7 +460,8 @@ class Trainer:
         except ValueError:  # not the main thread
             old = {}
         if self.main:
-            print(f"training {self.spec.name} {self.config.name} ({count_parameters(self.model):,} parameters) on {self.device}: "
+            print(f"training {self.spec.name} {self.config.name} ({count_parameters(self.model):,} parameters) on "
+                  f"{self.device}: "
                   f"{len(self.train_set)} train / {len(self.val_set)} val samples, batch {opt.batch_size}"
                   f"{f' x {self.world} ranks' if self.distributed else ''}", file=sys.stderr)
         steps_started = self.step
