@@ -7,6 +7,7 @@ node do not pay for torch):
   (crop/resize, depth -> point cloud, invalid-depth codes), ``geodesy`` (eqs. 2-4), ``route`` (route-point
   switching), ``control`` (PID agents, Algorithm 1, Algorithm 2), ``observation`` (raw observation, preprocessing)
 - torch: ``efficientnet`` (torchvision-compatible EfficientNet), ``unet`` (decoder), ``bev`` (BEV projection),
-  ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``, ``synthetic``
+  ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``, ``synthetic``; the baselines
+  ``aim_mt``, ``huang``; ``models`` (the registry choosing DeepIPC, AIM-MT or Huang by name)
 - inference: ``inference`` (``Predictor``, ``Prediction``), ``backends`` (eager, ONNX Runtime, OpenVINO)
 """
