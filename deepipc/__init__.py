@@ -9,5 +9,6 @@ node do not pay for torch):
 - torch: ``efficientnet`` (torchvision-compatible EfficientNet), ``unet`` (decoder), ``bev`` (BEV projection),
   ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``, ``synthetic``; the baselines
   ``aim_mt``, ``huang``; ``models`` (the registry choosing DeepIPC, AIM-MT or Huang by name)
-- inference: ``inference`` (``Predictor``, ``Prediction``), ``backends`` (eager, ONNX Runtime, OpenVINO)
+- inference: ``inference`` (``Predictor``, ``Prediction``), ``backends`` (eager, ONNX Runtime, OpenVINO),
+  ``single_graph`` (the baselines on ONNX Runtime)
 """

@@ -25,8 +25,9 @@ network) is then loaded from the checkpoint on first use only.
 
 Models: a checkpoint names its model (:mod:`deepipc.models`: ``deepipc``, ``aim-mt``, ``huang``) and
 ``Predictor.load`` builds that one, with its controller (DeepIPC: Algorithm 1; AIM-MT: the PIDs; Huang: the branch
-of Algorithm 2). DeepIPC runs on every backend; the baselines run eager only (``fast`` gives them eager, a named
-fast backend raises :class:`~deepipc.models.BackendUnavailableError`). A model without waypoints (Huang) gives an
+of Algorithm 2). DeepIPC runs on every backend; the baselines on eager and ONNX Runtime (one exported graph,
+:mod:`deepipc.single_graph`; ``fast`` gives them ONNX Runtime, ``openvino`` raises
+:class:`~deepipc.models.BackendUnavailableError`). A model without waypoints (Huang) gives an
 empty (0, 2) ``waypoints``; one without a BEV (both baselines) has ``has_bev`` False.
 
 ``Predictor.untrained(config, model=...)`` builds a randomly initialised predictor for pipeline smoke runs; every
@@ -163,7 +164,7 @@ class Predictor:
         if spec.name != "deepipc":
             backend = resolve_model_backend(spec, backend)
             if precision not in (None, "fp32"):
-                raise BackendUnavailableError(f"model {spec.name!r} runs eager in fp32 only, not {precision!r}")
+                raise BackendUnavailableError(f"model {spec.name!r} runs in fp32 only, not {precision!r}")
         if num_threads and backend == "eager":
             torch.set_num_threads(int(num_threads))
         self._model = model.eval()
@@ -174,6 +175,11 @@ class Predictor:
             self.backend: InferenceBackend = create_backend(backend, self._model, cache_dir=cache_dir,
                                                             num_threads=num_threads, precision=precision,
                                                             warmup_runs=warmup_runs)
+        elif backend == "onnxruntime":
+            from .single_graph import SingleGraphOnnxBackend
+
+            self.backend = SingleGraphOnnxBackend(self._model, cache_dir, num_threads)
+            self.backend.warmup(warmup_runs)
         else:
             self.backend = EagerModelBackend(self._model)
             self.backend.warmup(warmup_runs)
@@ -309,8 +315,10 @@ class Predictor:
         from .backends import EagerBackend
         from .models import EagerModelBackend
 
-        reference = self.backend if isinstance(self.backend, (EagerBackend, EagerModelBackend)) else \
-            EagerBackend(self.model)
+        if isinstance(self.backend, (EagerBackend, EagerModelBackend)):
+            reference = self.backend
+        else:
+            reference = EagerBackend(self.model) if self.model_name == "deepipc" else EagerModelBackend(self.model)
         wp = st = th = seg = 0.0
         frames = 0
         for obs in observations:

@@ -15,9 +15,10 @@ inference API, the checkpoints, ``deepipc train``, both evaluations and the infe
   if any), which the evaluations and the predictor read;
 - ``controller(control_config, policy_weights)``: the stateful controller turning one frame's outputs into commands
   (DeepIPC: Algorithm 1's PID+MLP policy; AIM-MT: the PIDs only; Huang: the branch Algorithm 2 chose, clipped);
-- ``backends``: the inference backends it has. The ONNX/OpenVINO export (``deepipc.backends``) is DeepIPC's own
-  two-graph split (perception with the BEV scatter, then driving); the baselines run eager only, and asking for
-  another backend by name raises :class:`BackendUnavailableError` (``fast`` means the fastest one the model has).
+- ``backends``: the inference backends it has. DeepIPC's ONNX/OpenVINO export (``deepipc.backends``) is its own
+  two-graph split (perception with the BEV scatter, then driving); the baselines are exported whole, as one graph,
+  to ONNX Runtime (:mod:`deepipc.single_graph`; fp32; OpenVINO not wired for them). Asking for a backend a model
+  lacks raises :class:`BackendUnavailableError`; ``fast`` means the fastest one the model has.
 
 :func:`build_registry` checks every entry when this module is imported and raises :class:`RegistryError` naming the
 model and the missing or malformed piece, so a broken entry never gets as far as a training run.
@@ -216,7 +217,9 @@ class AIMMTDriver:
 # --- Huang et al. --------------------------------------------------------------------------------------------------
 
 def _huang_forward(net, b):
-    return net(b["rgb"], _depth_m(b), huang.commands_from_route_points(b["route_points"]))
+    # Algorithm 2 in Python, unless the caller chose the branch already (the exported graph takes it as an input)
+    command = b["command"] if "command" in b else huang.commands_from_route_points(b["route_points"])
+    return net(b["rgb"], _depth_m(b), command)
 
 
 def _huang_losses(out, b):
@@ -265,7 +268,7 @@ TABLE: dict[str, dict[str, Any]] = {
         forward=_aim_forward, losses=_aim_losses,
         loss_weights={"seg": 1.0, "depth": 1.0, "wp": 1.0}, adaptive_loss_weights=False,
         outputs=_aim_outputs, controller=AIMMTDriver,
-        backends=("eager",), load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
+        backends=("eager", "onnxruntime"), load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
         description="AIM-MT: RGB, segmentation and depth decoders as extra supervision, GRU waypoints, PID only"),
     "huang": dict(
         config_class=huang.HuangConfig, presets=huang.PRESETS, network=huang.Huang,
@@ -273,7 +276,7 @@ TABLE: dict[str, dict[str, Any]] = {
         forward=_huang_forward, losses=_huang_losses,
         loss_weights=dict(huang.LOSS_WEIGHTS), adaptive_loss_weights=False,
         outputs=_huang_outputs, controller=HuangDriver,
-        backends=("eager",), load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
+        backends=("eager", "onnxruntime"), load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
         description="Huang et al.: RGB-D fused at the input, segmentation decoder, command branches (Algorithm 2)"),
 }
 
@@ -388,13 +391,15 @@ class EagerModelBackend:
 def resolve_model_backend(spec: ModelSpec, backend: str) -> str:
     """The backend ``spec``'s model runs on when ``backend`` is asked for: 'fast' is the fastest it has; a named
     backend it lacks raises :class:`BackendUnavailableError`."""
-    if backend == "fast" and "onnxruntime" not in spec.backends and "openvino" not in spec.backends:
-        return "eager"
-    from .runtime import resolve_backend_name
+    from .runtime import FAST_BACKEND_PREFERENCE, openvino_available, resolve_backend_name
 
+    if backend == "fast":
+        usable = [b for b in FAST_BACKEND_PREFERENCE if b in spec.backends
+                  and (b != "openvino" or openvino_available())]
+        return usable[0] if usable else "eager"
     name = resolve_backend_name(backend)
     if name not in spec.backends:
         raise BackendUnavailableError(
-            f"model {spec.name!r} has the backends {list(spec.backends)} only, not {backend!r}: the ONNX/OpenVINO "
-            f"export (deepipc.backends) is DeepIPC's perception/driving split; run {spec.name} with backend 'eager'")
+            f"model {spec.name!r} has the backends {list(spec.backends)} only, not {backend!r}: the OpenVINO path "
+            f"(deepipc.backends) is DeepIPC's perception/driving split")
     return name

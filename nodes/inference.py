@@ -12,8 +12,8 @@ Model choice: ``--checkpoint PATH`` (the default is the project's shipped checkp
 ``--untrained CONFIG`` (with ``--model``) for a clearly labelled random model (pipeline smoke runs). The checkpoint
 names its model (``deepipc``, ``aim-mt``, ``huang``: ``deepipc.models``), and the node runs whichever it is; the
 baselines have no BEV image and Huang et al. no waypoints (:func:`plan_waypoints`). ``--backend`` picks the CPU
-runtime (``fast``: OpenVINO if installed, else ONNX Runtime, for DeepIPC; the baselines run eager; ``eager`` is the
-PyTorch reference).
+runtime (``fast``: OpenVINO if installed, else ONNX Runtime, for DeepIPC; ONNX Runtime for the baselines; ``eager``
+is the PyTorch reference).
 """
 
 from __future__ import annotations

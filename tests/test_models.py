@@ -107,11 +107,11 @@ def test_the_shipped_checkpoint_has_no_model_name_and_loads_as_deepipc_unchanged
 
 # --- predictor -----------------------------------------------------------------------------------------------------
 
-def _observation():
+def _observation(seed=0):
     from deepipc.geometry import CameraIntrinsics
     from deepipc.observation import Observation
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     return Observation(rgb=rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8),
                        depth=rng.uniform(1, 30, (720, 1280)).astype(np.float32),
                        intrinsics=CameraIntrinsics(700, 700, 640, 360),
@@ -141,12 +141,21 @@ def test_the_predictor_runs_every_model_from_its_checkpoint(name, waypoints, bev
 
 
 @pytest.mark.parametrize("name", ["aim-mt", "huang"])
-def test_a_baseline_refuses_a_fast_backend_by_name_and_gets_eager_for_fast(name):
+def test_a_baseline_runs_on_onnxruntime_as_eager_does_and_refuses_openvino(name, tmp_path):
     from deepipc.inference import Predictor
 
-    with pytest.raises(BackendUnavailableError, match=f"model '{name}' has the backends \\['eager'\\] only"):
-        Predictor.untrained("tiny", model=name, backend="onnxruntime", warmup_runs=0)
-    assert Predictor.untrained("tiny", model=name, backend="fast", warmup_runs=0).backend.name == "eager"
+    with pytest.raises(BackendUnavailableError, match=f"model '{name}' has the backends \\['eager', 'onnxruntime'\\]"):
+        Predictor.untrained("tiny", model=name, backend="openvino", warmup_runs=0)
+    with pytest.raises(BackendUnavailableError, match="runs in fp32 only, not 'bf16'"):
+        Predictor.untrained("tiny", model=name, backend="onnxruntime", precision="bf16", warmup_runs=0)
+    p = Predictor.untrained("tiny", model=name, backend="fast", cache_dir=tmp_path, num_threads=1, warmup_runs=1)
+    assert p.backend.name == "onnxruntime" and p.backend.path.is_file()
+    observations = [_observation(seed) for seed in range(3)]
+    dev = p.compare_with_eager(observations)
+    assert dev.frames == 3 and dev.within(waypoints_m=1e-4, controls=1e-4, seg_pixel_fraction=1e-3), dev
+    eager = Predictor.untrained("tiny", model=name, backend="eager", warmup_runs=0)
+    a, b = p(observations[0]), eager(observations[0])
+    assert abs(a.steering - b.steering) < 1e-4 and abs(a.throttle - b.throttle) < 1e-4
 
 
 def test_plan_waypoints_refuses_too_few():
