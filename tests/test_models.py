@@ -244,3 +244,27 @@ def test_each_model_runs_the_online_evaluation(trained, tmp_path, capsys):
     assert set(d) >= {"interventions_mean", "intervention_s_mean", "completed_fraction", "collisions"}
     res = json.loads((tmp_path / "res" / "online.json").read_text())
     assert res["architecture"] == name and res["runs"][0]["plans"] >= 4  # the model drove, at 4 Hz
+
+
+def test_deepipc_train_model_trains_the_named_model(tmp_path, capsys, monkeypatch):
+    from study import train_cmd
+    from study.collect import RunSpec, collect_run
+    from test_collect_train_eval import SIM_S
+
+    rec = tmp_path / "rec" / "trainval" / "trainval_01_noon_r1.mcap"  # deepipc train reads train-val recordings
+    collect_run(testing.default_world(), RunSpec("trainval_01", "trainval", "noon", 1), rec, store=(64, 128),
+                max_s=SIM_S, cache_dir=testing.cache_dir())
+
+    p = argparse.ArgumentParser()
+    train_cmd.add_arguments(p)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--model", "transfuser"])
+    assert "invalid choice: 'transfuser'" in capsys.readouterr().err
+    args = p.parse_args(["--model", "huang", "--config", "tiny", "--recordings", str(rec.parent),
+                         "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--epochs", "1",
+                         "--threads", "1", "--json"])
+    monkeypatch.setattr("sys.argv", ["deepipc", "train", "--model", "huang"])
+    assert train_cmd.run(args) == 0
+    ck = load_checkpoint(tmp_path / "out" / "best.pt")
+    assert ck.model_name == "huang" and ck.metadata.extra["options"]["model"] == "huang"
+    assert ck.metadata.extra["command"] == "deepipc train --model huang"
