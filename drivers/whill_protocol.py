@@ -51,48 +51,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterator
 
 from vehicle.whill import CURVATURE_MAX, TRACK_WIDTH_M
-
-SOF = 0xAF
-BAUD = 38400
-
-CMD_START = 0x00
-CMD_STOP = 0x01
-CMD_POWER = 0x02
-CMD_JOYSTICK = 0x03
-CMD_SPEED_PROFILE = 0x04
-CMD_VELOCITY = 0x08
-RESP_POWER_ON = 0x52
-
-DATASET0 = 0x00
-DATASET1 = 0x01
-DATASET1_LEN = 31  # LEN byte of a dataset-1 frame with the time counter
-DATASET1_LEN_OLD = 30  # without it (early CR firmware)
+# The framing and the ids are shared with the emulator; imported here, so the bridge's users find them as before.
+from vehicle.whill_wire import (BAUD, CMD_JOYSTICK, CMD_POWER, CMD_SPEED_PROFILE, CMD_START, CMD_STOP,  # noqa: F401
+                                CMD_VELOCITY, COMMAND_LENGTH, DATASET0, DATASET1, DATASET1_LEN, DATASET1_LEN_OLD,
+                                MAX_LEN, RESP_POWER_ON, SOF, VEL_UNIT_KMH, Frame, FrameParser, checksum, frame)
 
 JOY_MAX = 100
 VEL_FRONT_MIN, VEL_FRONT_MAX = -500, 1500
 VEL_SIDE_MAX = 750
-VEL_UNIT_KMH = 0.004
-
-# Payload length of each host command (command byte included), as the specification and the SDK list them.
-COMMAND_LENGTH = {CMD_START: 5, CMD_STOP: 1, CMD_POWER: 2, CMD_JOYSTICK: 4, CMD_SPEED_PROFILE: 11,
-                  0x05: 2, 0x06: 3, CMD_VELOCITY: 6}
-MAX_LEN = 40  # no frame of either direction is longer; a larger LEN byte is garbage
-
-
-def checksum(data: bytes) -> int:
-    c = 0
-    for b in data:
-        c ^= b
-    return c
-
-
-def frame(payload: bytes) -> bytes:
-    """0xAF, LEN, payload, XOR checksum."""
-    body = bytes([SOF, len(payload) + 1]) + bytes(payload)
-    return body + bytes([checksum(body)])
 
 
 def _s8(v: int) -> int:
@@ -278,66 +246,6 @@ class DriveMapping:
 
 # ---------------------------------------------------------------------------------------------------------------
 # WHILL -> host
-
-
-@dataclass(frozen=True)
-class Frame:
-    payload: bytes  # LEN-1 bytes, payload[0] = command id or dataset number
-
-    @property
-    def kind(self) -> int:
-        return self.payload[0]
-
-
-class FrameParser:
-    """Turns a byte stream into checksum-valid frames, resynchronising on garbage. Pure: feed bytes, get frames.
-
-    Counters: ``frames`` (good), ``bad_checksum``, ``bad_length`` (a LEN byte no frame has), ``skipped`` (bytes
-    dropped while looking for a frame start)."""
-
-    def __init__(self, max_len: int = MAX_LEN):
-        self.buf = bytearray()
-        self.max_len = max_len
-        self.frames = 0
-        self.bad_checksum = 0
-        self.bad_length = 0
-        self.skipped = 0
-
-    def feed(self, data: bytes) -> Iterator[Frame]:
-        buf = self.buf
-        buf += data
-        while True:
-            i = buf.find(SOF)
-            if i < 0:
-                self.skipped += len(buf)
-                buf.clear()
-                return
-            if i:
-                self.skipped += i
-                del buf[:i]
-            if len(buf) < 2:
-                return
-            n = buf[1]
-            if n < 2 or n > self.max_len:
-                self.bad_length += 1
-                self.skipped += 1
-                del buf[:1]
-                continue
-            if len(buf) < n + 2:
-                return
-            raw = bytes(buf[:n + 2])
-            if checksum(raw) != 0:
-                self.bad_checksum += 1
-                self.skipped += 1
-                del buf[:1]
-                continue
-            del buf[:n + 2]
-            self.frames += 1
-            yield Frame(raw[2:-1])
-
-    def counters(self) -> dict[str, int]:
-        return {"frames": self.frames, "bad_checksum": self.bad_checksum, "bad_length": self.bad_length,
-                "skipped_bytes": self.skipped}
 
 
 def _i16(b: bytes, i: int) -> int:

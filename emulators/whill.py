@@ -33,30 +33,14 @@ from bus.core import Inputs, Out
 from drivers_mock.whill import MAX_STEP_S, MockWhill, add_args as add_mock_args, build as build_plant
 from units import NS
 from vehicle.whill import COMMAND_HOLD_S, SPEED_SETTING_MPS
+from vehicle.whill_wire import (CMD_JOYSTICK, CMD_POWER, CMD_START, CMD_STOP, CMD_VELOCITY, DATASET1,
+                                RESP_POWER_ON, VEL_UNIT_KMH, FrameParser, frame)
 
 from emulators.device import EmulatorCore, add_wire_args, port_from_args
 from emulators.faults import FaultSchedule
 from emulators.pty_port import PtyPort
 
-SOF = 0xAF
-MAX_LEN = 40
-CMD_START, CMD_STOP, CMD_POWER, CMD_JOYSTICK, CMD_VELOCITY = 0x00, 0x01, 0x02, 0x03, 0x08
-RESP_POWER_ON = 0x52
-DATASET1 = 0x01
-KMH_UNIT = 0.004
 COUNTERS = {"cr": (201, 1_000_000), "cr2": (256, 10_000_000)}  # (modulus, ns per count)
-
-
-def xor(data: bytes) -> int:
-    c = 0
-    for b in data:
-        c ^= b
-    return c
-
-
-def frame(payload: bytes) -> bytes:
-    body = bytes([SOF, len(payload) + 1]) + bytes(payload)
-    return body + bytes([xor(body)])
 
 
 def _s8(b: int) -> int:
@@ -76,7 +60,7 @@ def encode_dataset1(*, right_angle_rad: float, left_angle_rad: float, right_spee
         return int(round(math.remainder(a, 2 * math.pi) / 0.001))
 
     def speed(kmh: float) -> int:
-        return max(-32768, min(32767, int(round(kmh / KMH_UNIT))))
+        return max(-32768, min(32767, int(round(kmh / VEL_UNIT_KMH))))
 
     p = bytearray([DATASET1]) + bytes(12)  # accelerometer and gyro: zero on current firmware
     p += bytes([joy_front & 0xFF, joy_side & 0xFF, max(0, min(100, int(battery_pct)))])
@@ -87,40 +71,6 @@ def encode_dataset1(*, right_angle_rad: float, left_angle_rad: float, right_spee
     if counter is not None:
         p.append(counter & 0xFF)
     return frame(bytes(p))
-
-
-class HostFrames:
-    """The host's frames out of its byte stream (garbage and bad checksums skipped, counted)."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray()
-        self.bad = 0
-
-    def feed(self, data: bytes) -> list[bytes]:
-        buf, out = self.buf, []
-        buf += data
-        while True:
-            i = buf.find(SOF)
-            if i < 0:
-                buf.clear()
-                return out
-            del buf[:i]
-            if len(buf) < 2:
-                return out
-            n = buf[1]
-            if not 2 <= n <= MAX_LEN:
-                self.bad += 1
-                del buf[:1]
-                continue
-            if len(buf) < n + 2:
-                return out
-            raw = bytes(buf[:n + 2])
-            if xor(raw) != 0:
-                self.bad += 1
-                del buf[:1]
-                continue
-            del buf[:n + 2]
-            out.append(raw[2:-1])
 
 
 class JoystickPlant(MockWhill):
@@ -169,7 +119,7 @@ class WhillEmulator(EmulatorCore):
         self.plant = plant
         self.model = model
         self.hold_ns = int(hold_s * NS)
-        self.host = HostFrames()
+        self.host = FrameParser()  # the host's frames (garbage and bad checksums skipped, counted)
         self.power = power_on
         self.interval_ns: int | None = None  # None: not streaming
         self.next_data_ns = 0
@@ -204,7 +154,7 @@ class WhillEmulator(EmulatorCore):
             else:
                 front = int.from_bytes(p[2:4], "big", signed=True)
                 side = int.from_bytes(p[4:6], "big", signed=True)
-                v, half = front * KMH_UNIT / 3.6, side * KMH_UNIT / 3.6
+                v, half = front * VEL_UNIT_KMH / 3.6, side * VEL_UNIT_KMH / 3.6
                 pl = self.plant
                 self.command = (v, half, round(100 * v / pl.fwd_mps), round(100 * half / pl.turn_mps), now_ns)
         else:
@@ -213,8 +163,8 @@ class WhillEmulator(EmulatorCore):
 
     def _obey_all(self, host: bytes, now_ns: int) -> bytes:
         """Obeys every whole frame in ``host``; returns the answers."""
-        out = b"".join(self._obey(p, now_ns) for p in self.host.feed(host))
-        self.counters["host.bad_frames"] = self.host.bad
+        out = b"".join(self._obey(f.payload, now_ns) for f in self.host.feed(host))
+        self.counters["host.bad_frames"] = self.host.bad_checksum + self.host.bad_length
         return out
 
     def _live(self, now_ns: int) -> bool:
