@@ -190,10 +190,15 @@ def test_a_recording_served_with_the_same_channels(tmp_path, children):
     client = FoxgloveClient(url)
     client.wait_for_topics(set(WANT), timeout=30)
     _check_advertised(client)
-    got = _receive_all(client, set(WANT))
-    _check_messages(got)
-    stats = got["/deepipc/view/stats"]
+    _check_messages(_receive_all(client, set(WANT) - {"/deepipc/view/stats"}))
+    # The counters on a connection of their own: on the first one, still subscribed to every image, the server's
+    # queue for this (slow, decoding) client is full and drops what comes, the once-a-second counters as likely as
+    # any frame.
+    watcher = FoxgloveClient(url)
+    watcher.wait_for_topics({"/deepipc/view/stats"}, timeout=30)
+    stats = _receive_all(watcher, {"/deepipc/view/stats"})["/deepipc/view/stats"]
     assert stats["subscriptions"] >= len(WANT) and stats["received"][K.key("camera.rgbd", VEH)] >= 1
+    watcher.close()
     client.close()
 
 
