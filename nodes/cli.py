@@ -136,6 +136,7 @@ PLUGINS: dict[str, tuple[str, str]] = {
     "eval-offline": ("the paper's offline test (Table 3) on test recordings", "study.eval_offline"),
     "eval-online": ("the paper's online test (Table 4): closed-loop drives with the safety driver",
                     "study.eval_online"),
+    "compare": ("models side by side: Tables 2, 3 and 4 on the same test drives", "study.compare"),
 }
 
 
@@ -178,7 +179,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 # already imported (``deepipc hz`` does not import torch to check for a checkpoint error); anything else is a bug
 # and keeps its traceback.
 INPUT_ERRORS = ("deepipc.checkpoint:CheckpointError", "deepipc.dataset:DatasetError", "drivers_mock.world:WorldError",
-                "deepipc.route_file:RouteFileError",
+                "deepipc.route_file:RouteFileError", "study.compare:CompareError",
                 "nodes.supervisor:ProcessListError", "bus.session:BusError", "drivers.link:PortError")
 
 

@@ -69,7 +69,7 @@ def test_routes(args) -> list[str]:
 
 def command_line() -> str:
     argv = sys.argv
-    if argv[1:2] and argv[1] in ("eval-offline", "eval-online", "train", "collect"):
+    if argv[1:2] and argv[1] in ("eval-offline", "eval-online", "train", "collect", "compare"):
         return "deepipc " + " ".join(shlex.quote(a) for a in argv[1:])
     return " ".join(shlex.quote(a) for a in argv)
 
