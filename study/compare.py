@@ -31,13 +31,18 @@ import csv
 import io
 import json
 import math
+import os
 import platform
 import statistics
 import sys
 import time
 from pathlib import Path
 
-from study.eval_offline import RUNS, command_line, out_dir, test_routes
+# Table 2 times torch as bench/inference.py does: OpenMP threads that busy-wait would take the cores from the next
+# model's calls on a shared machine. Must be set before torch is imported (the command line imports this first).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from study.eval_offline import RUNS, command_line, out_dir, test_routes  # noqa: E402
 
 TRAIN_DONE = "compare_train.json"  # written when a --train-first training has used its budget
 
