@@ -212,8 +212,8 @@ def export_onnx(model: DeepIPC, cache_dir: str | os.PathLike | None = None) -> E
 
 
 def create_backend(name: str, model: DeepIPC, *, cache_dir: str | os.PathLike | None = None,
-                   num_threads: int | None = None, precision: str | None = None,
-                   warmup_runs: int = 3) -> InferenceBackend:
+                   num_threads: int | None = None, precision: str | None = None, calibration=None,
+                   calibration_samples: int | None = None, warmup_runs: int = 3) -> InferenceBackend:
     """Build and warm up a backend for ``model``."""
     name = resolve_backend_name(name)
     if name == "eager":
@@ -225,6 +225,7 @@ def create_backend(name: str, model: DeepIPC, *, cache_dir: str | os.PathLike | 
             raise ValueError("the onnxruntime backend runs fp32 only")
         backend = OnnxRuntimeBackend(export_onnx(model, cache_dir), model.config, num_threads)
     else:
-        backend = OpenVinoBackend(export_onnx(model, cache_dir), model.config, num_threads, precision)
+        backend = OpenVinoBackend(export_onnx(model, cache_dir), model.config, num_threads, precision, calibration,
+                                  calibration_samples)
     backend.warmup(warmup_runs)
     return backend

@@ -150,11 +150,13 @@ class Predictor:
                  policy_weights: PolicyWeights | None = None, untrained: bool = False,
                  cache_dir: str | os.PathLike | None = None, num_threads: int | None = None,
                  precision: str | None = None, warmup_runs: int = 3, source: str | None = None,
-                 metadata: TrainingMetadata | None = None, policy_weights_origin: str | None = None) -> None:
+                 metadata: TrainingMetadata | None = None, policy_weights_origin: str | None = None,
+                 calibration=None, calibration_samples: int | None = None) -> None:
         """Prefer :meth:`load` or :meth:`untrained`. ``backend``: 'eager' (reference), 'onnxruntime',
         'openvino' or 'fast' (OpenVINO if installed, else ONNX Runtime). ``num_threads`` limits the backend's
-        threads (for 'eager' it sets torch's global thread count). ``precision``: 'bf16' or 'fp32' for OpenVINO
-        (default bf16 where the CPU supports it)."""
+        threads (for 'eager' it sets torch's global thread count). ``precision``: 'bf16', 'fp32' or 'int8' for
+        OpenVINO (default bf16 where the CPU supports it); 'int8' needs ``calibration``, data-set caches of trainval
+        recordings (:mod:`deepipc.int8`)."""
         import torch
 
         from .backends import create_backend
@@ -174,6 +176,8 @@ class Predictor:
         if spec.name == "deepipc":
             self.backend: InferenceBackend = create_backend(backend, self._model, cache_dir=cache_dir,
                                                             num_threads=num_threads, precision=precision,
+                                                            calibration=calibration,
+                                                            calibration_samples=calibration_samples,
                                                             warmup_runs=warmup_runs)
         elif backend == "onnxruntime":
             from .single_graph import SingleGraphOnnxBackend
@@ -263,7 +267,8 @@ class Predictor:
     def _from_prepared(cls, entry: prepared_cache.PreparedModel, backend: str, *,
                        control_config: ControlConfig | None = None, policy_weights: PolicyWeights | None = None,
                        cache_dir: str | os.PathLike | None = None, num_threads: int | None = None,
-                       precision: str | None = None, warmup_runs: int = 3) -> "Predictor":
+                       precision: str | None = None, warmup_runs: int = 3, calibration=None,
+                       calibration_samples: int | None = None) -> "Predictor":
         """A predictor on the cached export of a checkpoint (see "Start-up" in the module doc): no torch."""
         self = cls.__new__(cls)
         weights, origin = (policy_weights, "caller") if policy_weights is not None else \
@@ -276,7 +281,8 @@ class Predictor:
                 raise ValueError("the onnxruntime backend runs fp32 only")
             self.backend = OnnxRuntimeBackend(entry.graphs, entry.config, num_threads)
         else:
-            self.backend = OpenVinoBackend(entry.graphs, entry.config, num_threads, precision)
+            self.backend = OpenVinoBackend(entry.graphs, entry.config, num_threads, precision, calibration,
+                                           calibration_samples)
         self.backend.warmup(warmup_runs)
         log.info("loaded %s from its prepared export %s (config %r, epoch %s); policy betas from %s: %s",
                  entry.checkpoint, entry.graphs.directory.name, entry.config.name, entry.metadata.get("epoch"),

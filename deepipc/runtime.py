@@ -234,7 +234,10 @@ class OpenVinoBackend(InferenceBackend):
     name = "openvino"
 
     def __init__(self, graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int | None = None,
-                 precision: str | None = None) -> None:
+                 precision: str | None = None, calibration=None, calibration_samples: int | None = None) -> None:
+        """``precision='int8'`` runs the perception graph quantized by NNCF (:mod:`deepipc.int8`, calibrated on
+        the data-set caches of trainval recordings named by ``calibration``, cached in the export); the driving
+        graph stays fp32."""
         ov = _import_openvino()
         self.config = config
         self.graphs = graphs
@@ -242,16 +245,24 @@ class OpenVinoBackend(InferenceBackend):
         capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
         if precision is None:
             precision = "bf16" if "BF16" in capabilities else "fp32"
-        if precision not in ("bf16", "fp32"):
-            raise ValueError(f"openvino precision must be 'bf16' or 'fp32', got {precision!r}")
+        if precision not in ("bf16", "fp32", "int8"):
+            raise ValueError(f"openvino precision must be 'bf16', 'fp32' or 'int8', got {precision!r}")
         if precision == "bf16" and "BF16" not in capabilities:
             raise ValueError(f"this CPU has no native bf16 (OpenVINO capabilities {capabilities}); use 'fp32'")
         self.precision = precision
+        self.perception_graph = self.graphs.perception
+        self.int8 = None
+        if precision == "int8":
+            from .int8 import CALIBRATION_SAMPLES, quantized_perception
+
+            self.int8 = quantized_perception(graphs, config, calibration, calibration_samples or CALIBRATION_SAMPLES)
+            self.perception_graph = self.int8.graph
         cache = self.graphs.directory / "openvino-cache"
         common = {"PERFORMANCE_HINT": "LATENCY", "CACHE_DIR": str(cache)}
         if num_threads:
             common["INFERENCE_NUM_THREADS"] = int(num_threads)
-        ov_precision = {"bf16": "bf16", "fp32": "f32"}[precision]
+        # int8: the quantized layers run in int8 whatever the hint; what stays in floating point runs in f32.
+        ov_precision = {"bf16": "bf16", "fp32": "f32", "int8": "f32"}[precision]
         try:
             self._compile(core, common, ov_precision)
         except RuntimeError as e:
@@ -265,7 +276,7 @@ class OpenVinoBackend(InferenceBackend):
         self._driving_request = self.driving.create_infer_request()
 
     def _compile(self, core, common: dict, ov_precision: str) -> None:
-        self.perception = core.compile_model(str(self.graphs.perception), "CPU",
+        self.perception = core.compile_model(str(self.perception_graph), "CPU",
                                              {**common, "INFERENCE_PRECISION_HINT": ov_precision})
         self.driving = core.compile_model(str(self.graphs.driving), "CPU",
                                           {**common, "INFERENCE_PRECISION_HINT": "f32"})
