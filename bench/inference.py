@@ -66,15 +66,19 @@ def timed_call(predictor, obs) -> tuple[float, object]:
 
 def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, threads: int | None,
                  cache_dir: str | None, precision: str | None, block: int = 10,
-                 frames: list[NetworkInputs] | None = None) -> dict:
+                 frames: list[NetworkInputs] | None = None, calibration: list[str] | None = None,
+                 calibration_samples: int | None = None, perf_counts: bool = False) -> dict:
     cfg = model.config
     observations = [synthetic_observation(seed=100 + i) for i in range(num_obs)]
     common = dict(num_threads=threads, cache_dir=cache_dir)
     t0 = time.perf_counter()
     eager = Predictor(model, "eager", **common)
     t1 = time.perf_counter()
-    fast = Predictor(model, fast_backend, precision=precision, **common)
+    fast = Predictor(model, fast_backend, precision=precision, calibration=calibration,
+                     calibration_samples=calibration_samples, **common)
     t2 = time.perf_counter()
+    # int8 is judged against fp32 on the same backend, timed in the same blocks (the goal is a ratio to fp32).
+    fp32 = Predictor(model, fast_backend, precision="fp32", **common) if precision == "int8" else None
 
     # Deviation: same observation sequence, fresh PID state on both.
     eager.reset()
@@ -94,11 +98,15 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
     # right after an eager call the fast backend measured ~8 ms slower (paper; caches and the other runtime's
     # threads), which a node running only the fast backend never sees; alternating still exposes both to the same
     # machine load.
-    eager_ms, fast_ms, fast_parts = [], [], []
+    eager_ms, fast_ms, fast_parts, fp32_ms = [], [], [], []
     for start in range(0, repeats, block):
         n = min(block, repeats - start)
         for i in range(start, start + n):
             eager_ms.append(timed_call(eager, observations[i % num_obs])[0])
+        if fp32 is not None:
+            timed_call(fp32, observations[0])
+            for i in range(start, start + n):
+                fp32_ms.append(timed_call(fp32, observations[i % num_obs])[0])
         timed_call(fast, observations[0])  # one untimed call after the switch
         for i in range(start, start + n):
             ms, pred = timed_call(fast, observations[i % num_obs])
@@ -106,6 +114,17 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
             fast_parts.append(pred.timing)
 
     recorded = frame_deviation(eager, fast, frames) if frames else {}
+    extra = {}
+    if fp32 is not None:
+        f32_med = statistics.median(fp32_ms)
+        extra = {"fp32_ms": round(f32_med, 2), "fp32_min_ms": round(min(fp32_ms), 2),
+                 "int8_speedup_vs_fp32": round(f32_med / statistics.median(fast_ms), 2),
+                 "int8_calibration_frames": int(len(np.load(fast.backend.int8.calibration)["rgb"]))}
+        if frames:
+            extra.update({f"vs_fp32_{k}": v for k, v in frame_deviation(fp32, fast, frames).items()})
+        if perf_counts:
+            extra["perf_counts_ms"] = {"fp32": layer_times(fp32.backend, frames or []),
+                                       "int8": layer_times(fast.backend, frames or [])}
 
     flops = count_flops(model)["total"]
     e_med, f_med = statistics.median(eager_ms), statistics.median(fast_ms)
@@ -136,7 +155,38 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
         "setup_s": {"eager": round(t1 - t0, 1), "fast": round(t2 - t1, 1)},
         "repeats": repeats,
         **recorded,
+        **extra,
     }
+
+
+def layer_times(backend, frames: list[NetworkInputs], runs: int = 10) -> dict:
+    """Perception-graph time per OpenVINO kernel kind (exec type, e.g. ``jit_avx2_I8``; ms per frame, median
+    frame of ``runs``), from OpenVINO's own counters (``PERF_COUNT``) on a separately compiled copy."""
+    import openvino as ov
+
+    compiled = ov.Core().compile_model(str(backend.perception_graph), "CPU", {
+        "PERFORMANCE_HINT": "LATENCY", "PERF_COUNT": True,
+        "INFERENCE_PRECISION_HINT": "f32" if backend.precision in ("fp32", "int8") else "bf16"})
+    request = compiled.create_infer_request()
+    c = backend.config
+    inputs = frames[0] if frames else NetworkInputs(
+        rgb=np.zeros((1, c.input_height, c.input_width, 3), np.uint8),
+        point_cloud=np.zeros((1, c.input_height, c.input_width, 3), np.float32),
+        route_points=np.zeros((1, 2, 2), np.float32), wheel_speeds=np.zeros((1, 2), np.float32))
+    feed = {"rgb": inputs.rgb, "bev_cells": backend.bev_cells(inputs)}
+    per_run = []
+    for _ in range(runs + 2):
+        request.infer(feed)
+        totals: dict[str, float] = {}
+        for p in request.get_profiling_info():
+            key = f"{p.node_type}/{p.exec_type}"
+            totals[key] = totals.get(key, 0.0) + p.real_time.total_seconds() * 1e3
+        per_run.append(totals)
+    per_run = per_run[2:]  # the first runs allocate
+    keys = sorted({k for t in per_run for k in t})
+    med = {k: statistics.median(t.get(k, 0.0) for t in per_run) for k in keys}
+    top = dict(sorted(med.items(), key=lambda kv: -kv[1])[:12])
+    return {"total": round(sum(med.values()), 2), **{k: round(v, 2) for k, v in top.items()}}
 
 
 def cached_frames(roots: list[str], config, count: int) -> list[NetworkInputs]:
@@ -181,7 +231,14 @@ def main(argv=None) -> int:
     parser.add_argument("--block", type=int, default=10, help="calls per backend before switching (default 10)")
     parser.add_argument("--fast-backend", default="fast",
                         help="openvino, onnxruntime or fast (= openvino if installed) (default fast)")
-    parser.add_argument("--precision", default=None, help="fast backend precision: bf16 or fp32 (default: best)")
+    parser.add_argument("--precision", default=None,
+                        help="fast backend precision: bf16, fp32 or int8 (int8 is also timed against fp32; needs "
+                             "--calibration) (default: best)")
+    parser.add_argument("--calibration", default=None,
+                        help="comma-separated data-set caches of trainval recordings to calibrate int8 on")
+    parser.add_argument("--calibration-samples", type=int, default=None, help="int8 calibration frames (default 300)")
+    parser.add_argument("--perf-counts", action="store_true",
+                        help="with int8: perception time per OpenVINO kernel kind, fp32 and int8 (PERF_COUNT)")
     parser.add_argument("--threads", type=int, default=None, help="backend threads (default: all cores)")
     parser.add_argument("--checkpoint", default=None, help="bench this checkpoint instead of random weights")
     parser.add_argument("--frames", default=None,
@@ -214,8 +271,9 @@ def main(argv=None) -> int:
     for name, model in models.items():
         frames = (cached_frames([f.strip() for f in args.frames.split(",") if f.strip()], model.config,
                                 args.frame_count) if args.frames else None)
+        calibration = [c.strip() for c in args.calibration.split(",") if c.strip()] if args.calibration else None
         r = bench_config(model, fast_backend, args.repeats, args.observations, args.threads, args.cache_dir,
-                         args.precision, args.block, frames)
+                         args.precision, args.block, frames, calibration, args.calibration_samples, args.perf_counts)
         results[model.config.name if name == "checkpoint" else name] = r
         print(f"\n[{name}] {r['params']:,} params, input {r['input']}, {r['gflops']} GFLOP/frame")
         print(f"  eager          median {r['eager_ms']:8.2f} ms  p90 {r['eager_p90_ms']:8.2f}  "
@@ -233,6 +291,16 @@ def main(argv=None) -> int:
             print(f"  on {r['frames']} recorded frames: waypoints max {r['frames_wp_dev_m']:.2e} m, median "
                   f"{r['frames_wp_dev_median_m']:.2e} m; MLP commands max {r['frames_mlp_dev']:.2e}; seg pixels "
                   f"differing max {100 * r['frames_seg_pixels_differing']:.3f} %")
+        if "fp32_ms" in r:
+            print(f"  openvino-fp32   median {r['fp32_ms']:8.2f} ms  min {r['fp32_min_ms']:8.2f}: int8 is "
+                  f"{r['int8_speedup_vs_fp32']}x fp32 ({r['int8_calibration_frames']} calibration frames)")
+        if "vs_fp32_frames" in r:
+            print(f"  int8 vs fp32 on {r['vs_fp32_frames']} recorded frames: waypoints max "
+                  f"{r['vs_fp32_frames_wp_dev_m']:.2e} m, median {r['vs_fp32_frames_wp_dev_median_m']:.2e} m; MLP "
+                  f"commands max {r['vs_fp32_frames_mlp_dev']:.2e}; seg pixels differing max "
+                  f"{100 * r['vs_fp32_frames_seg_pixels_differing']:.3f} %")
+        for kind, times in r.get("perf_counts_ms", {}).items():
+            print(f"  {kind} perception by kernel (ms): " + ", ".join(f"{k} {v}" for k, v in times.items()))
         print(f"  setup: eager {r['setup_s']['eager']} s, fast {r['setup_s']['fast']} s (export/compile or cache, "
               f"warm-up)")
     if args.json:

@@ -154,8 +154,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
     # of eager on waypoints, ~17 ms for lite here), while bf16 moves lite's waypoints by ~1 mm, up to 1.5 cm on a
     # recorded frame (segmentation argmax flips at class edges). bf16 is for a model too slow in fp32 (the paper
     # config: ~55-60 vs ~110 ms).
-    g.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="fp32",
-                   help="OpenVINO precision: fp32 (default), bf16, auto (bf16 where the CPU has it)")
+    g.add_argument("--precision", choices=("fp32", "bf16", "int8", "auto"), default="fp32",
+                   help="OpenVINO precision: fp32 (default), bf16, int8 (needs --calibration), auto (bf16 where the "
+                        "CPU has it)")
+    g.add_argument("--calibration", default=None,
+                   help="int8: data-set caches of trainval recordings to calibrate on (quantized once, then cached)")
     g.add_argument("--no-images", action="store_true", help="do not publish the seg/BEV monitoring images")
 
 
@@ -167,6 +170,8 @@ def build_predictor(args: argparse.Namespace):
     # node (each ~0.1-0.2 s here), and the first real frames warm the rest.
     kw = {"num_threads": args.threads, "precision": None if args.precision == "auto" else args.precision,
           "warmup_runs": 1}
+    if args.calibration:
+        kw["calibration"] = args.calibration
 
     args.checkpoint = args.checkpoint or None  # the process list passes "" for "the shipped one"
     if args.untrained and args.checkpoint:

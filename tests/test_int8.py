@@ -103,3 +103,17 @@ def test_int8_without_calibration_data_is_refused_by_name(tmp_path, trainval_cac
 def test_test_split_recordings_are_refused_for_calibration(tmp_path_factory):
     with pytest.raises(int8.CalibrationMissingError, match="'trainval' recordings only, not .*'test'"):
         int8.calibration_runs([_cache(tmp_path_factory, "test")])
+
+
+def test_the_inference_node_takes_int8_with_its_calibration(quantized, trainval_cache, tmp_path):
+    import argparse
+
+    from nodes.inference import add_args, build_predictor
+
+    p = argparse.ArgumentParser()
+    add_args(p)
+    with pytest.raises(int8.CalibrationMissingError, match="needs calibration data"):
+        build_predictor(p.parse_args(["--untrained", "tiny", "--backend", "openvino", "--precision", "int8"]))
+    args = p.parse_args(["--untrained", "tiny", "--backend", "openvino", "--precision", "int8", "--calibration",
+                         str(trainval_cache)])
+    assert args.calibration == str(trainval_cache)
