@@ -229,7 +229,15 @@ class OpenVinoBackend(InferenceBackend):
     and fp32 after them, as many pixels flip, so a precise segmentation head alone would not help. (On 40 frames of
     test_02 and test_05, moving the BEV cells to NumPy took bf16 from 2.6 cm worst / 5.3 mm median to 5.8 / 0.9 mm:
     most of the old deviation was OpenVINO's cell rounding, see :func:`deepipc.bev.bev_cell_index`.) Check your
-    own checkpoint with ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``."""
+    own checkpoint with ``Predictor.compare_with_eager`` or ``bench/inference.py --checkpoint``.
+
+    int8 (:mod:`deepipc.int8`; shipped ``lite``, 300 calibration frames of 3 trainval drives, measured on a 2-core
+    Xeon with AVX-512 VNNI and AMX): the offline total metric on 336 test frames of 2 test drives moved by +0.0005
+    against fp32 (``bench/int8_offline.py``); on 60 of those frames the waypoints moved 9.5 mm median and 7.1 cm
+    worst, the MLP commands up to 0.062, 2.6 % of the pixels changed class. Speed: 29.0 vs 34.7 ms end to end
+    (1.19x fp32), perception 25.1 vs 30.6 ms: the int8 convolutions are ~2.5x faster, but the depthwise
+    convolutions and the fused element-wise subgraphs (activations, squeeze-excite, the quantize steps between
+    them) stay in f32 and take 8.3 ms of the 25 (``bench/inference.py --precision int8 --perf-counts``)."""
 
     name = "openvino"
 
