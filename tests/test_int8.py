@@ -6,15 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("openvino")
-pytest.importorskip("nncf")
-
-from deepipc import int8  # noqa: E402
-from deepipc.inference import Predictor  # noqa: E402
-from deepipc.observation import NetworkInputs  # noqa: E402
-from drivers_mock import testing  # noqa: E402
-from study.collect import RunSpec, collect_run  # noqa: E402
-from test_collect_train_eval import SIM_S  # noqa: E402
+from deepipc import int8
+from deepipc.inference import Predictor
+from deepipc.observation import NetworkInputs
+from drivers_mock import testing
+from study.collect import RunSpec, collect_run
+from test_collect_train_eval import SIM_S
 
 SAMPLES = 12
 # Tolerance of int8 against fp32 on the calibration frames, for a random tiny model (BN identities, so its
