@@ -15,7 +15,7 @@ from test_collect_train_eval import SIM_S
 
 SAMPLES = 12
 # Tolerance of int8 against fp32 on the calibration frames, for a random tiny model (BN identities, so its
-# waypoints hardly depend on the image; a trained model's figures are in the report of bench/inference.py).
+# waypoints hardly depend on the image; a trained model's figures are in OpenVinoBackend's docstring).
 WAYPOINT_TOL_M = 0.05
 CONTROL_TOL = 0.05
 SEG_FLIP_TOL = 0.10
