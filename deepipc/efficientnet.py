@@ -219,44 +219,13 @@ def load_torchvision_efficientnet(encoder: EfficientNetFeatures, path: str | Pat
     ValueError lists what is missing, unexpected or mis-shaped. Returns the list of keys left at their
     initialisation (empty for a full RGB load).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"torchvision weights file not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt/truncated files
-        raise ValueError(f"could not read torchvision weights from {path}: {exc}") from exc
-    if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
-        obj = obj["state_dict"]
-    elif isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
-        obj = obj["model"]
-    if not isinstance(obj, dict) or not all(isinstance(v, Tensor) for v in obj.values()):
-        raise ValueError(f"{path} does not hold a state dict of tensors")
-    state = {}
-    for key, value in obj.items():
-        key = key[len("module."):] if key.startswith("module.") else key
-        if key.startswith("classifier."):
-            continue
-        state[key] = value
+    from .pretrained import load_checked, read_state_dict
+
+    state = {k: v for k, v in read_state_dict(path).items() if not k.startswith("classifier.")}
     if skip_stem is None:
         skip_stem = encoder.in_channels != 3
-    own = encoder.state_dict()
-    skipped = []
-    if skip_stem:
-        skipped = [k for k in own if k.startswith("features.0.0.")]
-        for key in skipped:
-            state.pop(key, None)
-    missing = sorted(set(own) - set(state) - set(skipped))
-    unexpected = sorted(set(state) - set(own))
-    shape_errors = [f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-                    for k in sorted(set(state) & set(own)) if state[k].shape != own[k].shape]
-    if missing or unexpected or shape_errors:
-        expected = encoder.spec.torchvision_name or f"width {encoder.spec.width_mult}/depth {encoder.spec.depth_mult}"
-        raise ValueError(
-            f"{path} does not match an {expected} encoder: "
-            f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
-            f"{len(shape_errors)} shape mismatches (e.g. {shape_errors[:3]})"
-        )
-    encoder.load_state_dict({**own, **state}, strict=True)
+    skipped = [k for k in encoder.state_dict() if k.startswith("features.0.0.")] if skip_stem else []
+    expected = encoder.spec.torchvision_name or f"width {encoder.spec.width_mult}/depth {encoder.spec.depth_mult}"
+    load_checked(encoder, state, skipped, path, f"an {expected} encoder")
     return skipped
 

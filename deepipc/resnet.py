@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 from torch import Tensor, nn
 
 BLOCK_TYPES = ("basic", "bottleneck")
@@ -169,40 +168,12 @@ def load_torchvision_resnet(encoder: ResNetFeatures, path: str | Path, skip_stem
     is ignored. If the encoder's stem takes other than 3 channels, ``conv1.weight`` is skipped unless ``skip_stem``
     is False. Every other key must match in name and shape, else ValueError. Returns the keys left at their
     initialisation."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"torchvision weights file not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt/truncated files
-        raise ValueError(f"could not read torchvision weights from {path}: {exc}") from exc
-    for wrapper in ("state_dict", "model"):
-        if isinstance(obj, dict) and isinstance(obj.get(wrapper), dict):
-            obj = obj[wrapper]
-            break
-    if not isinstance(obj, dict) or not all(isinstance(v, Tensor) for v in obj.values()):
-        raise ValueError(f"{path} does not hold a state dict of tensors")
-    state = {}
-    for key, value in obj.items():
-        key = key[len("module."):] if key.startswith("module.") else key
-        if not key.startswith("fc."):
-            state[key] = value
+    from .pretrained import load_checked, read_state_dict
+
+    state = {k: v for k, v in read_state_dict(path).items() if not k.startswith("fc.")}
     if skip_stem is None:
         skip_stem = encoder.in_channels != 3
     skipped = ["conv1.weight"] if skip_stem else []
-    for key in skipped:
-        state.pop(key, None)
-    own = encoder.state_dict()
-    missing = sorted(set(own) - set(state) - set(skipped))
-    unexpected = sorted(set(state) - set(own))
-    shape_errors = [f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-                    for k in sorted(set(state) & set(own)) if state[k].shape != own[k].shape]
-    if missing or unexpected or shape_errors:
-        expected = encoder.spec.torchvision_name or f"{encoder.spec}"
-        raise ValueError(
-            f"{path} does not match a {expected} encoder: {len(missing)} missing (e.g. {missing[:3]}), "
-            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(shape_errors)} shape mismatches "
-            f"(e.g. {shape_errors[:2]})")
-    encoder.load_state_dict(state, strict=False)
+    load_checked(encoder, state, skipped, path, f"a {encoder.spec.torchvision_name or encoder.spec} encoder")
     return skipped
 
