@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from units import NS
 from vehicle.whill import CURVATURE_MAX, TRACK_WIDTH_M
 # The framing and the ids are shared with the emulator; imported here, so the bridge's users find them as before.
 from vehicle.whill_wire import (BAUD, CMD_JOYSTICK, CMD_POWER, CMD_SPEED_PROFILE, CMD_START, CMD_STOP,  # noqa: F401
@@ -362,7 +363,7 @@ class WheelSpeeds:
         self.rule = COUNTERS[model]
         self.model = model
         self.interval_s = interval_s
-        self.max_gap_ns = int(max_gap_s * 1e9)
+        self.max_gap_ns = int(max_gap_s * NS)
         self._prev: tuple[float, float, int | None, int] | None = None
         self.last_dt_s: float | None = None
 
@@ -384,7 +385,7 @@ class WheelSpeeds:
         if prev is None or host_ns - prev[3] > self.max_gap_ns:
             return None
         pl, pr, pc, pt = prev
-        dt = self.dt(pc, d.counter, (host_ns - pt) / 1e9)
+        dt = self.dt(pc, d.counter, (host_ns - pt) / NS)
         self.last_dt_s = dt
         if dt <= 0:
             return 0.0, 0.0

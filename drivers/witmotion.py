@@ -118,7 +118,7 @@ class KalmanHeading:
             self._norms.sort()
             self._make(self._norms[len(self._norms) // 2])
         f = self.f
-        dt = 0.0 if self._last_t is None else (t_ns - self._last_t) / 1e9
+        dt = 0.0 if self._last_t is None else (t_ns - self._last_t) / NS
         self._last_t = t_ns
         f.predict(float(imu["gyro_radps"][2]), dt)
         self._n += 1
