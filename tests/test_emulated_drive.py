@@ -1,7 +1,8 @@
 """A route driven through the real bridges: ``deepipc launch --emulate gnss,imu,whill`` with the expert driving
 test_01 (the WHILL, GNSS and IMU are emulators on ptys read by ``drivers.whill``, ``drivers.ublox`` and
-``drivers.witmotion``), and the WHILL's cable pulled mid-drive (``$DEEPIPC_WIRE_FAULTS``): the vehicle stops,
-the bridge re-opens its port when it comes back, and driving resumes without a human.
+``drivers.witmotion``), and the WHILL's cable pulled mid-drive (``$DEEPIPC_WIRE_FAULTS``, triggered by a file
+the test makes once the chair is moving, so no start-up time is guessed): the vehicle stops, the bridge re-opens its port when it comes
+back, and driving resumes without a human.
 
 One launch for both tests (no camera, no monitor: the expert drives from the map; about 45 s on 2 cores)."""
 
@@ -19,7 +20,7 @@ from conftest import Child, free_port
 pytest.importorskip("serial")
 pytest.importorskip("pyubx2")
 
-UNPLUG_AT_S, UNPLUG_FOR_S = 22.0, 3.0  # seconds after the WHILL emulator's first step
+UNPLUG_FOR_S = 3.0  # seconds from the step that sees the trigger file
 PROCESSES = "router,whill_emu,whill,gnss_emu,gnss,imu_emu,imu,localization,expert"
 
 
@@ -72,14 +73,16 @@ class Watch:
 def drive(tmp_path_factory):
     root = tmp_path_factory.mktemp("emulated-drive")
     port = free_port()
+    pull = root / "pull-the-whills-cable"
     launcher = Child([sys.executable, "-m", "nodes", "launch", "--emulate", "gnss,imu,whill", "--insecure-loopback",
                       "--driver", "expert", "--port", str(port), "--run-dir", str(root), "--only", PROCESSES,
                       "--set", f"emu_dir={root}/emu", "--duration", "90"],
-                     env={"DEEPIPC_WIRE_FAULTS": f"whill=unplug@{UNPLUG_AT_S:g}+{UNPLUG_FOR_S:g}"})
+                     env={"DEEPIPC_WIRE_FAULTS": f"whill=unplug@file:{pull}+{UNPLUG_FOR_S:g}"})
     try:
         launcher.wait_for(r"expert: ready after", timeout=90)
         w = Watch(f"tcp/127.0.0.1:{port}")
         w.launcher = launcher
+        w.pull = pull
         yield w
         w.close()
     finally:
@@ -95,8 +98,11 @@ def test_the_expert_drives_through_the_emulated_devices_and_real_bridges(drive):
 
 
 def test_pulling_the_whills_cable_stops_the_vehicle_and_driving_resumes(drive):
+    assert drive.wait(lambda: drive.poses and drive.poses[-1][1]["v_mps"] > 0.3, timeout=40), "never drove"
+    assert not any(not m.valid for _, m in drive.states), "the WHILL's state went invalid before the cable was pulled"
+    drive.pull.touch()
     # the cable is pulled: the bridge's state goes invalid, the chair drops its last command within 200 ms
-    assert drive.wait(lambda: any(not m.valid for _, m in drive.states), timeout=40), "the cable was never pulled"
+    assert drive.wait(lambda: any(not m.valid for _, m in drive.states), timeout=20), "the cable was never pulled"
     t_pull = next(t for t, m in drive.states if not m.valid)
     assert drive.wait(lambda: drive.poses[-1][0] > t_pull and drive.poses[-1][1]["v_mps"] == 0.0, timeout=5)
     t_stop = next(t for t, m in drive.poses if t > t_pull and m["v_mps"] == 0.0)

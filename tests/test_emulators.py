@@ -182,6 +182,23 @@ def test_bad_wire_options_are_refused_with_what_was_wrong(tmp_path):
         with pytest.raises(ValueError, match=what):
             parse_fault(bad)
     assert parse_fault("unplug@20+3.5").duration_s == 3.5
+    with pytest.raises(ValueError, match="KIND@file:PATH"):
+        parse_fault("unplug@file:+3")
+
+
+def test_a_fault_on_a_file_trigger_starts_when_the_file_appears_and_runs_its_duration(tmp_path):
+    trigger = tmp_path / "pull"
+    sched = FaultSchedule([parse_fault(f"unplug@file:{trigger}+2"), parse_fault("garbage@1+1")])
+    assert sched.active(0) == set()
+    assert sched.active(int(1.5 * NS)) == {"garbage"}  # the timed fault runs from the first step
+    assert sched.active(100 * NS) == set()  # the file is not there: no unplug, however long it waits
+    trigger.touch()
+    assert sched.active(101 * NS) == {"unplug"}  # seen on this step: 2 s from here
+    assert sched.active(int(102.9 * NS)) == {"unplug"}
+    trigger.unlink()  # once started, it runs its course
+    assert sched.active(103 * NS) == set()
+    trigger.touch()
+    assert sched.active(200 * NS) == set()  # and fires once
 
 
 # -- closed: emulator on a pty, the real bridge's core reading it (real time, no Zenoh) ---------------------------
