@@ -3,6 +3,7 @@ be waited for (readiness is a READY line or an event, never a sleep)."""
 
 from __future__ import annotations
 
+import atexit
 import os
 import queue
 import re
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+import weakref
 from pathlib import Path
 
 import pytest
@@ -26,6 +28,40 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+# Every Child still running. A child runs in its own session (so a test can signal its whole process group), which
+# also means pytest's own end does not reach it: a pytest killed by SIGTERM (a CI timeout, a Ctrl-C'd wrapper)
+# would leave a launched pipeline behind, holding ports and CPU. So the session's end and SIGTERM stop them.
+_LIVE: "weakref.WeakSet[Child]" = weakref.WeakSet()
+
+
+def stop_live_children(timeout: float = 5.0) -> None:
+    """SIGTERM every live child's process group (a launcher then stops its own children), SIGKILL what is left."""
+    live = [c for c in list(_LIVE) if c.popen.poll() is None]
+    for c in live:
+        c.signal(signal.SIGTERM)
+    t_end = time.monotonic() + timeout
+    for c in live:
+        try:
+            c.popen.wait(max(0.0, t_end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.signal(signal.SIGKILL)
+
+
+atexit.register(stop_live_children)
+
+
+def pytest_configure(config):
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def on_sigterm(signum, frame):
+        stop_live_children()
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)  # then die of it, as without this handler
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+
+
 class Child:
     """A child process whose merged output is read line by line on a thread."""
 
@@ -36,6 +72,7 @@ class Child:
         self.popen = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                       cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
                                       start_new_session=True)
+        _LIVE.add(self)
         self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()
 
