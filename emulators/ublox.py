@@ -21,12 +21,12 @@ import math
 import time
 
 from pynmeagps import NMEAMessage
-from pyrtcm import calc_crc24q
 from pyubx2 import GET, UBXMessage
 
 from bus.core import Inputs, Out
 from drivers_mock.gnss import MockGnss, add_args as add_mock_args, build as build_mock
 from drivers_mock.pose import pose_at
+from sensing.ublox_wire import RtcmFramer
 from units import NS
 
 from emulators.device import EmulatorCore, add_wire_args, port_from_args
@@ -81,45 +81,6 @@ def encode_epoch(fix: dict, valid: bool, wall_ns: int, *, v_mps: float = 0.0, ya
     return pvt.serialize() + gga.serialize()
 
 
-class RtcmCounter:
-    """RTCM3 frames (``D3``, 10-bit length, CRC-24Q) in what the host writes; anything else is skipped, counted."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray()
-        self.frames = 0
-        self.bad = 0
-        self.skipped = 0
-
-    def feed(self, data: bytes) -> None:
-        buf = self.buf
-        buf += data
-        while buf:
-            i = buf.find(0xD3)
-            if i < 0:
-                self.skipped += len(buf)
-                buf.clear()
-                return
-            if i:
-                self.skipped += i
-                del buf[:i]
-            if len(buf) < 3:
-                return
-            if buf[1] & 0xFC:
-                self.skipped += 1
-                del buf[:1]
-                continue
-            n = (buf[1] & 0x03) << 8 | buf[2]
-            if len(buf) < n + 6:
-                return
-            if calc_crc24q(bytes(buf[:n + 6])) != 0:  # the CRC over a frame and its own CRC is zero
-                self.bad += 1
-                self.skipped += 1
-                del buf[:1]
-                continue
-            self.frames += 1
-            del buf[:n + 6]
-
-
 class UbloxEmulator(EmulatorCore):
     name = "emu_gnss"
     inputs = MockGnss.inputs
@@ -131,10 +92,11 @@ class UbloxEmulator(EmulatorCore):
     def __init__(self, mock: MockGnss, port: PtyPort, faults: FaultSchedule | None = None):
         super().__init__(port, faults)
         self.mock = mock
-        self.rtcm = RtcmCounter()
+        self.rtcm = RtcmFramer()  # the bridge's own framer: one definition of the wire format
 
     def emulate(self, inp: Inputs, now_ns: int, host: bytes) -> tuple[bytes, list[Out]]:
-        self.rtcm.feed(host)
+        for _ in self.rtcm.feed(host):  # counted, not used: the solution does not depend on them here
+            pass
         self.counters["rtcm.frames"] = self.rtcm.frames
         self.counters["rtcm.bad"] = self.rtcm.bad
         out = b""

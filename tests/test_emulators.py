@@ -82,11 +82,17 @@ def test_no_fix_is_a_no_fix_for_the_parsers():
 
 
 def test_rtcm_from_the_host_is_framed_by_its_crc():
-    good = U.rtcm_frame(bytes(range(40)))
-    c = EU.RtcmCounter()
-    c.feed(b"junk" + good[:10])
-    c.feed(good[10:] + good[:-1] + b"\x00" + good)  # one whole, one with a bad CRC, one whole
-    assert c.frames == 2 and c.bad == 1
+    from pyrtcm import calc_crc24q
+
+    from sensing.ublox_wire import RtcmFramer
+
+    head = bytes([0xD3, 0, 40]) + bytes(range(40))
+    good = head + calc_crc24q(head).to_bytes(3, "big")  # made by pyrtcm: a check of the framer's own CRC-24Q
+    assert good == U.rtcm_frame(bytes(range(40)))
+    c = RtcmFramer()
+    assert list(c.feed(b"junk" + good[:10])) == []
+    assert list(c.feed(good[10:] + good[:-1] + b"\x00" + good)) == [good, good]  # whole, bad CRC, whole
+    assert c.frames == 2 and c.bad == 1 and c.skipped > 0
 
 
 def test_hwt905_cycle_parses_back_to_the_samples():
