@@ -6,6 +6,10 @@ ground-truth classes of the same frame (same stamp, ``camera_seq`` = the frame's
 from the last ``sim.pose`` to the capture time along its arc, so a frame shows where the vehicle is, not where it
 was at the last pose message.
 
+Camera trouble (``--camera-trouble exposure,blur,drops`` or ``--sensor-trouble``) is applied to the rendered frame
+by ``drivers_mock.camera_trouble``; a dropped frame is neither rendered nor published, and without trouble the
+frames are those of before.
+
 Run it as a process with ``python -m drivers_mock.camera`` (options: ``--help``).
 """
 
@@ -14,10 +18,12 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
+from drivers_mock.camera_trouble import CameraTrouble, CameraTroubleOptions
 from drivers_mock.cli_args import add_world_args, place_from_args
 from drivers_mock.lighting import lighting
 from drivers_mock.pose import pose_at
 from drivers_mock.render import CameraModel, Renderer, RenderOptions, ZED_HD720
+from drivers_mock.trouble import EFFECTS, TroubleError, add_trouble_arg, device_effects, of_device, run_effects
 from bus.core import Core, Inputs, Out
 
 
@@ -27,10 +33,12 @@ class MockCamera(Core):
     outputs = ("camera.rgbd", "sim.labels")
     rate_hz = 10.0
 
-    def __init__(self, renderer: Renderer):
+    def __init__(self, renderer: Renderer, trouble: CameraTrouble | None = None):
         super().__init__()
         self.renderer = renderer
+        self.trouble = trouble
         self.frames = 0
+        self.captures = 0  # frames is what was published; with dropped frames, captures counts those too
 
     @property
     def camera(self) -> CameraModel:
@@ -42,7 +50,14 @@ class MockCamera(Core):
             self.note = "waiting for sim.pose"
             return []
         p = pose_at(msg, inp.wall_ns)
-        f = self.renderer.render(p.x, p.y, p.yaw, frame_index=self.frames)
+        t = self.trouble
+        self.captures += 1
+        if t is not None and t.drop():
+            self.counters["dropped_frames"] += 1
+            self.note = f"frame dropped at ({p.x:.1f}, {p.y:.1f})"
+            return []
+        f = self.renderer.render(p.x, p.y, p.yaw, frame_index=self.captures - 1)
+        bgr = f.bgr if t is None else t.apply(f.bgr, p.omega)
         cam = self.camera
         stamp = inp.wall_ns
         seq = self.frames  # the runner numbers this core's camera.rgbd messages 0, 1, 2... as we do
@@ -52,7 +67,7 @@ class MockCamera(Core):
             Out("camera.rgbd", {"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx,
                                 "cy": cam.cy, "baseline_m": cam.baseline_m, "frame_id": cam.frame_id,
                                 "color_order": "bgr", "depth_unit": "m"},
-                {"rgb": f.bgr, "depth": f.depth}, stamp_ns=stamp),
+                {"rgb": bgr, "depth": f.depth}, stamp_ns=stamp),
             Out("sim.labels", {"camera_seq": seq}, {"labels": f.labels}, stamp_ns=stamp),
         ]
 
@@ -64,6 +79,24 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-depth-artifacts", action="store_true", help="no stereo-occlusion or drop-out NaN")
     g.add_argument("--mount-height", type=float, default=ZED_HD720.mount_height_m,
                    help=f"camera height above the ground, m (default {ZED_HD720.mount_height_m})")
+    g.add_argument("--camera-trouble", metavar="EFFECTS", type=_camera_effects, default=frozenset(),
+                   help=f"comma-separated: {', '.join(EFFECTS['camera'])} or all (default: none)")
+    add_trouble_arg(g)
+
+
+def _camera_effects(text: str) -> frozenset[str]:
+    try:
+        return device_effects("camera", text, "--camera-trouble")
+    except TroubleError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def camera_trouble(effects: frozenset[str], cam: CameraModel, condition: str, seed: int) -> CameraTrouble | None:
+    """The trouble of a run's camera (None without any): in the evening light it exposes twice as long."""
+    if not effects:
+        return None
+    opt = CameraTroubleOptions(effects=effects, exposure_s=0.04 if condition == "evening" else 0.02)
+    return CameraTrouble(opt, cam.fx, MockCamera.rate_hz, seed)
 
 
 def build(args: argparse.Namespace) -> MockCamera:
@@ -71,7 +104,8 @@ def build(args: argparse.Namespace) -> MockCamera:
     opts = RenderOptions(sensor_noise=not args.no_sensor_noise, depth_artifacts=not args.no_depth_artifacts)
     cam = replace(ZED_HD720, mount_height_m=args.mount_height)
     r = Renderer(place.scene, lighting(args.condition, args.run_seed), cam, opts, seed=args.run_seed)
-    return MockCamera(r)
+    effects = of_device(run_effects(args, place.world, args.camera_trouble), "camera")
+    return MockCamera(r, camera_trouble(effects, cam, args.condition, args.run_seed))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,6 +9,11 @@ Synthesis from ``sim.pose`` (body frame x forward, y left, z up; the vehicle dri
   into the body frame, plus a residual hard-iron offset (calibration is never perfect: about a degree of heading
   error that depends on the heading) and noise.
 
+Sensor trouble ``mag.disturbance`` (``--mag-disturbance`` or ``--sensor-trouble``): the field of the run's parked
+cars, trucks and buses (``drivers_mock.magnetics``) adds to the geomagnetic one, so the reading bends as the
+vehicle passes close to one. It is reported as it is: the heading filter sees what a real one would, a bias while
+the change in strength stays within its tolerance, rejected readings (``mag_ok`` false, gyro only) beyond it.
+
 ``imu.raw`` is published at 100 Hz; ``imu.heading`` at 50 Hz from ``sensing.heading_filter``: the bearing
 (clockwise from true north, declination applied) that the localization needs.
 
@@ -23,8 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers_mock.cli_args import add_world_args, world_from_args
+from drivers_mock.cli_args import add_world_args, place_from_args, world_from_args
+from drivers_mock.magnetics import MetalObjects
 from drivers_mock.pose import pose_at
+from drivers_mock.trouble import add_trouble_arg, of_device, run_effects
 from drivers_mock.world import World
 from bus.core import Core, Inputs, Out
 from sensing.heading_filter import HeadingFilter
@@ -68,9 +75,12 @@ class MockImu(Core):
     outputs = ("imu.raw", "imu.heading")
     rate_hz = 100.0
 
-    def __init__(self, field: MagneticField, options: ImuOptions = ImuOptions(), seed: int = 0):
+    def __init__(self, field: MagneticField, options: ImuOptions = ImuOptions(), seed: int = 0,
+                 metal: MetalObjects | None = None):
+        """``metal``: large metal objects whose field disturbs the magnetometer (None: an undisturbed field)."""
         super().__init__()
         self.field = field
+        self.metal = metal
         self.opt = options
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1A0]))
         o = options
@@ -115,7 +125,7 @@ class MockImu(Core):
         accel = np.array([self.accel_fwd, p.v * p.omega, G]) + self.accel_bias + \
             o.accel_noise * self.rng.standard_normal(3)
         c, s = math.cos(p.yaw), math.sin(p.yaw)
-        be, bn, bu = self.b_world
+        be, bn, bu = self.b_world if self.metal is None else self.b_world + self.metal.field_at(p.x, p.y)
         mag = np.array([be * c + bn * s, -be * s + bn * c, bu]) + self.hard_iron + \
             o.mag_noise * self.rng.standard_normal(3)
         out = [Out("imu.raw", {"accel_mps2": accel.tolist(), "gyro_radps": gyro.tolist(), "mag_uT": mag.tolist(),
@@ -139,11 +149,26 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--gyro-bias", type=float, default=ImuOptions.gyro_bias_sigma,
                    help="standard deviation of the per-run gyro bias, rad/s")
     g.add_argument("--mag-noise", type=float, default=ImuOptions.mag_noise, help="magnetometer noise, uT")
+    g.add_argument("--mag-disturbance", action="store_true",
+                   help="parked cars and other large vehicles bend the magnetometer's reading")
+    add_trouble_arg(g)
+
+
+def metal_of_scene(scene, field: MagneticField, seed: int) -> MetalObjects:
+    """The large metal objects of a run: the world's own vehicles and the run's parked ones."""
+    return MetalObjects(list(scene.world.objects) + list(scene.placed), field.world_vector(), seed)
 
 
 def build(args: argparse.Namespace) -> MockImu:
     opt = ImuOptions(gyro_bias_sigma=args.gyro_bias, mag_noise=args.mag_noise)
-    return MockImu(MagneticField.of_world(world_from_args(args)), opt, seed=args.run_seed)
+    world = world_from_args(args)
+    field = MagneticField.of_world(world)
+    own = frozenset({"mag.disturbance"}) if args.mag_disturbance else frozenset()
+    metal = None
+    if "disturbance" in of_device(run_effects(args, world, own), "mag"):
+        # the scene only when needed: the parked cars are where every mock of the run places them
+        metal = metal_of_scene(place_from_args(args).scene, field, args.run_seed)
+    return MockImu(field, opt, seed=args.run_seed, metal=metal)
 
 
 def main(argv: list[str] | None = None) -> int:

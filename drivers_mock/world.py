@@ -11,7 +11,9 @@ A world file is plain JSON that a person can read and edit (``deepipc world --ou
 * ``markings``: paint on the road (colour only, the class stays road);
 * ``objects``: everything that stands up (buildings, walls, fences, poles, trees, parked cars, people...);
 * ``variation``: candidate places for parked cars and people, filled per run from a ``run_seed``;
-* ``routes``: lists of route points (lat/lon, about 12 m apart) with the lane centre line the expert follows.
+* ``routes``: lists of route points (lat/lon, about 12 m apart) with the lane centre line the expert follows;
+* ``sensor_trouble`` (optional): a scenario's sensor trouble, effect names or presets of ``drivers_mock.trouble``
+  (``["gnss.multipath", "mag.disturbance"]``) that every run in this world has.
 
 Coordinates are metres in the world frame (x east, y north); angles ``yaw_deg`` counter-clockwise from east.
 Loading validates everything and names the first problem with its place in the file
@@ -37,6 +39,7 @@ import numpy as np
 from drivers_mock import classes as C
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.materials import GROUND as _GROUND
+from drivers_mock.trouble import TroubleError, parse_spec
 
 GROUND_MATERIALS = tuple(_GROUND)
 
@@ -259,6 +262,7 @@ class World:
     routes: dict[str, WorldRoute]
     source: str = "<dict>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    sensor_trouble: frozenset[str] = frozenset()  # the scenario's effects (drivers_mock.trouble names)
 
     # -- routes ----------------------------------------------------------------------------------------------
     def route(self, name: str) -> WorldRoute:
@@ -368,6 +372,13 @@ class World:
         seed = d.get("seed")
         if seed is not None:
             seed = _int(seed, "seed")
+        trouble = d.get("sensor_trouble", [])
+        if not isinstance(trouble, list):
+            raise WorldError(f"sensor_trouble: expected a list of effect names, got {trouble!r}")
+        try:
+            trouble = parse_spec(trouble, "sensor_trouble")
+        except TroubleError as e:
+            raise WorldError(str(e)) from None
         return cls(
             seed=seed, origin=origin,
             declination_deg=_num(_get(mag, "declination_deg", "magnetic"), "magnetic.declination_deg", -30, 30),
@@ -379,7 +390,7 @@ class World:
             person_slots=person_slots,
             person_probability=_num(people.get("probability", 0.0), "variation.people.probability", 0, 1),
             person_jitter_m=_num(people.get("jitter_m", 0.0), "variation.people.jitter_m", 0, 5),
-            routes=routes, source=source, raw=d)
+            routes=routes, source=source, raw=d, sensor_trouble=trouble)
 
 
 def _class(name: Any, where: str) -> int:
