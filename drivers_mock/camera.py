@@ -79,14 +79,14 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-depth-artifacts", action="store_true", help="no stereo-occlusion or drop-out NaN")
     g.add_argument("--mount-height", type=float, default=ZED_HD720.mount_height_m,
                    help=f"camera height above the ground, m (default {ZED_HD720.mount_height_m})")
-    g.add_argument("--camera-trouble", metavar="EFFECTS", type=_camera_effects, default=frozenset(),
+    g.add_argument("--camera-trouble", metavar="EFFECTS", type=_camera_effects, default="",
                    help=f"comma-separated: {', '.join(EFFECTS['camera'])} or all (default: none)")
     add_trouble_arg(g)
 
 
 def _camera_effects(text: str) -> frozenset[str]:
     try:
-        return device_effects("camera", text, "--camera-trouble")
+        return device_effects("camera", text)
     except TroubleError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 

@@ -164,7 +164,7 @@ class MockGnss(Core):
         per_axis = math.hypot(o.float_sigma_m if floating else o.sigma_wander_m, o.sigma_white_m)
         h_acc = per_axis * math.sqrt(2) * float(self.rng.uniform(0.9, 1.1))  # the receiver's own estimate
         if jumping:  # the receiver sees the reflection's inconsistency: its accuracy estimate covers the jump
-            h_acc = max(h_acc, float(np.hypot(*self.jump)))
+            h_acc += float(np.hypot(*self.jump))
         sv = max(4, round(self.num_sv * (1 - blocked)))  # the satellites the buildings hide are not tracked
         self.note = f"{'float' if floating else 'fixed'}, {sv} SV" + (
             f", sky {100 * blocked:.0f}% blocked" if o.trouble else "")
@@ -190,7 +190,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dropout-s", type=float, default=3.0, help="length of an outage (default 3 s)")
     g.add_argument("--dropout-silent", action="store_true",
                    help="publish nothing during an outage instead of 'no fix' messages")
-    g.add_argument("--gnss-trouble", metavar="EFFECTS", type=_gnss_effects, default=frozenset(),
+    g.add_argument("--gnss-trouble", metavar="EFFECTS", type=_gnss_effects, default="",
                    help=f"trouble near buildings, comma-separated: {', '.join(EFFECTS['gnss'])} or all "
                         "(default: none)")
     add_trouble_arg(g)
@@ -198,7 +198,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 def _gnss_effects(text: str) -> frozenset[str]:
     try:
-        return device_effects("gnss", text, "--gnss-trouble")
+        return device_effects("gnss", text)
     except TroubleError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 

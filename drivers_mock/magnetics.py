@@ -3,8 +3,8 @@
 A vehicle's steel body is magnetised twice over: induced by the Earth's field (along it) and permanently (mostly
 along the body's length, either way round). Seen from a few metres it is a magnetic dipole, whose field falls with
 the cube of the distance: ``B = mu0/4pi * (3 (m.r) r - m) / |r|^3``. The moment grows with the vehicle's mass; a
-car's (250 A m^2) gives about 3 uT at 2 m, a tenth of the horizontal geomagnetic field, so a heading error of
-several degrees that grows as the WHILL passes close. ``SOFT_CORE_M`` keeps the field finite next to the body,
+car's (600 A m^2) gives about 4 uT 2 m from its middle (1 m from its side), a few degrees of heading error where
+the horizontal geomagnetic field is 30 uT, and under 1 uT at 4 m. ``SOFT_CORE_M`` keeps the field finite next to the body,
 which is no point. Each object's moment is drawn from the run seed and its place in the list.
 """
 
@@ -16,7 +16,7 @@ from collections.abc import Iterable
 import numpy as np
 
 MU0_4PI = 0.1  # uT m^3 per A m^2
-CAR_MOMENT = 250.0  # A m^2
+CAR_MOMENT = 600.0  # A m^2
 MASS = {"car": 1.0, "truck": 3.0, "bus": 5.0, "motorcycle": 0.15}  # moments relative to a car's
 SOFT_CORE_M = 1.0
 SENSOR_ABOVE_CENTRE_M = 0.1  # the IMU sits about as high as the middle of a car body

@@ -34,13 +34,18 @@ class TroubleError(ValueError):
     """A spec naming an effect or preset that does not exist."""
 
 
-def parse_spec(spec: str | Iterable[str], where: str = "sensor trouble") -> frozenset[str]:
-    """The effect names of a spec (a comma-separated string or a list of names and presets)."""
+def _at(where: str | None, text: str) -> str:
+    return f"{where}: {text}" if where else text
+
+
+def parse_spec(spec: str | Iterable[str], where: str | None = "sensor trouble") -> frozenset[str]:
+    """The effect names of a spec (a comma-separated string or a list of names and presets); ``where`` names the
+    spec's place in the errors (None: an option's value, which argparse names)."""
     items = [s for s in spec.split(",")] if isinstance(spec, str) else list(spec)
     out: set[str] = set()
     for raw in items:
         if not isinstance(raw, str):
-            raise TroubleError(f"{where}: expected effect names (strings), got {raw!r}")
+            raise TroubleError(_at(where, f"expected effect names (strings), got {raw!r}"))
         name = raw.strip()
         if not name:
             continue
@@ -49,29 +54,29 @@ def parse_spec(spec: str | Iterable[str], where: str = "sensor trouble") -> froz
         elif name in ALL:
             out.add(name)
         else:
-            raise TroubleError(f"{where}: unknown effect {name!r}; known: {', '.join(ALL)} "
-                               f"and the presets {', '.join(PRESETS)}")
+            raise TroubleError(_at(where, f"unknown effect {name!r}; known: {', '.join(ALL)} "
+                                          f"and the presets {', '.join(PRESETS)}"))
     return frozenset(out)
 
 
-def device_effects(device: str, spec: str, where: str) -> frozenset[str]:
+def device_effects(device: str, spec: str, where: str | None = None) -> frozenset[str]:
     """A device option's effect names (``float,multipath`` for the GNSS) as full names (``gnss.float``, ...)."""
     names = [s.strip() for s in spec.split(",") if s.strip()]
     bad = [n for n in names if n not in EFFECTS[device] and n != "all"]
     if bad:
-        raise TroubleError(f"{where}: unknown effect {bad[0]!r}; known: {', '.join(EFFECTS[device])}, all")
+        raise TroubleError(_at(where, f"unknown effect {bad[0]!r}; known: {', '.join(EFFECTS[device])}, all"))
     return frozenset(PRESETS[device] if "all" in names else (f"{device}.{n}" for n in names))
 
 
 def _spec_type(text: str) -> frozenset[str]:
     try:
-        return parse_spec(text, "--sensor-trouble")
+        return parse_spec(text, None)
     except TroubleError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_trouble_arg(g) -> None:
-    g.add_argument("--sensor-trouble", metavar="SPEC", type=_spec_type, default=frozenset(),
+    g.add_argument("--sensor-trouble", metavar="SPEC", type=_spec_type, default="",
                    help=f"sensor trouble to simulate: effects ({', '.join(ALL)}) or presets "
                         f"({', '.join(PRESETS)}), comma-separated; this device uses its own (default: none)")
 
