@@ -40,6 +40,7 @@ from drivers_mock.geo import GeoOrigin
 from drivers_mock.pose import pose_at
 from drivers_mock.sky import SkyView
 from drivers_mock.trouble import EFFECTS, TroubleError, add_trouble_arg, device_effects, of_device, run_effects
+from drivers_mock.world import World
 from bus.core import Core, Inputs, Out
 from units import NS
 
@@ -203,8 +204,9 @@ def _gnss_effects(text: str) -> frozenset[str]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def options_from_args(args: argparse.Namespace, world=None) -> GnssOptions:
-    trouble = of_device(run_effects(args, world, args.gnss_trouble), "gnss") if world is not None else frozenset()
+def options_from_args(args: argparse.Namespace, world: World) -> GnssOptions:
+    """The options of ``args``; the trouble is the run's (the options', and the world's scenario)."""
+    trouble = of_device(run_effects(args, world, args.gnss_trouble), "gnss")
     return GnssOptions(float_fix=args.float_fix, dropout_per_min=args.dropout_per_min, dropout_s=args.dropout_s,
                        dropout_silent=args.dropout_silent, trouble=trouble)
 

@@ -4,8 +4,8 @@ A vehicle's steel body is magnetised twice over: induced by the Earth's field (a
 along the body's length, either way round). Seen from a few metres it is a magnetic dipole, whose field falls with
 the cube of the distance: ``B = mu0/4pi * (3 (m.r) r - m) / |r|^3``. The moment grows with the vehicle's mass; a
 car's (600 A m^2) gives about 4 uT 2 m from its middle (1 m from its side), a few degrees of heading error where
-the horizontal geomagnetic field is 30 uT, and under 1 uT at 4 m. ``SOFT_CORE_M`` keeps the field finite next to the body,
-which is no point. Each object's moment is drawn from the run seed and its place in the list.
+the horizontal geomagnetic field is 30 uT, and under 1 uT at 4 m. ``SOFT_CORE_M`` keeps the field finite next to
+the body, which is no point. Each object's moment is drawn from the run seed and its place in the list.
 """
 
 from __future__ import annotations

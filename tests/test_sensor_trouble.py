@@ -20,6 +20,7 @@ from drivers_mock.geo import GeoOrigin
 from drivers_mock.gnss import GnssOptions, MockGnss
 from drivers_mock.imu import MagneticField, MockImu
 from drivers_mock.magnetics import MetalObjects
+from drivers_mock.sim import build_sim
 from drivers_mock.sky import SkyView
 from drivers_mock.town import ORIGIN as TOWN_ORIGIN
 from drivers_mock.trouble import ALL, TroubleError, parse_spec
@@ -36,6 +37,7 @@ FIELD = MagneticField(-7.5, 49.0, 46.5)
 # a street between two rows of 8 m houses (10 m from its middle on either side), open ground beyond x = 40
 STREET = [{"kind": "building", "center": [x, y], "size": [16.0, 10.0], "height": 8.0}
           for x in (-10.0, 10.0, 30.0) for y in (-15.0, 15.0)]
+CAR = {"kind": "car", "center": [0.0, 0.0], "yaw_deg": 0.0}
 
 
 class ScriptedPose(Core):
@@ -107,6 +109,21 @@ def test_world_file_scenario_is_read_and_checked():
         testing.tiny_world(sensor_trouble=["gps"])
     with pytest.raises(WorldError, match="sensor_trouble: expected a list"):
         testing.tiny_world(sensor_trouble="all")
+
+
+def test_a_scenario_world_turns_its_trouble_on_in_the_processes_and_in_lockstep(tmp_path):
+    world = tmp_path / "scenario.json"
+    testing.tiny_world(objects=STREET + [dict(CAR, center=[5.0, -4.0])],
+                       sensor_trouble=["gnss.multipath", "mag.disturbance"]).save(world)
+    base = ["--world", str(world), "--world-cache", str(testing.cache_dir())]
+    p = argparse.ArgumentParser()
+    gnss.add_args(p)
+    assert gnss.build(p.parse_args(base)).opt.trouble == {"multipath"}
+    assert gnss.build(p.parse_args(base + ["--gnss-trouble", "float"])).opt.trouble == {"multipath", "float"}
+    sim = build_sim(world_file=world, cache_dir=testing.cache_dir(), devices=("gnss", "imu"), trouble="gnss.dropout")
+    assert sim.gnss.opt.trouble == {"multipath", "dropout"} and len(sim.imu.metal) == 1
+    plain = build_sim(world=testing.tiny_world(), cache_dir=testing.cache_dir(), devices=("gnss", "imu"))
+    assert plain.gnss.opt.trouble == frozenset() and plain.gnss.sky is None and plain.imu.metal is None
 
 
 # -- off by default: the streams of before ----------------------------------------------------------------------------
@@ -193,8 +210,6 @@ def test_float_episodes_and_dropouts_with_and_without_a_message():
 
 
 # -- magnetometer ---------------------------------------------------------------------------------------------------
-
-CAR = {"kind": "car", "center": [0.0, 0.0], "yaw_deg": 0.0}
 
 
 def heading_error_deg(metal, x, y, yaw=0.0):
