@@ -4,7 +4,10 @@ Paper eqs. 2-4 (``deepipc.geodesy``) and its switching rule (``deepipc.route.Rou
 given at a time, the first is dropped once the vehicle is within 4 m of it, the last stays until arrival. Runs on
 every GNSS fix (10 Hz), using the latest heading. The output is ``valid`` only when both inputs are fresh and
 valid and the fix is usable (``--min-fix``: RTK fixed by default would stop the vehicle on a float fix, so the
-default accepts float too); otherwise it still publishes (invalid) so consumers can tell a dead node from a
+default accepts float too) and no worse than ``--max-h-acc`` by the receiver's own horizontal accuracy estimate
+(a float fix wanders ~0.35 m, a multipath jump near buildings is metres and the receiver's estimate grows with
+it: 1 m by default, where the first route point, at least 4 m ahead, turns by up to ~14 degrees; a fix that
+reports no estimate, NMEA GGA without GST, is not checked); otherwise it still publishes (invalid) so consumers can tell a dead node from a
 degraded one.
 
 The route comes from a file (``--route-file FILE``, with ``--route NAME`` when the file holds several): GeoJSON
@@ -33,6 +36,7 @@ from bus.core import Core, Inputs, Out
 from bus.files import RunState
 
 PROGRESS_FILE = "route_progress.json"
+DEFAULT_MAX_H_ACC_M = 1.0  # see the module docstring
 
 log = logging.getLogger(__name__)
 RTK_RANK = {"none": 0, "float": 1, "fixed": 2}
@@ -46,10 +50,13 @@ class LocalizationCore(Core):
     wake_on = ("gnss",)
 
     def __init__(self, route: GeoRoute, *, reach_radius_m: float = PAPER_REACH_RADIUS_M, min_fix: str = "float",
-                 mounting_bias_rad: float = 0.0):
+                 mounting_bias_rad: float = 0.0, max_h_acc_m: float = DEFAULT_MAX_H_ACC_M):
         super().__init__()
         if min_fix not in RTK_RANK:
             raise ValueError(f"min_fix must be one of {', '.join(RTK_RANK)}, got {min_fix!r}")
+        if not (math.isfinite(max_h_acc_m) and max_h_acc_m > 0):
+            raise ValueError(f"max_h_acc_m must be a finite number of metres > 0, got {max_h_acc_m!r}")
+        self.max_h_acc_m = max_h_acc_m
         self.route = route
         self.progress = RouteProgress(route.points, reach_radius_m)
         self.min_fix = min_fix
@@ -84,6 +91,9 @@ class LocalizationCore(Core):
         problems = inp.failures("gnss", "heading")
         if fix.valid and RTK_RANK[fix["rtk"]] < RTK_RANK[self.min_fix]:
             problems.append(f"gnss: fix {fix['rtk']} below the required {self.min_fix}")
+        h_acc = fix["h_acc_m"]
+        if fix.valid and math.isfinite(h_acc) and h_acc > self.max_h_acc_m:  # NaN: the receiver gave no estimate
+            problems.append(f"gnss: horizontal accuracy {h_acc:.2f} m worse than the accepted {self.max_h_acc_m:g} m")
         usable = fix.valid and math.isfinite(fix["lat_deg"]) and math.isfinite(fix["lon_deg"])
         dist_to_go = self.route.length_m
         if usable:
@@ -125,6 +135,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--reach-radius", type=float, default=PAPER_REACH_RADIUS_M,
                    help="drop a route point once within this many metres (paper: 4)")
     g.add_argument("--min-fix", default="float", choices=tuple(RTK_RANK), help="the worst GNSS fix accepted")
+    g.add_argument("--max-h-acc", type=float, default=DEFAULT_MAX_H_ACC_M, metavar="M",
+                   help=f"the worst horizontal accuracy (the receiver's own estimate, m) accepted "
+                        f"(default {DEFAULT_MAX_H_ACC_M:g})")
     g.add_argument("--mounting-bias-deg", type=float, default=0.0,
                    help="IMU yaw mounting bias added to the bearing (the authors' vehicle: 7.5)")
 
@@ -135,7 +148,7 @@ def load_route(args: argparse.Namespace) -> GeoRoute:
 
 def build(args: argparse.Namespace) -> LocalizationCore:
     core = LocalizationCore(load_route(args), reach_radius_m=args.reach_radius, min_fix=args.min_fix,
-                            mounting_bias_rad=math.radians(args.mounting_bias_deg))
+                            mounting_bias_rad=math.radians(args.mounting_bias_deg), max_h_acc_m=args.max_h_acc)
     state = RunState.of_run(PROGRESS_FILE, log)
     if state is not None:
         core.load_progress, core.persist = state.load, state.save

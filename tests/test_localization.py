@@ -27,10 +27,10 @@ def ll(east, north):
 ROUTE = GeoRoute("line", [ll(0, 0), ll(0, 12), ll(0, 24), ll(12, 24)])  # north 24 m, then east 12 m
 
 
-def fix(east, north, valid=True, rtk="fixed"):
+def fix(east, north, valid=True, rtk="fixed", h_acc_m=0.02):
     f, _ = example("GnssFix")
     lat, lon = ll(east, north)
-    f.update(lat_deg=lat, lon_deg=lon, rtk=rtk, fix_quality=4 if rtk == "fixed" else 5)
+    f.update(lat_deg=lat, lon_deg=lon, rtk=rtk, fix_quality=4 if rtk == "fixed" else 5, h_acc_m=h_acc_m)
     return f, valid
 
 
@@ -40,8 +40,8 @@ def heading(bearing):
     return f
 
 
-def feed(r, t, east, north, bearing, rtk="fixed", valid=True):
-    fields, v = fix(east, north, valid, rtk)
+def feed(r, t, east, north, bearing, rtk="fixed", valid=True, h_acc_m=0.02):
+    fields, v = fix(east, north, valid, rtk, h_acc_m)
     r.receive("heading", *encode("Heading", heading(bearing), seq=0, stamp_ns=t, source="t", gen=1), t)
     r.receive("gnss", *encode("GnssFix", fields, seq=0, stamp_ns=t, source="t", gen=1, valid=v), t)
     out = r.step(t)
@@ -98,6 +98,20 @@ def test_invalid_inputs_give_an_invalid_output_with_the_reason():
     assert "below the required fixed" in r.core.note
     m = feed(r, 2 * S, 0, -10, 0.0, valid=False)
     assert not m.valid
+
+
+def test_a_fix_worse_than_the_accepted_accuracy_makes_the_route_invalid():
+    # a multipath jump near buildings: the receiver still says float, but its own estimate covers metres
+    r = CoreRunner(LocalizationCore(ROUTE), start_ns=0)
+    assert feed(r, S, 0, -10, 0.0, rtk="float", h_acc_m=0.35).valid  # an ordinary float fix is accepted
+    m = feed(r, 2 * S, 0, -10, 0.0, rtk="float", h_acc_m=2.6)
+    assert not m.valid and "horizontal accuracy 2.60 m worse than the accepted 1 m" in r.core.note
+    assert feed(r, 3 * S, 0, -10, 0.0, h_acc_m=math.nan).valid  # no estimate (GGA without GST): not checked
+    r = CoreRunner(LocalizationCore(ROUTE, max_h_acc_m=3.0), start_ns=0)
+    assert feed(r, S, 0, -10, 0.0, rtk="float", h_acc_m=2.6).valid
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="max_h_acc_m"):
+            LocalizationCore(ROUTE, max_h_acc_m=bad)
 
 
 def _built(argv):
