@@ -5,10 +5,12 @@ node do not pay for torch):
 
 - numpy only: ``config`` (presets ``paper``/``lite``/``tiny``), ``classes`` (20 classes, palette), ``geometry``
   (crop/resize, depth -> point cloud, invalid-depth codes), ``geodesy`` (eqs. 2-4), ``route`` (route-point
-  switching), ``control`` (PID agents, Algorithm 1, Algorithm 2), ``observation`` (raw observation, preprocessing)
+  switching), ``control`` (PID agents, Algorithm 1, Algorithm 2), ``observation`` (raw observation, preprocessing),
+  ``synthetic`` (synthetic observations; its BatchNorm calibration imports torch when called), ``cpu`` (the CPU's
+  model and instruction sets)
 - torch: ``efficientnet`` (torchvision-compatible EfficientNet), ``unet`` (decoder), ``bev`` (BEV projection),
-  ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``, ``synthetic``; the baselines
+  ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``; the baselines
   ``aim_mt``, ``huang``; ``models`` (the registry choosing DeepIPC, AIM-MT or Huang by name)
 - inference: ``inference`` (``Predictor``, ``Prediction``), ``backends`` (eager, ONNX Runtime, OpenVINO),
-  ``single_graph`` (the baselines on ONNX Runtime)
+  ``single_graph`` (the baselines on ONNX Runtime), ``precision`` (the precision chosen for this CPU, no torch)
 """

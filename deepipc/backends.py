@@ -217,13 +217,18 @@ def create_backend(name: str, model: DeepIPC, *, cache_dir: str | os.PathLike | 
     """Build and warm up a backend for ``model``."""
     name = resolve_backend_name(name)
     if name == "eager":
-        if precision not in (None, "fp32"):
+        if precision not in (None, "fp32", "auto"):  # auto: fp32, the only precision there is
             raise ValueError("the eager backend runs fp32 only")
         backend: InferenceBackend = EagerBackend(model)
     elif name == "onnxruntime":
-        if precision not in (None, "fp32"):
+        if precision not in (None, "fp32", "auto"):
             raise ValueError("the onnxruntime backend runs fp32 only")
         backend = OnnxRuntimeBackend(export_onnx(model, cache_dir), model.config, num_threads)
+    elif precision == "auto":
+        from .precision import auto_backend
+
+        backend = auto_backend(export_onnx(model, cache_dir), model.config, num_threads, calibration,
+                               calibration_samples)
     else:
         backend = OpenVinoBackend(export_onnx(model, cache_dir), model.config, num_threads, precision, calibration,
                                   calibration_samples)

@@ -156,7 +156,9 @@ class Predictor:
         'openvino' or 'fast' (OpenVINO if installed, else ONNX Runtime). ``num_threads`` limits the backend's
         threads (for 'eager' it sets torch's global thread count). ``precision``: 'bf16', 'fp32' or 'int8' for
         OpenVINO (default bf16 where the CPU supports it); 'int8' needs ``calibration``, data-set caches of trainval
-        recordings (:mod:`deepipc.int8`)."""
+        recordings (:mod:`deepipc.int8`). 'auto' takes the fastest native precision that stays close to fp32 on
+        this model (:mod:`deepipc.precision`; int8 a candidate only with ``calibration``), fp32 on the other
+        backends."""
         import torch
 
         from .backends import create_backend
@@ -165,7 +167,7 @@ class Predictor:
         spec = spec_of(model)
         if spec.name != "deepipc":
             backend = resolve_model_backend(spec, backend)
-            if precision not in (None, "fp32"):
+            if precision not in (None, "fp32", "auto"):  # auto: fp32, the only precision they have
                 raise BackendUnavailableError(f"model {spec.name!r} runs in fp32 only, not {precision!r}")
         if num_threads and backend == "eager":
             torch.set_num_threads(int(num_threads))
@@ -277,9 +279,13 @@ class Predictor:
         self._metadata = None
         self._setup(entry.config, control_config, weights, False, str(entry.checkpoint), entry.metadata, origin)
         if backend == "onnxruntime":
-            if precision not in (None, "fp32"):
+            if precision not in (None, "fp32", "auto"):
                 raise ValueError("the onnxruntime backend runs fp32 only")
             self.backend = OnnxRuntimeBackend(entry.graphs, entry.config, num_threads)
+        elif precision == "auto":
+            from .precision import auto_backend
+
+            self.backend = auto_backend(entry.graphs, entry.config, num_threads, calibration, calibration_samples)
         else:
             self.backend = OpenVinoBackend(entry.graphs, entry.config, num_threads, precision, calibration,
                                            calibration_samples)

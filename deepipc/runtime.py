@@ -249,15 +249,20 @@ class OpenVinoBackend(InferenceBackend):
         ov = _import_openvino()
         self.config = config
         self.graphs = graphs
+        from .cpu import detect
+
         core = ov.Core()
-        capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        self.cpu = detect(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
         if precision is None:
-            precision = "bf16" if "BF16" in capabilities else "fp32"
+            precision = "bf16" if self.cpu.native_bf16 else "fp32"
         if precision not in ("bf16", "fp32", "int8"):
-            raise ValueError(f"openvino precision must be 'bf16', 'fp32' or 'int8', got {precision!r}")
-        if precision == "bf16" and "BF16" not in capabilities:
-            raise ValueError(f"this CPU has no native bf16 (OpenVINO capabilities {capabilities}); use 'fp32'")
+            raise ValueError(f"openvino precision must be 'bf16', 'fp32' or 'int8', got {precision!r} ('auto' is "
+                             f"chosen by deepipc.precision)")
+        if precision != "fp32" and precision not in self.cpu.native_precisions():
+            raise ValueError(f"this CPU ({self.cpu.model}) has no native {precision} (OpenVINO capabilities "
+                             f"{list(self.cpu.openvino)}); use 'fp32'")
         self.precision = precision
+        self.auto = None  # the verdict of deepipc.precision when 'auto' chose this precision
         self.perception_graph = self.graphs.perception
         self.int8 = None
         if precision == "int8":
@@ -290,11 +295,16 @@ class OpenVinoBackend(InferenceBackend):
                                           {**common, "INFERENCE_PRECISION_HINT": "f32"})
 
     def run(self, inputs: NetworkInputs) -> RawOutputs:
+        return self.run_cells(inputs.rgb, self.bev_cells(inputs), inputs.route_points, inputs.wheel_speeds)
+
+    def run_cells(self, rgb: np.ndarray, bev_cells: np.ndarray, route_points: np.ndarray,
+                  wheel_speeds: np.ndarray) -> RawOutputs:
+        """:meth:`run` on BEV cells already computed (the int8 calibration set stores them, not point clouds)."""
         p = self._perception_request
-        p.infer({"rgb": inputs.rgb, "bev_cells": self.bev_cells(inputs)}, share_inputs=True)
+        p.infer({"rgb": rgb, "bev_cells": bev_cells}, share_inputs=True)
         d = self._driving_request
         d.infer({"rgb_features": p.get_tensor("rgb_features").data, "bev_features": p.get_tensor("bev_features").data,
-                 "route_points": inputs.route_points, "wheel_speeds": inputs.wheel_speeds}, share_inputs=True)
+                 "route_points": route_points, "wheel_speeds": wheel_speeds}, share_inputs=True)
         return _raw_outputs(p.get_tensor("seg_class").data, d.get_tensor("waypoints").data,
                             d.get_tensor("mlp_controls").data)
 

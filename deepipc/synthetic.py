@@ -13,13 +13,15 @@ statistics the activations have unit scale as in a trained network, so compariso
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
-from torch import nn
 
 from .geometry import CameraIntrinsics, depth_to_point_cloud
-from .model import DeepIPC
 from .observation import FramePreprocessor, Observation
+
+if TYPE_CHECKING:  # torch only where BatchNorm is calibrated: synthetic frames alone need NumPy (deepipc.precision)
+    from .model import DeepIPC
 
 # Nominal ZED HD720 left-camera intrinsics, for synthetic data only (real ones come from the camera's calibration).
 NOMINAL_ZED_HD720 = CameraIntrinsics(fx=700.0, fy=700.0, cx=640.0, cy=360.0)
@@ -80,10 +82,12 @@ def synthetic_observation(seed: int = 0, height: int = 720, width: int = 1280,
                        color_order=color_order)
 
 
-@torch.no_grad()
 def calibrate_batchnorm(model: DeepIPC, num_frames: int = 8, batch_size: int = 2, seed: int = 0) -> DeepIPC:
     """Recompute every BatchNorm's running mean/var from synthetic frames (cumulative average); weights unchanged.
     Only the BN layers run in training mode, so stochastic depth stays off. Returns the model in eval mode."""
+    import torch
+    from torch import nn
+
     prep = FramePreprocessor(model.config)
     bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
     saved_momentum = [bn.momentum for bn in bns]
@@ -93,14 +97,15 @@ def calibrate_batchnorm(model: DeepIPC, num_frames: int = 8, batch_size: int = 2
         bn.momentum = None  # cumulative moving average over all calibration batches
         bn.train()
     try:
-        for start in range(0, num_frames, batch_size):
-            batch = [prep(synthetic_observation(seed=seed + start + i))
-                     for i in range(min(batch_size, num_frames - start))]
-            rgb = torch.from_numpy(np.concatenate([b.rgb for b in batch])).permute(0, 3, 1, 2).float()
-            pc = torch.from_numpy(np.concatenate([b.point_cloud for b in batch])).permute(0, 3, 1, 2)
-            rp = torch.from_numpy(np.concatenate([b.route_points for b in batch]))
-            ws = torch.from_numpy(np.concatenate([b.wheel_speeds for b in batch]))
-            model(rgb, pc, rp, ws)
+        with torch.no_grad():
+            for start in range(0, num_frames, batch_size):
+                batch = [prep(synthetic_observation(seed=seed + start + i))
+                         for i in range(min(batch_size, num_frames - start))]
+                rgb = torch.from_numpy(np.concatenate([b.rgb for b in batch])).permute(0, 3, 1, 2).float()
+                pc = torch.from_numpy(np.concatenate([b.point_cloud for b in batch])).permute(0, 3, 1, 2)
+                rp = torch.from_numpy(np.concatenate([b.route_points for b in batch]))
+                ws = torch.from_numpy(np.concatenate([b.wheel_speeds for b in batch]))
+                model(rgb, pc, rp, ws)
     finally:
         for bn, momentum in zip(bns, saved_momentum):
             bn.momentum = momentum
