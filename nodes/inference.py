@@ -13,7 +13,9 @@ Model choice: ``--checkpoint PATH`` (the default is the project's shipped checkp
 names its model (``deepipc``, ``aim-mt``, ``huang``: ``deepipc.models``), and the node runs whichever it is; the
 baselines have no BEV image and Huang et al. no waypoints (:func:`plan_waypoints`). ``--backend`` picks the CPU
 runtime (``fast``: OpenVINO if installed, else ONNX Runtime, for DeepIPC; ONNX Runtime for the baselines; ``eager``
-is the PyTorch reference).
+is the PyTorch reference). ``--precision auto`` (the default) runs the fastest precision this CPU has natively that
+stays within :mod:`deepipc.precision`'s rule of fp32 on the loaded checkpoint, measured at the first start and
+cached; the node logs the CPU's capabilities and the choice at start, one line each.
 """
 
 from __future__ import annotations
@@ -150,26 +152,48 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="registry model (deepipc, aim-mt, huang) of --untrained; a --checkpoint names its own")
     g.add_argument("--backend", default="fast", help="eager | onnxruntime | openvino | fast (default)")
     g.add_argument("--threads", type=int, default=None, help="threads for the backend")
-    # fp32 by default: the live model then equals the one the evaluations scored (OpenVINO fp32 is within 1.4e-6 m
-    # of eager on waypoints, ~17 ms for lite here), while bf16 moves lite's waypoints by ~1 mm, up to 1.5 cm on a
-    # recorded frame (segmentation argmax flips at class edges). bf16 is for a model too slow in fp32 (the paper
-    # config: ~55-60 vs ~110 ms).
-    g.add_argument("--precision", choices=("fp32", "bf16", "int8", "auto"), default="fp32",
-                   help="OpenVINO precision: fp32 (default), bf16, int8 (needs --calibration), auto (bf16 where the "
-                        "CPU has it)")
+    # auto by default: the machines differ (an AMX Xeon runs lite's bf16 in 10 ms against 17 in fp32, an AVX2-only
+    # laptop has no bf16 at all), so the node takes the fastest precision this CPU runs natively that stays within
+    # deepipc.precision's rule of fp32 on this checkpoint (waypoints 2 cm, MLP commands 0.02; bf16 moves the
+    # shipped lite's waypoints by ~1 mm, 1.5 cm worst on recorded frames), measured once and cached.
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16", "int8"), default="auto",
+                   help="OpenVINO precision: auto (default: the fastest native precision within deepipc.precision's "
+                        "rule of fp32, measured once per checkpoint and CPU; int8 a candidate with --calibration), "
+                        "fp32, bf16 (refused on a CPU without native bf16), int8 (needs --calibration)")
     g.add_argument("--calibration", default=None,
                    help="int8: data-set caches of trainval recordings to calibrate on (quantized once, then cached)")
     g.add_argument("--no-images", action="store_true", help="do not publish the seg/BEV monitoring images")
 
 
 def build_predictor(args: argparse.Namespace):
+    predictor, name = _build_predictor(args)
+    log_precision(predictor, args.precision)
+    return predictor, name
+
+
+def log_precision(predictor, asked: str) -> None:
+    """Two lines at start: what this CPU can run, and which precision runs and why."""
+    from deepipc.cpu import detect, openvino_capabilities
+
+    backend = predictor.backend
+    cpu = getattr(backend, "cpu", None) or detect(openvino_capabilities())
+    log.info("inference: %s", cpu.describe())
+    verdict = getattr(backend, "auto", None)
+    if verdict is not None:
+        log.info("inference: %s", verdict.describe())
+    elif asked == "auto":
+        log.info("inference: precision auto: %s (the %s backend runs nothing else)", backend.precision, backend.name)
+    else:
+        log.info("inference: precision %s on %s, as asked", backend.precision, backend.name)
+
+
+def _build_predictor(args: argparse.Namespace):
     from deepipc.inference import Predictor
 
-    # "auto" = let the backend choose; a precision the backend cannot run is refused by deepipc.backends.
-    # One warm-up run: it takes the runtime's first-run cost out of the first plan; more only delay a restarted
-    # node (each ~0.1-0.2 s here), and the first real frames warm the rest.
-    kw = {"num_threads": args.threads, "precision": None if args.precision == "auto" else args.precision,
-          "warmup_runs": 1}
+    # A precision the backend or the CPU cannot run is refused by deepipc.backends; "auto" is chosen by
+    # deepipc.precision. One warm-up run: it takes the runtime's first-run cost out of the first plan; more only
+    # delay a restarted node (each ~0.1-0.2 s here), and the first real frames warm the rest.
+    kw = {"num_threads": args.threads, "precision": args.precision, "warmup_runs": 1}
     if args.calibration:
         kw["calibration"] = args.calibration
 

@@ -133,7 +133,7 @@ def test_plans_at_4_hz_on_average_each_on_a_fresh_frame(predictor):
     assert set(np.round(gaps).astype(int)) <= {200, 300}  # 200/300 ms apart: 4 Hz on average
 
 
-def test_precision_flag_defaults_to_fp32_and_bf16_needs_openvino():
+def test_precision_flag_defaults_to_auto_and_bf16_needs_openvino():
     import argparse
 
     from nodes.inference import add_args, build_predictor
@@ -141,7 +141,7 @@ def test_precision_flag_defaults_to_fp32_and_bf16_needs_openvino():
     p = argparse.ArgumentParser()
     add_args(p)
     args = p.parse_args(["--untrained", "tiny", "--backend", "eager"])
-    assert args.precision == "fp32"
+    assert args.precision == "auto"  # the eager backend's auto is its only precision, fp32
     predictor, name = build_predictor(args)
     assert name == "untrained-tiny" and predictor.backend.precision == "fp32"
     with pytest.raises(ValueError, match="onnxruntime backend runs fp32 only"):

@@ -114,3 +114,23 @@ def test_the_inference_node_takes_int8_with_its_calibration(quantized, trainval_
     args = p.parse_args(["--untrained", "tiny", "--backend", "openvino", "--precision", "int8", "--calibration",
                          str(trainval_cache)])
     assert args.calibration == str(trainval_cache)
+
+
+def test_auto_takes_int8_as_a_candidate_only_with_calibration_data(quantized, trainval_cache):
+    from deepipc import precision
+
+    _, q, cache_dir = quantized
+    auto = Predictor.untrained("tiny", "openvino", precision="auto", cache_dir=cache_dir, calibration=trainval_cache,
+                               calibration_samples=SAMPLES, warmup_runs=0)
+    v = auto.backend.auto
+    native = auto.backend.cpu.native_precisions()
+    if "int8" not in native:
+        pytest.skip(f"OpenVINO has no int8 kernels on this CPU ({auto.backend.cpu.describe()})")
+    # The check frames are the calibration frames, and the int8 graph is the one already quantized (read back).
+    assert "int8" in [m.precision for m in v.measured] and v.frames.endswith("int8 calibration frames")
+    assert (v.precision, v.reason) == precision.choose(v.measured, native)
+    if v.precision == "int8":
+        assert not auto.backend.int8.built and auto.backend.int8.directory == q.backend.int8.directory
+    without = Predictor.untrained("tiny", "openvino", precision="auto", cache_dir=cache_dir, warmup_runs=0)
+    assert "int8" not in [m.precision for m in without.backend.auto.measured]
+    assert without.backend.auto.key != v.key
