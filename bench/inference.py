@@ -22,7 +22,15 @@ network inputs of a data-set cache, ``deepipc train --cache``), spread evenly ov
 
 FLOPs are counted from the conv/linear/GRU layers (``deepipc.flops``); "achieved GFLOP/s" divides them by the
 median end-to-end latency, so it includes preprocessing and control. With ``--json`` the last line is one JSON
-object: {"paper": {"params", "eager_ms", "fast_ms", "fast_backend", "wp_dev_m", "gflops", ...}, "lite": {...}}.
+object: {"cpu": {"model", "flags", "openvino"}, "paper": {"params", "eager_ms", "fast_ms", "fast_backend",
+"wp_dev_m", "gflops", ...}, "lite": {...}}: ``cpu`` names the processor, the instruction sets of
+``deepipc.cpu.FLAGS_OF_INTEREST`` it has and OpenVINO's capabilities, so figures from different machines are never
+mixed up.
+
+    .venv/bin/python bench/inference.py --precision auto --json   # what the inference node would pick, and why
+
+With ``--precision auto`` each config's object gains ``auto``: the chosen precision, the reason, whether the verdict
+came from the cache, and each candidate's median network time and deviation from fp32 (``deepipc.precision``).
 """
 
 from __future__ import annotations
@@ -50,6 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from deepipc.backends import resolve_backend_name  # noqa: E402
 from deepipc.checkpoint import load_checkpoint  # noqa: E402
 from deepipc.config import get_config  # noqa: E402
+from deepipc.cpu import detect, openvino_capabilities  # noqa: E402
 from deepipc.dataset import DatasetError, DrivingDataset, open_runs  # noqa: E402
 from deepipc.flops import count_flops  # noqa: E402
 from deepipc.inference import Predictor  # noqa: E402
@@ -115,6 +124,10 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
 
     recorded = frame_deviation(eager, fast, frames) if frames else {}
     extra = {}
+    verdict = getattr(fast.backend, "auto", None)
+    if verdict is not None:
+        extra["auto"] = {"precision": verdict.precision, "reason": verdict.reason, "cached": verdict.cached,
+                         "frames": verdict.frames, "measured": [vars(m) for m in verdict.measured]}
     if fp32 is not None:
         f32_med = statistics.median(fp32_ms)
         extra = {"fp32_ms": round(f32_med, 2), "fp32_min_ms": round(min(fp32_ms), 2),
@@ -231,9 +244,10 @@ def main(argv=None) -> int:
     parser.add_argument("--block", type=int, default=10, help="calls per backend before switching (default 10)")
     parser.add_argument("--fast-backend", default="fast",
                         help="openvino, onnxruntime or fast (= openvino if installed) (default fast)")
-    parser.add_argument("--precision", default=None,
-                        help="fast backend precision: bf16, fp32 or int8 (int8 is also timed against fp32; needs "
-                             "--calibration) (default: best)")
+    parser.add_argument("--precision", default=None, choices=("auto", "fp32", "bf16", "int8"),
+                        help="fast backend precision: auto (what the inference node picks: the fastest native one "
+                             "within deepipc.precision's rule of fp32), bf16, fp32 or int8 (int8 is also timed "
+                             "against fp32; needs --calibration) (default: bf16 where native, else fp32)")
     parser.add_argument("--calibration", default=None,
                         help="comma-separated data-set caches of trainval recordings to calibrate int8 on")
     parser.add_argument("--calibration-samples", type=int, default=None, help="int8 calibration frames (default 300)")
@@ -254,7 +268,9 @@ def main(argv=None) -> int:
     fast_backend = resolve_backend_name(args.fast_backend)
     if fast_backend == "eager":
         parser.error("--fast-backend must not be eager")
-    results = {}
+    cpu = detect(openvino_capabilities())
+    results = {"cpu": {"model": cpu.model, "flags": list(cpu.flags),
+                       "openvino": list(cpu.openvino) if cpu.openvino is not None else None}}
     if args.checkpoint:
         models = {"checkpoint": load_checkpoint(args.checkpoint).model}
     else:
@@ -265,6 +281,7 @@ def main(argv=None) -> int:
             if args.calibrate_bn:
                 calibrate_batchnorm(model, seed=args.seed)
             models[name] = model.eval()
+    print(cpu.describe())
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY="
           f"{os.environ.get('OMP_WAIT_POLICY')}; fast backend {fast_backend}; {args.repeats} timed calls per backend, "
           f"alternating")
@@ -299,6 +316,10 @@ def main(argv=None) -> int:
                   f"{r['vs_fp32_frames_wp_dev_m']:.2e} m, median {r['vs_fp32_frames_wp_dev_median_m']:.2e} m; MLP "
                   f"commands max {r['vs_fp32_frames_mlp_dev']:.2e}; seg pixels differing max "
                   f"{100 * r['vs_fp32_frames_seg_pixels_differing']:.3f} %")
+        if "auto" in r:
+            print(f"  precision auto chose {r['auto']['precision']} "
+                  f"({'cached verdict' if r['auto']['cached'] else 'measured now'}, {r['auto']['frames']}): "
+                  f"{r['auto']['reason']}")
         for kind, times in r.get("perf_counts_ms", {}).items():
             print(f"  {kind} perception by kernel (ms): " + ", ".join(f"{k} {v}" for k, v in times.items()))
         print(f"  setup: eager {r['setup_s']['eager']} s, fast {r['setup_s']['fast']} s (export/compile or cache, "

@@ -22,9 +22,10 @@ BEV, which the waypoints already measure).
 Check frames: the int8 calibration frames when calibration data is given (recorded trainval frames, the closest
 to what the vehicle sees; :data:`CHECK_FRAMES` of them spread over the set), else as many synthetic observations
 (:func:`deepipc.synthetic.synthetic_observation`, fixed seeds): a vehicle has no data set on board, and synthetic
-frames need nothing, are identical on every machine and cost no torch. They understate the deviation of a trained
-model (bf16 of the shipped ``lite``: 3 mm on synthetic frames against 1.5 cm on recorded ones), which the 2 cm
-bound leaves room for. Calibration frames carry only the perception graph's inputs, so the driving graph (fp32
+frames need nothing, are identical on every machine and cost no torch. They are not the road the model was trained
+on, so they can understate or overstate its deviation: bf16 of the shipped ``lite`` moved its waypoints by 9.6 mm
+and its MLP commands by 4.8e-3 on these 8 frames (2.7e-3 on average; a 2-core AMX Xeon), against 1.5 cm and
+5e-3 worst on 40 recorded test frames, both inside the rule. Calibration frames carry only the perception graph's inputs, so the driving graph (fp32
 for every candidate) gets fixed route points and wheel speeds (:data:`DRIVING_INPUTS`).
 
 Timing: each candidate's network time (both graphs) on the check frames, in alternating blocks (one untimed call
