@@ -12,7 +12,7 @@ precision choice of :mod:`deepipc.precision` and the OpenVINO backend's refusal 
   through ``vpmaddubsw`` where there is no VNNI). Where both are known OpenVINO's answer decides, because it is
   what runs the model: a virtual machine may show a flag its host does not honour, never the other way round.
 
-Standard library only (OpenVINO is imported by the caller, which hands its capabilities in).
+Standard library only at import: :func:`openvino_capabilities` imports OpenVINO when called.
 """
 
 from __future__ import annotations

@@ -25,8 +25,9 @@ to what the vehicle sees; :data:`CHECK_FRAMES` of them spread over the set), els
 frames need nothing, are identical on every machine and cost no torch. They are not the road the model was trained
 on, so they can understate or overstate its deviation: bf16 of the shipped ``lite`` moved its waypoints by 9.6 mm
 and its MLP commands by 4.8e-3 on these 8 frames (2.7e-3 on average; a 2-core AMX Xeon), against 1.5 cm and
-5e-3 worst on 40 recorded test frames, both inside the rule. Calibration frames carry only the perception graph's inputs, so the driving graph (fp32
-for every candidate) gets fixed route points and wheel speeds (:data:`DRIVING_INPUTS`).
+5e-3 worst on 40 recorded test frames, both inside the rule. Calibration frames carry only the perception graph's
+inputs, so the driving graph (fp32 for every candidate) gets fixed route points and wheel speeds
+(:data:`DRIVING_INPUTS`).
 
 Timing: each candidate's network time (both graphs) on the check frames, in alternating blocks (one untimed call
 after each switch) so all candidates see the same machine load; the median decides, and the fastest passing
@@ -34,9 +35,9 @@ candidate wins. fp32 is the fallback whenever nothing else is native, passes, or
 
 The verdict (precision, deviations, timings, the CPU's model and flags, the frames) is cached as JSON beside the
 exported graph, ``<export>/precision/<key>.json``, keyed by the model (the export's key: a hash of the checkpoint's
-config and every weight, so a changed checkpoint misses while a copy of the same weights hits), the CPU (model name, flags, OpenVINO's capabilities), the OpenVINO version, the calibration
-entry, the thread count and :data:`AUTO_VERSION` with the rule: a restarted node reads it and compiles only the
-chosen precision. A verdict file that is unreadable, for another key or names a precision this CPU cannot run is
+config and every weight, so a changed checkpoint misses while a copy of the same weights hits), the CPU (model
+name, flags, OpenVINO's capabilities), the OpenVINO version, the calibration entry, the thread count and
+:data:`AUTO_VERSION` with the rule: a restarted node reads it and compiles only the chosen precision. A verdict file that is unreadable, for another key or names a precision this CPU cannot run is
 logged, measured again and rewritten (atomically: a temporary file renamed into place).
 """
 
@@ -203,8 +204,8 @@ def verdict_key(model_key: str, cpu: CpuInfo, runtime: str, calibration_key: str
                 num_threads: int | None, rule: Rule = RULE) -> str:
     """What a verdict depends on: the model (the export's key, which hashes the checkpoint's config and weights),
     the CPU, the runtime, the int8 entry, the thread count, this code and its rule."""
-    parts = [AUTO_VERSION, json.dumps(asdict(rule), sort_keys=True), f"model {model_key}", f"cpu {cpu.key()}", f"openvino {runtime}",
-             f"int8 {calibration_key or '-'}", f"threads {num_threads or 'all'}"]
+    parts = [AUTO_VERSION, json.dumps(asdict(rule), sort_keys=True), f"model {model_key}", f"cpu {cpu.key()}",
+             f"openvino {runtime}", f"int8 {calibration_key or '-'}", f"threads {num_threads or 'all'}"]
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:32]
 
 

@@ -32,7 +32,6 @@ import io
 import json
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -184,14 +183,10 @@ def _steps_done(state: Path) -> int:
 # --- Table 2 -------------------------------------------------------------------------------------------------------
 
 def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown CPU"
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows (:mod:`deepipc.cpu`)."""
+    from deepipc.cpu import detect
+
+    return detect().model
 
 
 def measure_latency(checkpoint: str, backend: str, repeats: int, threads: int | None) -> dict:
