@@ -43,6 +43,7 @@ logged, measured again and rewritten (atomically: a temporary file renamed into 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -275,6 +276,11 @@ def calibration_check_frames(calibration_npz: Path, count: int = CHECK_FRAMES) -
 
 def synthetic_check_frames(config: DeepIPCConfig, count: int = CHECK_FRAMES) -> list[CheckFrame]:
     """``count`` synthetic observations (seeds 1000...), preprocessed as the inference path does."""
+    return list(_synthetic_check_frames(config, count))
+
+
+@functools.lru_cache(maxsize=4)  # drawing 8 HD720 frames takes ~1 s here; they never change within a process
+def _synthetic_check_frames(config: DeepIPCConfig, count: int) -> tuple[CheckFrame, ...]:
     from .bev_cells import bev_cell_index
     from .observation import FramePreprocessor
     from .synthetic import synthetic_observation
@@ -286,7 +292,10 @@ def synthetic_check_frames(config: DeepIPCConfig, count: int = CHECK_FRAMES) -> 
         cells = bev_cell_index(x.point_cloud, config.bev_height, config.bev_width, config.bev_lateral_range_m,
                                config.bev_forward_range_m)
         out.append(CheckFrame(x.rgb, cells, x.route_points, x.wheel_speeds))
-    return out
+    for f in out:  # shared between calls: nobody may change them
+        for a in (f.rgb, f.bev_cells, f.route_points, f.wheel_speeds):
+            a.flags.writeable = False
+    return tuple(out)
 
 
 def measure(backends: dict[str, OpenVinoBackend], frames: list[CheckFrame],
@@ -346,8 +355,16 @@ def auto_backend(graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int
     candidates = [p for p in native if p != "int8" or calibration_key is not None]
     log.info("precision auto: measuring %s against fp32 for %s on %s", ", ".join(candidates),
              graphs.directory.name, cpu.model)
-    backends = {p: OpenVinoBackend(graphs, config, num_threads, p, calibration, calibration_samples)
-                for p in candidates}
+    backends, broken = {}, []
+    for p in candidates:
+        try:
+            backends[p] = OpenVinoBackend(graphs, config, num_threads, p, calibration, calibration_samples)
+        except RuntimeError as e:  # OpenVINO cannot compile this one here: it is no candidate, fp32 still is
+            if p == "fp32":
+                raise
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            log.warning("precision auto: %s could not be compiled (%s); it is no candidate", p, first)
+            broken.append(f"{p} could not be compiled: {first}")
     if "int8" in backends:
         frames = calibration_check_frames(backends["int8"].int8.calibration)
         described = f"{len(frames)} int8 calibration frames"
@@ -356,6 +373,8 @@ def auto_backend(graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int
         described = f"{len(frames)} synthetic frames"
     measured = measure(backends, frames)
     precision, reason = choose(measured, native)
+    if broken:
+        reason += f" ({'; '.join(broken)})"
     verdict = Verdict(precision, reason, tuple(measured), cpu.to_dict(), described, asdict(RULE), key,
                       openvino_version(), time.time())
     save_verdict(path, verdict)

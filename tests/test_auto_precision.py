@@ -102,6 +102,35 @@ def test_fp32_is_the_fallback_when_nothing_else_is_native_or_timed():
     assert choose([_m("fp32", 17.0), _m("bf16", 10.0, wp=0.0015)], AMX.native_precisions(), tight)[0] == "fp32"
 
 
+def test_measure_compares_every_candidate_with_fp32_frame_by_frame():
+    import numpy as np
+
+    from deepipc.runtime import RawOutputs
+
+    class Fake:
+        def __init__(self, wp_off, st_off):
+            self.wp_off, self.st_off, self.calls = wp_off, st_off, 0
+
+        def run_cells(self, rgb, bev_cells, route_points, wheel_speeds):
+            self.calls += 1
+            k = float(rgb[0, 0, 0, 0])  # the frame's number
+            seg = np.zeros((2, 2), np.uint8)
+            seg[0, 0] = self.st_off > 0
+            return RawOutputs(seg, np.full((3, 2), k + self.wp_off * k, np.float32), 0.1 + self.st_off * k, 0.5)
+
+    frames = [precision.CheckFrame(np.full((1, 2, 2, 3), k, np.uint8), np.zeros((1, 2, 2), np.int32),
+                                   np.zeros((1, 2, 2), np.float32), np.zeros((1, 2), np.float32)) for k in (1, 2, 4)]
+    backends = {"fp32": Fake(0.0, 0.0), "bf16": Fake(0.001, 0.002)}
+    fp32, bf16 = precision.measure(backends, frames, blocks=2)
+    assert (fp32.precision, fp32.waypoints_m, fp32.controls, fp32.seg_pixel_fraction) == ("fp32", 0.0, 0.0, 0.0)
+    assert bf16.waypoints_m == pytest.approx(0.004, rel=1e-3)  # the worst frame, not the mean
+    assert bf16.controls == pytest.approx(0.008, rel=1e-3) and bf16.controls_mean == pytest.approx(0.014 / 3, rel=1e-3)
+    assert bf16.seg_pixel_fraction == 0.25
+    assert backends["bf16"].calls == 2 * (1 + len(frames)) and bf16.median_ms >= 0  # an untimed call per block
+    with pytest.raises(ValueError, match="needs the fp32 backend"):
+        precision.measure({"bf16": Fake(0, 0)}, frames)
+
+
 # --- the cached verdict -----------------------------------------------------------------------------------------------
 
 
@@ -238,6 +267,25 @@ def test_another_checkpoint_or_cpu_misses_the_verdict(checkpoint, tmp_path, monk
     with pytest.raises(ValueError, match=r"this CPU \(AMD EPYC 7B13 64-Core Processor\) has no native bf16"):
         Predictor.load(checkpoint, "openvino", precision="bf16", cache_dir=cache, warmup_runs=0)
     monkeypatch.setattr(cpu_mod, "detect", real)
+
+
+def test_a_candidate_openvino_cannot_compile_is_left_out(checkpoint, tmp_path, monkeypatch, caplog):
+    from deepipc import runtime
+
+    real = runtime.OpenVinoBackend._compile
+
+    def no_bf16(self, core, common, ov_precision):
+        if ov_precision == "bf16":
+            raise RuntimeError("Exception from src/plugins/intel_cpu: no bf16 today")
+        return real(self, core, common, ov_precision)
+
+    monkeypatch.setattr(runtime.OpenVinoBackend, "_compile", no_bf16)
+    caplog.set_level(logging.WARNING, "deepipc.precision")
+    auto = Predictor.load(checkpoint, "openvino", precision="auto", cache_dir=tmp_path, warmup_runs=0)
+    assert auto.backend.precision == "fp32" and [m.precision for m in auto.backend.auto.measured] == ["fp32"]
+    if auto.backend.cpu.native_bf16:
+        assert "bf16 could not be compiled: Exception from src/plugins/intel_cpu" in auto.backend.auto.reason
+        assert "it is no candidate" in caplog.text
 
 
 def test_auto_on_a_backend_with_fp32_only_is_fp32(checkpoint, tmp_path, caplog):
