@@ -117,14 +117,13 @@ class Measured:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Measured":
-        m = cls(**{k: d[k] for k in ("precision", "median_ms", "waypoints_m", "controls", "controls_mean",
-                                     "seg_pixel_fraction")})
-        if m.precision not in PRECISIONS or not all(isinstance(getattr(m, k), (int, float)) and
-                                                    np.isfinite(getattr(m, k)) for k in
-                                                    ("median_ms", "waypoints_m", "controls", "controls_mean",
-                                                     "seg_pixel_fraction")):
-            raise ValueError(f"a measurement holds a bad value: {d}")
-        return m
+        numbers = ("median_ms", "waypoints_m", "controls", "controls_mean", "seg_pixel_fraction")
+        if d["precision"] not in PRECISIONS:
+            raise ValueError(f"a measurement names an unknown precision {d['precision']!r}")
+        bad = [k for k in numbers if not isinstance(d[k], (int, float)) or not np.isfinite(d[k])]
+        if bad:
+            raise ValueError(f"a measurement of {d['precision']} holds bad {', '.join(bad)}: {d}")
+        return cls(d["precision"], *(float(d[k]) for k in numbers))
 
 
 def choose(measured: Iterable[Measured], native: Iterable[str], rule: Rule = RULE) -> tuple[str, str]:
