@@ -31,12 +31,17 @@ def new_run_dir(parent: str | Path, prefix: str = "") -> Path:
 
 def write_json_atomic(path: Path, obj) -> None:
     """Writes JSON via a temporary file in the same folder and a rename."""
+    write_text_atomic(path, json.dumps(obj, indent=1))
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Writes text via a temporary file in the same folder and a rename: a reader sees the old file or the new."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
+            f.write(text)
         os.chmod(tmp, 0o644)  # mkstemp makes it private; a summary is for everyone to read
         os.replace(tmp, path)
     except BaseException:

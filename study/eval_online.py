@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study.eval_offline import add_common, command_line, out_dir, test_routes
+from study.eval_offline import add_common, command_line, out_dir
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
 
@@ -170,15 +170,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
     p.add_argument("--no-plots", action="store_true")
+    g = p.add_argument_group("unseen towns (study.towns)")
+    g.add_argument("--towns", type=int, default=None, metavar="N",
+                   help="drive the test routes of towns 1..N (world seeds no training data came from) and write one "
+                        "table over them (OUT/towns.*), each town's Table 4 in OUT/town_<seed>/")
+    g.add_argument("--world-seeds", default=None, metavar="A,B,C", help="the same for these world seeds")
 
 
 def run(args: argparse.Namespace) -> int:
-    from deepipc.evaluate import ONLINE_COLUMNS, markdown_table, summarize, write_results
     from deepipc.inference import Predictor
-    from drivers_mock.world import resolve_world
+    from study.towns import town_seeds
 
-    world = resolve_world(None, args.world_seed, args.world_cache)
-    routes = test_routes(args)
+    seeds = town_seeds(args.towns, args.world_seeds, args.world_seed)  # refused before anything is loaded
     conds = [c for c in args.conditions.split(",") if c]
     if args.untrained:
         predictor, name = Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads,
@@ -188,17 +191,49 @@ def run(args: argparse.Namespace) -> int:
             Path(args.checkpoint).stem
     out = out_dir(args, "eval-online")
     print(f"tables and plots will go to {out}/", file=sys.stderr)
+    several = len(seeds) > 1
+    records, summaries = [], {}
+    for ws in seeds:
+        # one town: its Table 4 in OUT as always; several: each town's in OUT/town_<seed>/, the benchmark in OUT
+        recs, summary = evaluate_town(args, ws, conds, predictor, name, out / f"town_{ws}" if several else out)
+        records += recs
+        summaries[ws] = summary
+    if several:
+        write_towns(out, records, name, predictor.model_name)
+    if args.json:
+        line = {c: {"interventions_mean": d["interventions_mean"], "intervention_s_mean": d["intervention_s_mean"],
+                    "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"],
+                    "runs": d["runs"], "interventions_per_route_drive": d["interventions_per_route_drive"]}
+                for c, d in summaries[seeds[0]].items()}
+        if several:
+            line = {str(ws): {c: {"interventions_mean": d["interventions_mean"],
+                                  "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"]}
+                              for c, d in summ.items()} for ws, summ in summaries.items()}
+        print(json.dumps(line))
+    return 0
+
+
+def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str, out: Path) -> tuple[list, dict]:
+    """Table 4 of one town: every selected test route, condition and run seed driven; written to ``out``."""
+    from deepipc.evaluate import ONLINE_COLUMNS, markdown_table, summarize, write_results
+    from drivers_mock.world import resolve_world
+    from study.collect import select_routes
+
+    world = resolve_world(None, world_seed, args.world_cache)
+    names = world.route_names("test")
+    routes = select_routes(names, args.routes) if args.routes else names
     records = []
     for cond in conds:
         for route in routes:
             for seed in range(1, args.runs + 1):
                 rec, sim = drive_run(world, route, cond, seed, predictor, model_name=name, max_s=args.max_s,
                                      stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache)
+                rec["world_seed"] = world_seed
                 if not args.no_plots:
                     png = plot_run(rec, sim, out / "online" / f"{route}_{cond}_r{seed}.png")
                     rec["plot"] = str(png) if png else None
                 records.append(rec)
-                print(f"{route} {cond} r{seed}: {rec['end']}, progress {rec['progress']:.2f}, "
+                print(f"town {world_seed} {route} {cond} r{seed}: {rec['end']}, progress {rec['progress']:.2f}, "
                       f"{rec['interventions']} interventions ({rec['intervention_s']:.1f} s), "
                       f"{rec['collisions']} collisions, {rec['drive_s']:.0f} s simulated in {rec['wall_s']:.0f} s",
                       file=sys.stderr, flush=True)
@@ -222,10 +257,10 @@ def run(args: argparse.Namespace) -> int:
         d["completed_fraction"] = sum(r["completed"] for r in rs) / len(rs)
         d["interventions_per_route_drive"] = sum(r["interventions"] for r in rs) / len(rs)
         d["collisions_total"] = sum(r["collisions"] for r in rs)
-    md = markdown_table(summary, ONLINE_COLUMNS, "Online test (paper Table 4)", name)
-    note = (f"A run = one drive of each selected route ({', '.join(routes)}) with one run seed; interventions and "
-            f"their time are summed over the run's routes (the paper's per-run score), then mean +- std over the "
-            f"runs. Per route drive: " + "; ".join(
+    md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), town {world_seed}", name)
+    note = (f"World seed {world_seed}. A run = one drive of each selected route ({', '.join(routes)}) with one run "
+            f"seed; interventions and their time are summed over the run's routes (the paper's per-run score), then "
+            f"mean +- std over the runs. Per route drive: " + "; ".join(
                 f"{c}: {d['interventions_per_route_drive']:.2f} interventions, "
                 f"{100 * d['completed_fraction']:.0f} % completed, {d['collisions_total']} collisions"
                 for c, d in summary.items()) + f".\n\nCommand: `{command_line()}`")
@@ -233,15 +268,37 @@ def run(args: argparse.Namespace) -> int:
     slim = [{k: v for k, v in r.items() if k != "path"} for r in records]
     paths = write_results(out, "online", slim, summary, md, {"note": note, "per_run": run_rows, "model": name,
                                                             "architecture": predictor.model_name,
-                                                            "command": command_line()})
+                                                            "world_seed": world_seed, "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
-    if args.json:
-        print(json.dumps({c: {"interventions_mean": d["interventions_mean"],
-                              "intervention_s_mean": d["intervention_s_mean"],
-                              "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"],
-                              "runs": d["runs"], "interventions_per_route_drive": d["interventions_per_route_drive"]}
-                          for c, d in summary.items()}))
-    return 0
+    return records, summary
+
+
+def write_towns(out: Path, records: list[dict], name: str, architecture: str) -> None:
+    """The benchmark over the towns driven: ``OUT/towns.md``, ``.csv``, ``.json`` (each written whole, atomically)."""
+    import csv
+    import io
+
+    from bus.files import write_json_atomic, write_text_atomic
+    from study.towns import TRAINING_WORLD_SEEDS, towns_markdown, towns_table
+
+    rows = towns_table(records)
+    seen = sorted({r["world_seed"] for r in records} & set(TRAINING_WORLD_SEEDS))
+    md = towns_markdown(rows, name) + (
+        f"\nInterventions per run: mean +- std over the runs (a run = one drive of every selected test route with one "
+        f"run seed); per km: over the km driven (route progress x length). "
+        + (f"Town(s) {seen} gave the training data: not unseen. " if seen else "")
+        + f"Each town's own Table 4: `town_<seed>/online.md`.\n\nCommand: `{command_line()}`\n")
+    print(md)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_text_atomic(out / "towns.csv", buf.getvalue())
+    write_text_atomic(out / "towns.md", md)
+    write_json_atomic(out / "towns.json", {"model": name, "architecture": architecture, "rows": rows,
+                                           "training_world_seeds": list(TRAINING_WORLD_SEEDS),
+                                           "command": command_line()})
+    print(f"wrote {out / 'towns.md'}, towns.csv, towns.json", file=sys.stderr)
 
 
 def main(argv=None) -> int:

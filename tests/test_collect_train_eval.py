@@ -233,6 +233,28 @@ def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
     assert (tmp_path / "res" / "online" / "test_02_evening_r1.png").is_file()
 
 
+def test_eval_online_over_two_towns_writes_each_towns_table_and_one_over_both(checkpoint, tmp_path, capsys):
+    from study import eval_online
+
+    p = argparse.ArgumentParser()
+    eval_online.add_arguments(p)
+    out = tmp_path / "res"
+    args = p.parse_args(["--checkpoint", str(checkpoint), "--world-seeds", "1,2", "--routes", "0",
+                         "--conditions", "noon", "--runs", "1", "--max-s", "2", "--out", str(out), "--json",
+                         "--threads", "1", "--no-plots"])
+    args.world_cache = str(testing.cache_dir())
+    assert eval_online.run(args) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(line) == {"1", "2"} and set(line["1"]["noon"]) >= {"interventions_mean", "completed_fraction"}
+    for ws in (1, 2):
+        town = json.loads((out / f"town_{ws}" / "online.json").read_text())
+        assert town["world_seed"] == ws and [r["world_seed"] for r in town["runs"]] == [ws]
+    towns = json.loads((out / "towns.json").read_text())
+    assert [(r["town"], r["condition"]) for r in towns["rows"]] == [(1, "noon"), (2, "noon"), ("all", "noon")]
+    assert towns["rows"][-1]["runs"] == 2 and towns["rows"][-1]["towns"] == 2
+    assert (out / "towns.csv").read_text().count("\n") == 4 and "| **all** | noon |" in (out / "towns.md").read_text()
+
+
 @pytest.mark.parametrize("command", ["eval-offline", "eval-online"])
 def test_an_evaluation_without_out_gets_a_new_run_folder_never_results(command, tmp_path, monkeypatch):
     """The committed results/ are the shipped checkpoint's: an evaluation writes there only when told to."""
