@@ -12,8 +12,9 @@ the row of its bottom. The renderer therefore never traces a pixel: it
    edge seen so far (a running maximum of elevation angles). Floating primitives (crowns, sign panels) are
    clipped against the standing ones and the ground in front of them, and the nearest ``FLOAT_LAYERS`` per
    column are kept;
-4. paints the visible row runs into a (H, W) map of piece ids with one ``np.repeat`` per layer, where a larger id
-   always wins (floating pieces are numbered above standing ones, nearer layers above farther ones).
+4. paints the visible row runs into a (H, W) map of piece ids, where a larger id always wins (floating pieces
+   are numbered above standing ones, nearer layers above farther ones): the standing runs with one ``np.repeat``,
+   then each floating layer's pixels, far to near, over them.
 
 The ground is not cast here: a pixel without a piece sees the ground plane (or the sky) and the renderer takes
 its colour and class from the ground grid with a perspective warp.
@@ -270,35 +271,55 @@ def visible_pieces(p: Primitives, v: View, max_range: float = 150.0) -> Pieces |
                   layer[idx])
 
 
-def paint(pieces: Pieces, ids: np.ndarray, sel: np.ndarray, width: int, height: int) -> np.ndarray:
-    """A (height, width) int32 map holding ``ids`` on the rows of the selected pieces (disjoint within each
-    column), 0 elsewhere: runs laid out column by column with one repeat, then transposed."""
+def _disjoint_runs(pieces: Pieces, ids: np.ndarray, sel: np.ndarray, height: int):
+    """The selected pieces' runs in column order, (col, r0, r1, id, prev_end, same): disjoint within each column by
+    construction; should two ever overlap, the later one is trimmed rather than the frame lost (a negative run
+    length). ``prev_end`` is where the runs above each one end, ``same`` whether it shares the column of the one
+    before."""
     col, r0, r1, val = pieces.col[sel], pieces.r0[sel], pieces.r1[sel], ids[sel]
     order = np.lexsort((r0, col))
     col, r0, r1, val = col[order], r0[order], r1[order], val[order]
-    n = len(col)
-    counts = np.bincount(col, minlength=width)
-    before = np.cumsum(counts) - counts  # pieces in earlier columns
-    k = np.arange(n) - before[col]  # index of a piece within its column
-    base = 2 * before + np.arange(width)  # run index where each column starts
-    same = np.zeros(n, bool)
+    same = np.zeros(len(col), bool)
     same[1:] = col[1:] == col[:-1]
-    # pieces of a layer are disjoint by construction; should two ever overlap, the later one is trimmed rather
-    # than the frame lost (a negative run length): the end of everything above it, per column
     reach = np.maximum.accumulate(r1 + col * (height + 1)) - col * (height + 1)
     prev_end = np.where(same, np.concatenate([[0], reach[:-1]]), 0)
     r0 = np.maximum(r0, prev_end)
     r1 = np.maximum(r1, r0)
-    vals = np.zeros(2 * n + width, np.int32)
-    lens = np.zeros(2 * n + width, np.int64)
-    gap_pos = base[col] + 2 * k
-    lens[gap_pos] = r0 - prev_end
-    vals[gap_pos + 1] = val
-    lens[gap_pos + 1] = r1 - r0
-    last_end = np.zeros(width, np.int64)
-    if n:
+    return col, r0, r1, val, prev_end, same
+
+
+def paint(pieces: Pieces, ids: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A (height, width) int32 map of piece ids, 0 where no piece is: where pieces of several layers cover a pixel,
+    the larger id (``ids`` number floating layers above standing ones, nearer layers above farther ones).
+
+    The standing layer is laid out column by column with one repeat (runs and the gaps between them); each
+    floating layer, far to near, then overwrites its runs' pixels, which is the larger id winning since its ids
+    are all larger than those of the layers painted before it. The map is built column-major and transposed."""
+    flat = np.zeros(width * height, np.int32)
+    standing = pieces.layer == 0
+    if standing.any():
+        col, r0, r1, val, prev_end, same = _disjoint_runs(pieces, ids, standing, height)
+        n = len(col)
+        counts = np.bincount(col, minlength=width)
+        before = np.cumsum(counts) - counts  # pieces in earlier columns
+        k = np.arange(n) - before[col]  # index of a piece within its column
+        base = 2 * before + np.arange(width)  # run index where each column starts
+        vals = np.zeros(2 * n + width, np.int32)
+        lens = np.zeros(2 * n + width, np.int64)
+        gap_pos = base[col] + 2 * k
+        lens[gap_pos] = r0 - prev_end
+        vals[gap_pos + 1] = val
+        lens[gap_pos + 1] = r1 - r0
+        last_end = np.zeros(width, np.int64)
         ends = np.nonzero(np.append(~same[1:], True))[0]
         last_end[col[ends]] = r1[ends]
-    lens[base + 2 * counts] = height - last_end
-    flat = np.repeat(vals, lens)
+        lens[base + 2 * counts] = height - last_end
+        flat = np.repeat(vals, lens)
+    for layer in np.unique(pieces.layer[~standing])[::-1]:
+        col, r0, r1, val, _, _ = _disjoint_runs(pieces, ids, pieces.layer == layer, height)
+        lens = r1 - r0
+        total = int(lens.sum())
+        # every pixel of every run: the run's first pixel, plus its rank within the run
+        first = np.repeat(col * height + r0 - (np.cumsum(lens) - lens), lens)
+        flat[first + np.arange(total)] = np.repeat(val, lens)
     return cv2.transpose(flat.reshape(width, height))

@@ -372,10 +372,7 @@ class Renderer:
         order = np.lexsort((np.arange(n), np.where(pcs.layer == 0, 0, 100 - pcs.layer)))
         ids = np.empty(n, np.int32)
         ids[order] = np.arange(1, n + 1, dtype=np.int32)
-        idx = None
-        for layer in np.unique(pcs.layer):
-            m = paint(pcs, ids, pcs.layer == layer, w, h)
-            idx = m if idx is None else np.maximum(idx, m, out=idx)
+        idx = paint(pcs, ids, w, h)
         by_id = np.argsort(ids)
 
         def table(a, fill, dtype):  # per-piece values indexed by piece id, ``fill`` at id 0 (no piece)
@@ -383,19 +380,37 @@ class Renderer:
 
         shade = np.clip(self.light.face_shade(pcs.nx, pcs.ny) * 160, 0, 255)
         sh_t = np.concatenate([np.zeros((1, 3), np.uint8), shade[by_id].astype(np.uint8)])
-        mapx = np.take(table(pcs.tex_u, 0, np.float32), idx)
-        mapy = np.take(table(pcs.tex_a, 0, np.float32), idx)
-        mapy += np.take(table(pcs.tex_b, 0, np.float32), idx) * self.rows_half
-        col = cv2.remap(self.atlas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        cv2.multiply(col, np.take(sh_t, idx, axis=0), dst=col, scale=1 / 160)
-
+        # only the pixels that see a piece are textured (a fifth of the frame in the town): they are gathered into
+        # rows of ``w`` and remapped there; the others stay black, as a piece id 0 would have made them
+        flat = idx.reshape(-1)
+        at = np.flatnonzero(flat)
+        pid = flat[at]
+        n_at = len(at)
+        packed = -(-n_at // w) * w
+        mapx = np.zeros(packed, np.float32)
+        mapy = np.zeros(packed, np.float32)
+        np.take(table(pcs.tex_u, 0, np.float32), pid, out=mapx[:n_at])
+        rows = (at // w).astype(np.float32)
+        np.multiply(np.take(table(pcs.tex_b, 0, np.float32), pid), rows, out=rows)
+        np.add(np.take(table(pcs.tex_a, 0, np.float32), pid), rows, out=mapy[:n_at])
+        tex = cv2.remap(self.atlas, mapx.reshape(-1, w), mapy.reshape(-1, w), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n_at]
+        cv2.multiply(tex, np.take(sh_t, pid, axis=0), dst=tex, scale=1 / 160)
+        # the rows with pieces, and one more above and below (the linear enlargement of the colour blends each
+        # edge row with the black one beyond it): nothing outside this band changes, so nothing there is enlarged
+        b0, b1 = max(int(pcs.r0.min()) - 1, 0), min(int(pcs.r1.max()) + 1, h)
+        col = np.zeros((b1 - b0, w, 3), np.uint8)
+        np.put(col.reshape(-1).view("V3"), at - b0 * w, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
+        band = idx[b0:b1]
+        rows = slice(2 * b0, 2 * b1)
+        size = (W, 2 * (b1 - b0))
         near = cv2.INTER_NEAREST
-        cls = cv2.resize(np.take(table(pcs.cls, 0, np.uint8), idx), (W, H), interpolation=near)
+        cls = cv2.resize(np.take(table(pcs.cls, 0, np.uint8), band), size, interpolation=near)
         mask = cv2.compare(cls, 0, cv2.CMP_GT)  # every object has a class > 0 (None is never drawn)
-        z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), idx), (W, H), interpolation=near)
-        cv2.copyTo(z, mask, depth)
-        cv2.copyTo(cls, mask, labels)
-        cv2.copyTo(cv2.resize(col, (W, H), interpolation=cv2.INTER_LINEAR), mask, bgr)
+        z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), band), size, interpolation=near)
+        cv2.copyTo(z, mask, depth[rows])
+        cv2.copyTo(cls, mask, labels[rows])
+        cv2.copyTo(cv2.resize(col, size, interpolation=cv2.INTER_LINEAR), mask, bgr[rows])
 
     def _camera_effects(self, bgr: np.ndarray, rng) -> None:
         cv2.multiply(bgr, self._gain, dst=bgr, scale=1 / 128)
