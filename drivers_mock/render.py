@@ -324,9 +324,8 @@ class Renderer:
         to_px = grid.px_matrix()
         v0, vs, vd = self.v0, self.v_split, self.v_detail
         m = to_px @ self._ground_matrix(v, v0)
-        labels[v0:] = cv2.warpPerspective(self.labels_grid, m, (W, H - v0), flags=cv2.INTER_NEAREST |
-                                          cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                          borderValue=C.ID["terrain"])
+        cv2.warpPerspective(self.labels_grid, m, (W, H - v0), dst=labels[v0:], flags=cv2.INTER_NEAREST |
+                            cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=C.ID["terrain"])
         outside = MAT.OUTSIDE_BGR
         near = to_px @ self._ground_matrix(v, vs)
         cv2.warpPerspective(self.ground_bgr, near, (W, H - vs), dst=bgr[vs:],
@@ -380,33 +379,34 @@ class Renderer:
 
         shade = np.clip(self.light.face_shade(pcs.nx, pcs.ny) * 160, 0, 255)
         sh_t = np.concatenate([np.zeros((1, 3), np.uint8), shade[by_id].astype(np.uint8)])
+        # the rows with pieces, and one more above and below (the linear enlargement of the colour blends each
+        # edge row with the black one beyond it): nothing outside this band changes, so nothing else is enlarged
+        b0, b1 = max(int(pcs.r0.min()) - 1, 0), min(int(pcs.r1.max()) + 1, h)
+        band = idx[b0:b1]
+        cls_half = np.take(table(pcs.cls, 0, np.uint8), band)
         # only the pixels that see a piece are textured (a fifth of the frame in the town): they are gathered into
         # rows of ``w`` and remapped there; the others stay black, as a piece id 0 would have made them
-        flat = idx.reshape(-1)
-        at = np.flatnonzero(flat)
-        pid = flat[at]
+        at = np.flatnonzero(cls_half)  # every object has a class > 0 (None is never drawn)
+        pid = band.reshape(-1)[at]
         n_at = len(at)
         packed = -(-n_at // w) * w
         mapx = np.zeros(packed, np.float32)
         mapy = np.zeros(packed, np.float32)
         np.take(table(pcs.tex_u, 0, np.float32), pid, out=mapx[:n_at])
-        rows = (at // w).astype(np.float32)
+        rows = (at // w + b0).astype(np.float32)
         np.multiply(np.take(table(pcs.tex_b, 0, np.float32), pid), rows, out=rows)
         np.add(np.take(table(pcs.tex_a, 0, np.float32), pid), rows, out=mapy[:n_at])
         tex = cv2.remap(self.atlas, mapx.reshape(-1, w), mapy.reshape(-1, w), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n_at]
         cv2.multiply(tex, np.take(sh_t, pid, axis=0), dst=tex, scale=1 / 160)
-        # the rows with pieces, and one more above and below (the linear enlargement of the colour blends each
-        # edge row with the black one beyond it): nothing outside this band changes, so nothing there is enlarged
-        b0, b1 = max(int(pcs.r0.min()) - 1, 0), min(int(pcs.r1.max()) + 1, h)
         col = np.zeros((b1 - b0, w, 3), np.uint8)
-        np.put(col.reshape(-1).view("V3"), at - b0 * w, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
-        band = idx[b0:b1]
+        np.put(col.reshape(-1).view("V3"), at, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
+
         rows = slice(2 * b0, 2 * b1)
         size = (W, 2 * (b1 - b0))
         near = cv2.INTER_NEAREST
-        cls = cv2.resize(np.take(table(pcs.cls, 0, np.uint8), band), size, interpolation=near)
-        mask = cv2.compare(cls, 0, cv2.CMP_GT)  # every object has a class > 0 (None is never drawn)
+        cls = cv2.resize(cls_half, size, interpolation=near)
+        mask = cv2.compare(cls, 0, cv2.CMP_GT)
         z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), band), size, interpolation=near)
         cv2.copyTo(z, mask, depth[rows])
         cv2.copyTo(cls, mask, labels[rows])
@@ -442,8 +442,11 @@ class Renderer:
             half = depth[::2, ::2]
         if self.opt.depth_artifacts:
             # disparity (half-resolution pixels) where the depth is known and in front; 0 for the sky and invalids
-            disp = np.zeros(half.shape, np.float32)
-            np.divide(np.float32(cam.baseline_m * cam.fx / 2), half, out=disp, where=np.isfinite(half) & (half > 0))
+            # (OpenCV's division gives 0 for +inf and -0 for -inf; NaN and what lies behind the camera go to 0)
+            half = np.ascontiguousarray(half)
+            disp = cv2.divide(float(np.float32(cam.baseline_m * cam.fx / 2)), half)
+            cv2.patchNaNs(disp, 0)
+            cv2.max(disp, 0.0, dst=disp)
             # a pixel at column x is hidden from the right camera when something to its right has a larger
             # disparity by more than the columns between them: max over x' > x of (d(x') - x') > d(x) - x
             xs = self.cols[: W // 2][None, :]
