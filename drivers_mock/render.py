@@ -219,6 +219,13 @@ class Renderer:
         # contrast below 1 lifts the blacks; a whole number of levels (OpenCV adds integer scalars to 8-bit images
         # ~50x faster than fractional ones)
         self._offset = float(round(128.0 * (1 - self.light.contrast) * self.light.exposure))
+        # adding two non-negative amounts with saturation is adding their sum once: a positive offset goes into the
+        # positive noise bank instead of costing a pass over every frame
+        self._noise_pos_offset = self._noise_pos
+        if self._offset > 0:
+            self._noise_pos_offset = cv2.add(self._noise_pos, (self._offset,) * 3 + (0,))
+        self._dropped = (self._dropout < self.light.depth_dropout).view(np.uint8)  # where matching fails
+        self._right_edge = self.cols[: W // 2] + 0.5  # half-resolution columns, half a pixel on
         self._nan = np.full((H, W), np.nan, np.float32)
         self._posinf = np.full((H, W), np.inf, np.float32)
         self._neginf = np.full((H, W), -np.inf, np.float32)
@@ -402,24 +409,28 @@ class Renderer:
         col = np.zeros((b1 - b0, w, 3), np.uint8)
         np.put(col.reshape(-1).view("V3"), at, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
 
+        # depth: each half-resolution pixel is a 2 x 2 block of the frame (nearest enlargement); classes and colour
+        # through the enlarged classes of the band, whose non-zero pixels are the objects' (the copy mask)
+        z = np.take(table(pcs.z, np.nan, np.float32), pid)
+        block = (at // w + b0) * (2 * W) + (at % w) * 2  # top-left frame pixel of each one
+        flat_depth = depth.reshape(-1)
+        for offset in (0, 1, W, W + 1):
+            np.put(flat_depth, block + offset, z)
         rows = slice(2 * b0, 2 * b1)
         size = (W, 2 * (b1 - b0))
-        near = cv2.INTER_NEAREST
-        cls = cv2.resize(cls_half, size, interpolation=near)
-        mask = cv2.compare(cls, 0, cv2.CMP_GT)
-        z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), band), size, interpolation=near)
-        cv2.copyTo(z, mask, depth[rows])
-        cv2.copyTo(cls, mask, labels[rows])
-        cv2.copyTo(cv2.resize(col, size, interpolation=cv2.INTER_LINEAR), mask, bgr[rows])
+        cls = cv2.resize(cls_half, size, interpolation=cv2.INTER_NEAREST)
+        cv2.copyTo(cls, cls, labels[rows])
+        cv2.copyTo(cv2.resize(col, size, interpolation=cv2.INTER_LINEAR), cls, bgr[rows])
 
     def _camera_effects(self, bgr: np.ndarray, rng) -> None:
         cv2.multiply(bgr, self._gain, dst=bgr, scale=1 / 128)
-        if self._offset:
+        folded = self.opt.sensor_noise and self._offset > 0
+        if self._offset and not folded:
             cv2.add(bgr, (self._offset,) * 3 + (0,), dst=bgr)
         if self.opt.sensor_noise:
             H, W = self.cam.height, self.cam.width
             oy, ox = rng.integers(0, PAD, 2)
-            cv2.add(bgr, self._noise_pos[oy:oy + H, ox:ox + W], dst=bgr)
+            cv2.add(bgr, self._noise_pos_offset[oy:oy + H, ox:ox + W], dst=bgr)
             oy, ox = rng.integers(0, PAD, 2)
             cv2.subtract(bgr, self._noise_neg[oy:oy + H, ox:ox + W], dst=bgr)
 
@@ -454,10 +465,10 @@ class Renderer:
             right_max = np.maximum.accumulate(q[:, ::-1], axis=1)[:, ::-1]
             hidden = np.zeros(disp.shape, np.uint8)
             hidden[:, :-1] = right_max[:, 1:] > q[:, :-1] + 0.5
-            hidden |= xs + 0.5 < disp  # the match would lie beyond the right image's left edge
+            hidden |= self._right_edge < disp  # the match would lie beyond the right image's left edge
             # scattered matching failures, where there is something to match (not in the sky: beyond range)
             oy, ox = rng.integers(0, PAD, 2)
-            hidden |= (self._dropout[oy:oy + H // 2, ox:ox + W // 2] < L.depth_dropout) & (disp > 0)
+            hidden |= self._dropped[oy:oy + H // 2, ox:ox + W // 2] & (disp > 0)
             hidden &= ~(half < cam.min_depth_m)  # "too close" (-inf) is what the camera says there, not "unknown"
             cv2.copyTo(self._nan, cv2.resize(hidden, (W, H), interpolation=cv2.INTER_NEAREST), depth)
         cv2.copyTo(self._posinf, cv2.compare(depth, cam.max_depth_m, cv2.CMP_GT), depth)
