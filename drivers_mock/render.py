@@ -409,16 +409,13 @@ class Renderer:
         col = np.zeros((b1 - b0, w, 3), np.uint8)
         np.put(col.reshape(-1).view("V3"), at, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
 
-        # depth: each half-resolution pixel is a 2 x 2 block of the frame (nearest enlargement); classes and colour
-        # through the enlarged classes of the band, whose non-zero pixels are the objects' (the copy mask)
-        z = np.take(table(pcs.z, np.nan, np.float32), pid)
-        block = (at // w + b0) * (2 * W) + (at % w) * 2  # top-left frame pixel of each one
-        flat_depth = depth.reshape(-1)
-        for offset in (0, 1, W, W + 1):
-            np.put(flat_depth, block + offset, z)
+        # the enlarged classes of the band are non-zero exactly on the objects' pixels: they are the copy mask
         rows = slice(2 * b0, 2 * b1)
         size = (W, 2 * (b1 - b0))
-        cls = cv2.resize(cls_half, size, interpolation=cv2.INTER_NEAREST)
+        near = cv2.INTER_NEAREST
+        cls = cv2.resize(cls_half, size, interpolation=near)
+        z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), band), size, interpolation=near)
+        cv2.copyTo(z, cls, depth[rows])
         cv2.copyTo(cls, cls, labels[rows])
         cv2.copyTo(cv2.resize(col, size, interpolation=cv2.INTER_LINEAR), cls, bgr[rows])
 
