@@ -295,9 +295,10 @@ def paint(pieces: Pieces, ids: np.ndarray, width: int, height: int) -> np.ndarra
     The standing layer is laid out column by column with one repeat (runs and the gaps between them); each
     floating layer, far to near, then overwrites its runs' pixels, which is the larger id winning since its ids
     are all larger than those of the layers painted before it. The map is built column-major and transposed."""
-    flat = np.zeros(width * height, np.int32)
     standing = pieces.layer == 0
-    if standing.any():
+    if not standing.any():
+        flat = np.zeros(width * height, np.int32)
+    else:
         col, r0, r1, val, prev_end, same = _disjoint_runs(pieces, ids, standing, height)
         n = len(col)
         counts = np.bincount(col, minlength=width)

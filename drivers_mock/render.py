@@ -442,7 +442,7 @@ class Renderer:
             # the factor so that +-inf keep their sign and meaning.
             k = np.float32(L.depth_noise_px / (cam.baseline_m * cam.fx))
             oy, ox = rng.integers(0, PAD // 2, 2)
-            f = np.clip(half, 0, 60)
+            f = cv2.min(cv2.max(np.ascontiguousarray(half), 0.0), 60.0)
             f *= self._depth_noise[oy:oy + H // 2, ox:ox + W // 2]
             f *= k
             f += 1
