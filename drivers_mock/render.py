@@ -1,6 +1,7 @@
 """The mock ZED camera's picture: colour (BGR), metric depth and ground-truth classes from a pose in a scene.
 
-How a frame is made (all numpy/OpenCV on one core, ~20 ms at 1280x720, see ``bench/render.py``):
+How a frame is made (all numpy/OpenCV on one core, 15-20 ms at 1280x720 on a quiet Xeon, see ``bench/render.py``
+and its README):
 
 * **ground**: each pixel below the horizon sees the ground plane at depth Z = h * fy / (v - cy), which is a
   perspective warp of the ground grids: one ``warpPerspective`` for the classes (nearest) and one for the baked
@@ -9,7 +10,8 @@ How a frame is made (all numpy/OpenCV on one core, ~20 ms at 1280x720, see ``ben
 * **sky**: a cloud panorama, sliced by the camera's bearing;
 * **objects**: column ray casting (``drivers_mock.raycast``) gives a map of visible pieces; depth and class
   come from per-piece tables, colour from the texture atlas with ``cv2.remap`` (at half resolution, upsampled),
-  shaded per face by the sun;
+  shaded per face by the sun. Only the pixels that see a piece are textured, and only the rows that hold pieces
+  are enlarged and merged into the frame;
 * **camera**: exposure, white balance, contrast, vignetting and sensor noise of the lighting condition;
 * **depth camera**: depth along the optical axis with ZED conventions: disparity noise (error grows with Z^2),
   NaN where the right camera cannot see what the left one sees (left of near objects, and the left image
@@ -182,6 +184,9 @@ class Renderer:
         self.opt = options
         self.seed = seed
         W, H = camera.width, camera.height
+        if W % 2 or H % 2 or W < 2 or H < 2:
+            raise ValueError(f"the camera's width and height must be even and at least 2 (objects and the depth "
+                             f"camera's noise are made at half resolution), got {W}x{H}")
         # the baked shadows belong to the condition, not to a run's exposure
         self.ground_bgr = scene.grid.colour(lighting_of(self.light.name), scene.cache_dir)
         self.ground_far = cv2.resize(self.ground_bgr, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)

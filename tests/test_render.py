@@ -216,3 +216,8 @@ def test_visible_pieces_never_overlap_within_a_layer():
             assert not np.any(same & (p.r0[i][1:] < p.r1[i][:-1])), (pose, layer)
         checked += 1
     assert checked >= 60
+
+
+def test_a_camera_of_odd_size_is_refused_with_its_size(scene):
+    with pytest.raises(ValueError, match="even.*got 1281x720"):
+        Renderer(scene, "noon", camera=replace(CAM, width=1281))
