@@ -217,7 +217,10 @@ class Renderer:
         if fixed is None:
             fixed = self._make_fixed(seed)
             _save_fixed(_fixed_path(scene.cache_dir, seed, self.light, camera), fixed)
-        self.atlas, self.detail, self._sky = fixed["atlas"], fixed["detail"], fixed["sky"]
+        # the atlas with a fourth channel: OpenCV remaps 4-channel texels about twice as fast as 3-channel ones,
+        # with the same values in the first three
+        self._atlas_bgra = cv2.cvtColor(fixed["atlas"], cv2.COLOR_BGR2BGRA)
+        self.detail, self._sky = fixed["detail"], fixed["sky"]
         self._noise_pos, self._noise_neg = fixed["noise_pos"], fixed["noise_neg"]
         self._depth_noise, self._dropout = fixed["depth_noise"], fixed["dropout"]
         self._gain = self._gain_map()
@@ -408,8 +411,9 @@ class Renderer:
         rows = (at // w + b0).astype(np.float32)
         np.multiply(np.take(table(pcs.tex_b, 0, np.float32), pid), rows, out=rows)
         np.add(np.take(table(pcs.tex_a, 0, np.float32), pid), rows, out=mapy[:n_at])
-        tex = cv2.remap(self.atlas, mapx.reshape(-1, w), mapy.reshape(-1, w), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n_at]
+        tex = cv2.remap(self._atlas_bgra, mapx.reshape(-1, w), mapy.reshape(-1, w), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        tex = cv2.cvtColor(tex, cv2.COLOR_BGRA2BGR).reshape(-1, 3)[:n_at]
         cv2.multiply(tex, np.take(sh_t, pid, axis=0), dst=tex, scale=1 / 160)
         col = np.zeros((b1 - b0, w, 3), np.uint8)
         np.put(col.reshape(-1).view("V3"), at, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
@@ -419,7 +423,9 @@ class Renderer:
         size = (W, 2 * (b1 - b0))
         near = cv2.INTER_NEAREST
         cls = cv2.resize(cls_half, size, interpolation=near)
-        z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), band), size, interpolation=near)
+        z_half = np.empty(band.shape, np.float32)  # only the objects' pixels are copied: the rest stays unset
+        np.put(z_half, at, np.take(table(pcs.z, np.nan, np.float32), pid))
+        z = cv2.resize(z_half, size, interpolation=near)
         cv2.copyTo(z, cls, depth[rows])
         cv2.copyTo(cls, cls, labels[rows])
         cv2.copyTo(cv2.resize(col, size, interpolation=cv2.INTER_LINEAR), cls, bgr[rows])
