@@ -1,6 +1,6 @@
 """The mock ZED camera's picture: colour (BGR), metric depth and ground-truth classes from a pose in a scene.
 
-How a frame is made (all numpy/OpenCV on one core, 15-20 ms at 1280x720 on a quiet Xeon, see ``bench/render.py``
+How a frame is made (all numpy/OpenCV on one core, ~18-20 ms at 1280x720 on the Xeon, see ``bench/render.py``
 and its README):
 
 * **ground**: each pixel below the horizon sees the ground plane at depth Z = h * fy / (v - cy), which is a
