@@ -1,6 +1,7 @@
 """The mock ZED camera's picture: colour (BGR), metric depth and ground-truth classes from a pose in a scene.
 
-How a frame is made (all numpy/OpenCV on one core, ~20 ms at 1280x720, see ``bench/render.py``):
+How a frame is made (all numpy/OpenCV on one core, ~18-20 ms at 1280x720 on the Xeon, see ``bench/render.py``
+and its README):
 
 * **ground**: each pixel below the horizon sees the ground plane at depth Z = h * fy / (v - cy), which is a
   perspective warp of the ground grids: one ``warpPerspective`` for the classes (nearest) and one for the baked
@@ -9,7 +10,8 @@ How a frame is made (all numpy/OpenCV on one core, ~20 ms at 1280x720, see ``ben
 * **sky**: a cloud panorama, sliced by the camera's bearing;
 * **objects**: column ray casting (``drivers_mock.raycast``) gives a map of visible pieces; depth and class
   come from per-piece tables, colour from the texture atlas with ``cv2.remap`` (at half resolution, upsampled),
-  shaded per face by the sun;
+  shaded per face by the sun. Only the pixels that see a piece are textured, and only the rows that hold pieces
+  are enlarged and merged into the frame;
 * **camera**: exposure, white balance, contrast, vignetting and sensor noise of the lighting condition;
 * **depth camera**: depth along the optical axis with ZED conventions: disparity noise (error grows with Z^2),
   NaN where the right camera cannot see what the left one sees (left of near objects, and the left image
@@ -182,6 +184,9 @@ class Renderer:
         self.opt = options
         self.seed = seed
         W, H = camera.width, camera.height
+        if W % 2 or H % 2 or W < 2 or H < 2:
+            raise ValueError(f"the camera's width and height must be even and at least 2 (objects and the depth "
+                             f"camera's noise are made at half resolution), got {W}x{H}")
         # the baked shadows belong to the condition, not to a run's exposure
         self.ground_bgr = scene.grid.colour(lighting_of(self.light.name), scene.cache_dir)
         self.ground_far = cv2.resize(self.ground_bgr, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
@@ -212,13 +217,23 @@ class Renderer:
         if fixed is None:
             fixed = self._make_fixed(seed)
             _save_fixed(_fixed_path(scene.cache_dir, seed, self.light, camera), fixed)
-        self.atlas, self.detail, self._sky = fixed["atlas"], fixed["detail"], fixed["sky"]
+        # the atlas with a fourth channel: OpenCV remaps 4-channel texels about twice as fast as 3-channel ones,
+        # with the same values in the first three
+        self._atlas_bgra = cv2.cvtColor(fixed["atlas"], cv2.COLOR_BGR2BGRA)
+        self.detail, self._sky = fixed["detail"], fixed["sky"]
         self._noise_pos, self._noise_neg = fixed["noise_pos"], fixed["noise_neg"]
         self._depth_noise, self._dropout = fixed["depth_noise"], fixed["dropout"]
         self._gain = self._gain_map()
         # contrast below 1 lifts the blacks; a whole number of levels (OpenCV adds integer scalars to 8-bit images
         # ~50x faster than fractional ones)
         self._offset = float(round(128.0 * (1 - self.light.contrast) * self.light.exposure))
+        # adding two non-negative amounts with saturation is adding their sum once: a positive offset goes into the
+        # positive noise bank instead of costing a pass over every frame
+        self._noise_pos_offset = self._noise_pos
+        if self._offset > 0:
+            self._noise_pos_offset = cv2.add(self._noise_pos, (self._offset,) * 3 + (0,))
+        self._dropped = (self._dropout < self.light.depth_dropout).view(np.uint8)  # where matching fails
+        self._right_edge = self.cols[: W // 2] + 0.5  # half-resolution columns, half a pixel on
         self._nan = np.full((H, W), np.nan, np.float32)
         self._posinf = np.full((H, W), np.inf, np.float32)
         self._neginf = np.full((H, W), -np.inf, np.float32)
@@ -324,9 +339,8 @@ class Renderer:
         to_px = grid.px_matrix()
         v0, vs, vd = self.v0, self.v_split, self.v_detail
         m = to_px @ self._ground_matrix(v, v0)
-        labels[v0:] = cv2.warpPerspective(self.labels_grid, m, (W, H - v0), flags=cv2.INTER_NEAREST |
-                                          cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                          borderValue=C.ID["terrain"])
+        cv2.warpPerspective(self.labels_grid, m, (W, H - v0), dst=labels[v0:], flags=cv2.INTER_NEAREST |
+                            cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=C.ID["terrain"])
         outside = MAT.OUTSIDE_BGR
         near = to_px @ self._ground_matrix(v, vs)
         cv2.warpPerspective(self.ground_bgr, near, (W, H - vs), dst=bgr[vs:],
@@ -372,10 +386,7 @@ class Renderer:
         order = np.lexsort((np.arange(n), np.where(pcs.layer == 0, 0, 100 - pcs.layer)))
         ids = np.empty(n, np.int32)
         ids[order] = np.arange(1, n + 1, dtype=np.int32)
-        idx = None
-        for layer in np.unique(pcs.layer):
-            m = paint(pcs, ids, pcs.layer == layer, w, h)
-            idx = m if idx is None else np.maximum(idx, m, out=idx)
+        idx = paint(pcs, ids, w, h)
         by_id = np.argsort(ids)
 
         def table(a, fill, dtype):  # per-piece values indexed by piece id, ``fill`` at id 0 (no piece)
@@ -383,28 +394,51 @@ class Renderer:
 
         shade = np.clip(self.light.face_shade(pcs.nx, pcs.ny) * 160, 0, 255)
         sh_t = np.concatenate([np.zeros((1, 3), np.uint8), shade[by_id].astype(np.uint8)])
-        mapx = np.take(table(pcs.tex_u, 0, np.float32), idx)
-        mapy = np.take(table(pcs.tex_a, 0, np.float32), idx)
-        mapy += np.take(table(pcs.tex_b, 0, np.float32), idx) * self.rows_half
-        col = cv2.remap(self.atlas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        cv2.multiply(col, np.take(sh_t, idx, axis=0), dst=col, scale=1 / 160)
+        # the rows with pieces, and one more above and below (the linear enlargement of the colour blends each
+        # edge row with the black one beyond it): nothing outside this band changes, so nothing else is enlarged
+        b0, b1 = max(int(pcs.r0.min()) - 1, 0), min(int(pcs.r1.max()) + 1, h)
+        band = idx[b0:b1]
+        cls_half = np.take(table(pcs.cls, 0, np.uint8), band)
+        # only the pixels that see a piece are textured (a fifth of the frame in the town): they are gathered into
+        # rows of ``w`` and remapped there; the others stay black, as a piece id 0 would have made them
+        at = np.flatnonzero(cls_half)  # every object has a class > 0 (None is never drawn)
+        pid = band.reshape(-1)[at]
+        n_at = len(at)
+        packed = -(-n_at // w) * w
+        mapx = np.zeros(packed, np.float32)
+        mapy = np.zeros(packed, np.float32)
+        np.take(table(pcs.tex_u, 0, np.float32), pid, out=mapx[:n_at])
+        rows = (at // w + b0).astype(np.float32)
+        np.multiply(np.take(table(pcs.tex_b, 0, np.float32), pid), rows, out=rows)
+        np.add(np.take(table(pcs.tex_a, 0, np.float32), pid), rows, out=mapy[:n_at])
+        tex = cv2.remap(self._atlas_bgra, mapx.reshape(-1, w), mapy.reshape(-1, w), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        tex = cv2.cvtColor(tex, cv2.COLOR_BGRA2BGR).reshape(-1, 3)[:n_at]
+        cv2.multiply(tex, np.take(sh_t, pid, axis=0), dst=tex, scale=1 / 160)
+        col = np.zeros((b1 - b0, w, 3), np.uint8)
+        np.put(col.reshape(-1).view("V3"), at, tex.reshape(-1).view("V3"))  # 3-byte items: one copy each
 
+        # the enlarged classes of the band are non-zero exactly on the objects' pixels: they are the copy mask
+        rows = slice(2 * b0, 2 * b1)
+        size = (W, 2 * (b1 - b0))
         near = cv2.INTER_NEAREST
-        cls = cv2.resize(np.take(table(pcs.cls, 0, np.uint8), idx), (W, H), interpolation=near)
-        mask = cv2.compare(cls, 0, cv2.CMP_GT)  # every object has a class > 0 (None is never drawn)
-        z = cv2.resize(np.take(table(pcs.z, np.nan, np.float32), idx), (W, H), interpolation=near)
-        cv2.copyTo(z, mask, depth)
-        cv2.copyTo(cls, mask, labels)
-        cv2.copyTo(cv2.resize(col, (W, H), interpolation=cv2.INTER_LINEAR), mask, bgr)
+        cls = cv2.resize(cls_half, size, interpolation=near)
+        z_half = np.empty(band.shape, np.float32)  # only the objects' pixels are copied: the rest stays unset
+        np.put(z_half, at, np.take(table(pcs.z, np.nan, np.float32), pid))
+        z = cv2.resize(z_half, size, interpolation=near)
+        cv2.copyTo(z, cls, depth[rows])
+        cv2.copyTo(cls, cls, labels[rows])
+        cv2.copyTo(cv2.resize(col, size, interpolation=cv2.INTER_LINEAR), cls, bgr[rows])
 
     def _camera_effects(self, bgr: np.ndarray, rng) -> None:
         cv2.multiply(bgr, self._gain, dst=bgr, scale=1 / 128)
-        if self._offset:
+        folded = self.opt.sensor_noise and self._offset > 0
+        if self._offset and not folded:
             cv2.add(bgr, (self._offset,) * 3 + (0,), dst=bgr)
         if self.opt.sensor_noise:
             H, W = self.cam.height, self.cam.width
             oy, ox = rng.integers(0, PAD, 2)
-            cv2.add(bgr, self._noise_pos[oy:oy + H, ox:ox + W], dst=bgr)
+            cv2.add(bgr, self._noise_pos_offset[oy:oy + H, ox:ox + W], dst=bgr)
             oy, ox = rng.integers(0, PAD, 2)
             cv2.subtract(bgr, self._noise_neg[oy:oy + H, ox:ox + W], dst=bgr)
 
@@ -419,7 +453,7 @@ class Renderer:
             # the factor so that +-inf keep their sign and meaning.
             k = np.float32(L.depth_noise_px / (cam.baseline_m * cam.fx))
             oy, ox = rng.integers(0, PAD // 2, 2)
-            f = np.clip(half, 0, 60)
+            f = cv2.min(cv2.max(np.ascontiguousarray(half), 0.0), 60.0)
             f *= self._depth_noise[oy:oy + H // 2, ox:ox + W // 2]
             f *= k
             f += 1
@@ -427,8 +461,11 @@ class Renderer:
             half = depth[::2, ::2]
         if self.opt.depth_artifacts:
             # disparity (half-resolution pixels) where the depth is known and in front; 0 for the sky and invalids
-            disp = np.zeros(half.shape, np.float32)
-            np.divide(np.float32(cam.baseline_m * cam.fx / 2), half, out=disp, where=np.isfinite(half) & (half > 0))
+            # (OpenCV's division gives 0 for +inf and -0 for -inf; NaN and what lies behind the camera go to 0)
+            half = np.ascontiguousarray(half)
+            disp = cv2.divide(float(np.float32(cam.baseline_m * cam.fx / 2)), half)
+            cv2.patchNaNs(disp, 0)
+            cv2.max(disp, 0.0, dst=disp)
             # a pixel at column x is hidden from the right camera when something to its right has a larger
             # disparity by more than the columns between them: max over x' > x of (d(x') - x') > d(x) - x
             xs = self.cols[: W // 2][None, :]
@@ -436,10 +473,10 @@ class Renderer:
             right_max = np.maximum.accumulate(q[:, ::-1], axis=1)[:, ::-1]
             hidden = np.zeros(disp.shape, np.uint8)
             hidden[:, :-1] = right_max[:, 1:] > q[:, :-1] + 0.5
-            hidden |= xs + 0.5 < disp  # the match would lie beyond the right image's left edge
+            hidden |= self._right_edge < disp  # the match would lie beyond the right image's left edge
             # scattered matching failures, where there is something to match (not in the sky: beyond range)
             oy, ox = rng.integers(0, PAD, 2)
-            hidden |= (self._dropout[oy:oy + H // 2, ox:ox + W // 2] < L.depth_dropout) & (disp > 0)
+            hidden |= self._dropped[oy:oy + H // 2, ox:ox + W // 2] & (disp > 0)
             hidden &= ~(half < cam.min_depth_m)  # "too close" (-inf) is what the camera says there, not "unknown"
             cv2.copyTo(self._nan, cv2.resize(hidden, (W, H), interpolation=cv2.INTER_NEAREST), depth)
         cv2.copyTo(self._posinf, cv2.compare(depth, cam.max_depth_m, cv2.CMP_GT), depth)
