@@ -1,13 +1,20 @@
 """Bus latency between two OS processes through the router: a small message and a 1280x720 RGBD frame,
-with and without shared memory, against a raw local copy of the frame measured in the same run.
+with and without shared memory, against raw Zenoh carrying the same bytes through the same router in the same
+run (and a raw local copy of the frame).
 
-Latency is end to end as a node sees it: from before ``encode`` in the publisher process to after ``decode``
-(validation included) in the subscriber process, on the shared monotonic clock.
+The project's latency is end to end as a node sees it: from before ``encode`` in the publisher process to after
+``decode`` (validation included) in the subscriber process, on the shared monotonic clock. Raw Zenoh is
+zenoh-python's own put-to-callback of a payload of the same size, already built: the publisher puts it (with
+shared memory: into a buffer of one provider made before the first put, as Zenoh's examples do), the callback
+takes the bytes (``to_bytes``: zenoh-python 1.10 gives a Python consumer no other access to a payload) and reads
+the stamp from an 8-byte attachment. The ratios ``frame_shm_ratio``, ``frame_ratio`` and ``small_ratio`` are the
+project's medians over raw's.
 
     .venv/bin/python bench/bus_transport.py [--small N] [--frames N] [--json]
 
-With ``--json`` the last line is one JSON object:
-``small_ms_median, small_ms_p99, frame_ms_median, frame_ms_p99, frame_shm_ms_median`` (+ p99, copy baseline).
+With ``--json`` the last line is one JSON object: ``small_ms_median, small_ms_p99, frame_ms_median, frame_ms_p99,
+frame_shm_ms_median`` (+ p99, copy baseline), ``raw_small_ms_median, raw_frame_ms_median,
+raw_frame_shm_ms_median`` (+ p99), the three ratios and ``cpu`` (the CPU's model name).
 """
 
 from __future__ import annotations
@@ -25,6 +32,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
+import zenoh.shm
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -32,6 +41,8 @@ sys.path.insert(0, str(REPO))
 from bus.session import BusArgs, init_logging, open_session  # noqa: E402
 from bus.codec import decode, encode  # noqa: E402
 from bus.messages import example  # noqa: E402
+from bus.session import SHM_POOL_BYTES  # noqa: E402
+from study.compare import cpu_model  # noqa: E402
 from units import NS  # noqa: E402
 
 KEY = "bench/bus/{kind}"
@@ -45,6 +56,33 @@ def _frame() -> tuple[dict, dict]:
                "depth": (rng.random((720, 1280), dtype=np.float32) * 40)}
 
 
+def _payload_size(kind: str) -> int:
+    """The payload size of the project's message of ``kind``, which raw Zenoh carries as plain bytes."""
+    if kind == "frame":
+        (f, a), t = _frame(), "RGBD"
+    else:
+        (f, a), t = example("DriveCommand"), "DriveCommand"
+    return len(encode(t, f, a, seq=0, stamp_ns=0, source="bench", gen=1)[0])
+
+
+def raw_publisher(pub, kind: str, n: int, hz: float, shm: bool) -> None:
+    """Raw Zenoh: the same number of bytes, built before the clock starts; the stamp rides in the attachment."""
+    size = _payload_size(kind)
+    payload = np.random.default_rng(0).integers(0, 256, size, dtype=np.uint8).tobytes()
+    provider = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES) if shm else None
+    policy = zenoh.shm.BlockOn(zenoh.shm.GarbageCollect()) if shm else None
+    period = 1.0 / hz
+    for _ in range(n):
+        t0 = time.monotonic_ns()
+        if provider is not None:
+            buf = provider.alloc(size, policy)
+            buf[0:size] = payload
+            pub.put(zenoh.ZBytes(buf), attachment=t0.to_bytes(8, "little"))
+        else:
+            pub.put(payload, attachment=t0.to_bytes(8, "little"))
+        time.sleep(max(0.0, period - (time.monotonic_ns() - t0) / NS))
+
+
 def publisher(args) -> int:
     init_logging("error")
     s = open_session(BusArgs(connect=[args.endpoint], shm=args.shm == "on"))
@@ -53,6 +91,11 @@ def publisher(args) -> int:
     t_end = time.monotonic() + 10
     while not pub.matching_status.matching and time.monotonic() < t_end:
         time.sleep(0.01)
+    if args.kind.startswith("raw_"):
+        raw_publisher(pub, args.kind[4:], args.n, args.hz, args.shm == "on")
+        pub.undeclare()
+        s.close()
+        return 0
     if args.kind == "small":
         fields, arrays, t = example("DriveCommand")[0], None, "DriveCommand"
     else:
@@ -77,7 +120,11 @@ def measure(endpoint: str, kind: str, n: int, hz: float, shm: bool, warmup: int 
         m = decode(sample.payload.to_bytes(), None if att is None else att.to_bytes())
         q.put((time.monotonic_ns() - m.stamp_ns) / 1e6)
 
-    sub = s.declare_subscriber(KEY.format(kind=kind), cb)
+    def raw_cb(sample):
+        sample.payload.to_bytes()
+        q.put((time.monotonic_ns() - int.from_bytes(sample.attachment.to_bytes(), "little")) / 1e6)
+
+    sub = s.declare_subscriber(KEY.format(kind=kind), raw_cb if kind.startswith("raw_") else cb)
     child = subprocess.Popen([sys.executable, __file__, "--role", "pub", "--endpoint", endpoint, "--kind", kind,
                               "--n", str(n + warmup), "--hz", str(hz), "--shm", "on" if shm else "off"])
     out = []
@@ -133,9 +180,13 @@ def main() -> int:
         if not router.stdout.readline().startswith("READY"):
             print("router did not start", file=sys.stderr)
             return 1
+        # Project and raw alternate, so that a change in the machine's load falls on both alike.
         small = measure(endpoint, "small", args.small, 200.0, shm=True)
+        raw_small = measure(endpoint, "raw_small", args.small, 200.0, shm=True)
         frame = measure(endpoint, "frame", args.frames, 15.0, shm=False)
+        raw_frame = measure(endpoint, "raw_frame", args.frames, 15.0, shm=False)
         frame_shm = measure(endpoint, "frame", args.frames, 15.0, shm=True)
+        raw_frame_shm = measure(endpoint, "raw_frame", args.frames, 15.0, shm=True)
     finally:
         router.terminate()
         router.wait(10)
@@ -147,8 +198,15 @@ def main() -> int:
         "frame_copy_ms_median": round(base, 3),
         "frame_vs_copy": round(statistics.median(frame) / base, 2),
         "frame_shm_vs_copy": round(statistics.median(frame_shm) / base, 2),
+        "raw_small_ms_median": round(statistics.median(raw_small), 3), "raw_small_ms_p99": round(p99(raw_small), 3),
+        "raw_frame_ms_median": round(statistics.median(raw_frame), 3), "raw_frame_ms_p99": round(p99(raw_frame), 3),
+        "raw_frame_shm_ms_median": round(statistics.median(raw_frame_shm), 3),
+        "raw_frame_shm_ms_p99": round(p99(raw_frame_shm), 3),
+        "small_ratio": round(statistics.median(small) / statistics.median(raw_small), 2),
+        "frame_ratio": round(statistics.median(frame) / statistics.median(raw_frame), 2),
+        "frame_shm_ratio": round(statistics.median(frame_shm) / statistics.median(raw_frame_shm), 2),
         "n_small": len(small), "n_frame": len(frame), "n_frame_shm": len(frame_shm),
-        "cpus": os.cpu_count(),
+        "cpus": os.cpu_count(), "cpu": cpu_model(),
     }
     print(f"small message (DriveCommand): median {res['small_ms_median']} ms, p99 {res['small_ms_p99']} ms "
           f"({len(small)} messages)")
@@ -156,6 +214,9 @@ def main() -> int:
     print(f"RGBD 1280x720 frame, shm:    median {res['frame_shm_ms_median']} ms, p99 {res['frame_shm_ms_p99']} ms")
     print(f"raw local copy of the frame arrays: {res['frame_copy_ms_median']} ms; ratios no-shm "
           f"{res['frame_vs_copy']}x, shm {res['frame_shm_vs_copy']}x")
+    print(f"raw Zenoh, same bytes: small {res['raw_small_ms_median']} ms, frame no shm {res['raw_frame_ms_median']} "
+          f"ms, frame shm {res['raw_frame_shm_ms_median']} ms; ratios small {res['small_ratio']}x, frame no shm "
+          f"{res['frame_ratio']}x, frame shm {res['frame_shm_ratio']}x ({res['cpu']}, {res['cpus']} CPUs)")
     if args.json:
         print(json.dumps(res))
     return 0
