@@ -18,6 +18,11 @@ below for what is checked before anything is allocated). An array's dtype on the
 ``numpy.dtype.str`` spells it little-endian (``"|u1"``, ``"<f4"``); its offset is a multiple of 64, its
 dimensions within the schema's bounds, and arrays do not overlap. Fields unknown to the schema are kept (fields
 are only ever added; a breaking change bumps the version, and a version mismatch is rejected).
+
+Arrays are checked by their metadata (dtype, shape, bounds, byte length), which is what keeps a consumer safe;
+their values are scanned only where a bound on them is part of the schema (``max_value``: class ids that index
+tables). A decoded array is a read-only view of the payload, never a copy: a 6.5 MB frame costs no copy past the
+one out of Zenoh, and no consumer can change what another sees (write into a copy: ``np.array(m["rgb"])``).
 """
 
 from __future__ import annotations
@@ -401,8 +406,11 @@ def _decode(payload: Any, attachment: Any, expect: tuple[str, int] | None, key: 
 
 def _arrays(table: Any, payload: bytes | bytearray | memoryview, schema: M.Schema,
             limit: int) -> dict[str, np.ndarray]:
-    """The arrays of the table, as read-only (bytes) or writable (bytearray) views of the payload. Every row is
-    checked, and the rows against each other, before the first view is made."""
+    """The arrays of the table, as read-only views of the payload, whatever buffer it is: no copy, and no
+    consumer can change what another consumer of the same payload sees (in lockstep every subscriber of a key
+    decodes the publisher's one bytearray). A consumer that writes into one gets numpy's ``ValueError:
+    assignment destination is read-only``; one that needs to change an array copies it. Every row is checked,
+    and the rows against each other, before the first view is made."""
     t = schema.type
     if not isinstance(table, list):
         raise MessageError("array table missing from the attachment", t)
@@ -447,7 +455,7 @@ def _arrays(table: Any, payload: bytes | bytearray | memoryview, schema: M.Schem
     for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
         if start < end:
             raise MessageError(f"arrays {a!r} and {b!r} overlap in the payload", t)
-    buf = payload if isinstance(payload, bytes) else memoryview(payload)
+    buf = payload if isinstance(payload, bytes) else memoryview(payload).toreadonly()
     out = {}
     for name, (wire, shape, offset, nbytes) in rows.items():
         out[name] = np.frombuffer(buf, dtype=wire, count=nbytes // wire.itemsize, offset=offset).reshape(shape)

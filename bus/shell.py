@@ -9,7 +9,8 @@ What the shell does, and nothing more:
   set an event: the session's receive path is never blocked by decoding or by the core's work (a slow callback
   would stall every subscriber of the session);
 * runs the core on the main thread at its rate (or when a ``wake_on`` input arrives) and publishes what it
-  returns with the key table's QoS;
+  returns with the key table's QoS, a large payload as a buffer of the process's one shared-memory provider
+  (``bus/shm.py``);
 * keeps running whatever arrives: a sample larger than its key's limit is rejected before it is copied, a
   message that does not decode is rejected (``CoreRunner.receive``), and a step that raises on the messages
   that arrived for it rejects those messages and steps again without them. Only the node's own logic failing
@@ -39,6 +40,7 @@ from typing import Callable
 from bus import keys as K
 from bus.session import BusArgs, BusError, add_bus_args, init_logging, open_session, publisher_options
 from bus.codec import encode
+from bus.shm import SharedPayloads
 from bus.core import Core, CoreRunner, Encoded, _RateLimitedLog
 from bus.standby import STANDBY_LINE, is_standby, wait_for_promotion
 from units import NS
@@ -52,7 +54,7 @@ MAX_STEP_ERRORS = 5
 class NodeShell:
     def __init__(self, core: Core, session, *, name: str | None = None, vehicle: str | None = None,
                  prefix: str = K.PREFIX, input_prefix: dict[str, str] | None = None, queue_len: int = 4,
-                 gen: int | None = None):
+                 gen: int | None = None, shm: bool = True):
         self.core = core
         self.session = session
         self.name = name or core.name
@@ -68,6 +70,7 @@ class NodeShell:
         self.wake = threading.Event()
         self.stop_event = threading.Event()
         self._pubs: dict[str, object] = {}
+        self.payloads = SharedPayloads(enabled=shm)
         self._subs: list = []
         self._token = None
         self._status_pub = None
@@ -89,6 +92,8 @@ class NodeShell:
         status_spec = K.spec("node.status")
         self._status_pub = self.session.declare_publisher(
             status_spec.key(self.vehicle, self.prefix, node=self.name), **publisher_options(status_spec.qos))
+        if any(K.spec(o).max_sample_bytes >= self.payloads.min_bytes for o in self.core.outputs):
+            self.payloads.prepare()  # now, not on the first frame: mapping the pool takes tens of milliseconds
         for o in self.core.outputs:
             s = K.spec(o)
             if not s.placeholders:
@@ -105,8 +110,9 @@ class NodeShell:
         spec = self.runner.specs[name]
 
         def on_sample(sample) -> None:
-            # Copy out and return at once: this runs on the session's receive thread. An oversized sample is not
-            # copied: it goes to the main loop as a rejection.
+            # Copy out and return at once: this runs on the session's receive thread. ``to_bytes`` is the one
+            # copy (zenoh-python gives no view of a payload); the arrays decoded from it are read-only views of
+            # those bytes. An oversized sample is not copied: it goes to the main loop as a rejection.
             att = sample.attachment
             if len(q) == q.maxlen:
                 self.dropped[name] += 1
@@ -203,7 +209,7 @@ class NodeShell:
         pub = self._pubs.get(e.key)
         if pub is None:
             pub = self._pubs[e.key] = self.session.declare_publisher(e.key, **publisher_options(e.spec.qos))
-        pub.put(e.payload, attachment=e.attachment)
+        pub.put(self.payloads.wrap(e.payload), attachment=e.attachment)
 
     # -- heartbeat ---------------------------------------------------------------------------------------------
     def _heartbeat_loop(self) -> None:
@@ -234,6 +240,8 @@ class NodeShell:
         counters.update(steps=self.steps, overruns=self.overruns, step_errors=self.step_errors,
                         step_rejected=self.step_rejected)
         counters.update({f"dropped.{n}": v for n, v in self.dropped.items() if v})
+        if self.payloads.fallbacks:  # large payloads that found the shared-memory pool full
+            counters["shm_fallbacks"] = self.payloads.fallbacks
         fields = {"node": self.name, "pid": os.getpid(), "host": socket.gethostname(), "state": state or st,
                   "uptime_s": (now - self.start_mono) / NS, "loop_age_s": loop_age,
                   "inputs": snap["inputs"], "counters": counters, "note": snap["note"]}
@@ -325,7 +333,8 @@ def node_main(name: str, build: Callable[[argparse.Namespace], Core], argv: list
     except BusError as e:
         log.error("%s: %s", args.name, e)
         return 2
-    shell = NodeShell(core, session, name=args.name, vehicle=args.vehicle, prefix=args.prefix)
+    shell = NodeShell(core, session, name=args.name, vehicle=args.vehicle, prefix=args.prefix,
+                      shm=not args.no_shm)
     shell.stop_event = stop
     rc = 1
     try:

@@ -52,7 +52,15 @@ def test_payload_as_bytearray_or_memoryview():
     for p in (payload, bytearray(payload), memoryview(payload), memoryview(bytearray(payload))):
         m = decode(p, att, key=K.spec("camera.rgbd"))
         assert m["rgb"].shape == (4, 6, 3) and m["depth"].dtype == np.dtype("<f4")
-    assert not decode(payload, att)["rgb"].flags.writeable  # views of immutable bytes stay read-only
+    # Every buffer gives read-only views, no copies: in lockstep all subscribers decode the publisher's one
+    # bytearray, and a write by one would change what the others see.
+    for p in (payload, bytearray(payload), memoryview(bytearray(payload))):
+        m = decode(p, att, key=K.spec("camera.rgbd"))
+        for a in m.arrays.values():
+            assert not a.flags.writeable
+            assert np.shares_memory(a, np.frombuffer(p, dtype=np.uint8))
+        with pytest.raises(ValueError, match="read-only"):
+            m["depth"][0, 0] = 1.0
     strided = memoryview(bytearray(payload) * 2)[::2]
     with pytest.raises(MessageError, match="non-contiguous"):
         decode(strided, att)

@@ -10,6 +10,7 @@ import pytest
 
 from bus import core as core_mod
 from bus import keys as K
+from bus import messages as M
 from bus.codec import decode, encode
 from bus.core import Core, CoreRunner, Out, _RateLimitedLog
 from bus.shell import MAX_STEP_ERRORS, NodeShell
@@ -181,3 +182,31 @@ def test_a_good_step_after_a_rejection_resets_nothing_it_should_not(n):
     assert shell._step(2 * S)  # the step saw n bad ones and a good one: all of them are rejected
     assert shell.step_rejected == n + 1 and shell.runner.latest.get("cmd") is None
     assert _published_throttle(session) == 0.0
+
+
+class Scribbler(Core):
+    """Writes into the frame it receives, as a core that forgot the arrays are shared would."""
+
+    name = "scribbler"
+    inputs = {"rgbd": "camera.rgbd"}
+    outputs = ("control.actuator",)
+    rate_hz = 0.0
+    wake_on = ("rgbd",)
+    grace_s = 0.0
+
+    def step(self, inp, now_ns):
+        for m in inp.new["rgbd"]:
+            m["rgb"][0, 0, 0] = 255
+        return []
+
+
+def test_a_core_that_writes_into_a_received_frame_gets_a_named_rejection_and_the_node_goes_on():
+    shell = NodeShell(Scribbler(), Session(), gen=7)
+    fields, arrays = M.example("RGBD")
+    payload, att = encode("RGBD", fields, arrays, seq=0, stamp_ns=5, source="cam", gen=1)
+    # a bytearray, as lockstep hands every subscriber the publisher's one buffer: still read-only views
+    assert shell.runner.receive("rgbd", payload, att, S) is not None
+    assert shell._step(S)
+    assert shell.step_rejected == 1 and shell.step_errors == 0
+    assert "step raised ValueError: assignment destination is read-only" in shell.runner.last_reject["rgbd"]
+    assert bytes(payload) == bytes(encode("RGBD", fields, arrays, seq=0, stamp_ns=5, source="cam", gen=1)[0])
