@@ -3,7 +3,9 @@ with and without shared memory, against raw Zenoh carrying the same bytes throug
 run (and a raw local copy of the frame).
 
 The project's latency is end to end as a node sees it: from before ``encode`` in the publisher process to after
-``decode`` (validation included) in the subscriber process, on the shared monotonic clock. Raw Zenoh is
+``decode`` (validation included) in the subscriber process, on the shared monotonic clock; the publisher puts
+as ``bus.shell.NodeShell`` does (``bus.shm.SharedPayloads``), the subscriber copies the sample out as its
+callback does. Raw Zenoh is
 zenoh-python's own put-to-callback of a payload of the same size, already built: the publisher puts it (with
 shared memory: into a buffer of one provider made before the first put, as Zenoh's examples do), the callback
 takes the bytes (``to_bytes``: zenoh-python 1.10 gives a Python consumer no other access to a payload) and reads
@@ -41,6 +43,7 @@ sys.path.insert(0, str(REPO))
 from bus.session import BusArgs, init_logging, open_session  # noqa: E402
 from bus.codec import decode, encode  # noqa: E402
 from bus.messages import example  # noqa: E402
+from bus.shm import SharedPayloads  # noqa: E402
 from bus.session import SHM_POOL_BYTES  # noqa: E402
 from study.compare import cpu_model  # noqa: E402
 from units import NS  # noqa: E402
@@ -100,11 +103,14 @@ def publisher(args) -> int:
         fields, arrays, t = example("DriveCommand")[0], None, "DriveCommand"
     else:
         (fields, arrays), t = _frame(), "RGBD"
+    # As bus.shell.NodeShell publishes: a large payload through the process's one shared-memory provider.
+    payloads = SharedPayloads(enabled=args.shm == "on")
+    payloads.prepare()
     period = 1.0 / args.hz
     for i in range(args.n):
         t0 = time.monotonic_ns()
         payload, att = encode(t, fields, arrays, seq=i, stamp_ns=t0, source="bench", gen=1)
-        pub.put(payload, attachment=att)
+        pub.put(payloads.wrap(payload), attachment=att)
         time.sleep(max(0.0, period - (time.monotonic_ns() - t0) / NS))
     pub.undeclare()
     s.close()
