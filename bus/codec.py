@@ -227,10 +227,11 @@ def validate(schema: M.Schema, fields: dict[str, Any], arrays: dict[str, np.ndar
 
 def encode(msg_type: str, fields: dict[str, Any], arrays: dict[str, np.ndarray] | None = None, *,
            seq: int, stamp_ns: int, source: str, gen: int, valid: bool = True,
-           version: int | None = None, check: bool = True) -> tuple[bytes | bytearray, bytes | None]:
-    """Returns (payload, attachment); the payload of a message with arrays is a bytearray (one copy of the
-    arrays, which Zenoh's put accepts without another). Validates first (``check``) so that a bug shows at the publisher with a
-    named reason instead of as a rejected message at every consumer."""
+           version: int | None = None, check: bool = True) -> tuple[bytes, bytes | None]:
+    """Returns (payload, attachment), both ``bytes``; the payload of a message with arrays is one copy of the
+    arrays, joined (``bytes.join`` of views of them and their padding: no zero-filled buffer written over, which
+    took half the time of a 6.5 MB frame's encode). Validates first (``check``) so that a bug shows at the
+    publisher with a named reason instead of as a rejected message at every consumer."""
     schema = M.schema(msg_type, version)
     arrays = arrays or {}
     if check:
@@ -243,19 +244,17 @@ def encode(msg_type: str, fields: dict[str, Any], arrays: dict[str, np.ndarray] 
     }
     if not arrays:
         return msgpack.packb(meta, use_bin_type=True), None
-    table, offset = [], 0
-    contiguous = {}
+    table, parts, offset = [], [], 0
     for name, a in arrays.items():
         a = np.ascontiguousarray(a)
-        contiguous[name] = a
         table.append([name, a.dtype.str, list(a.shape), offset])
-        offset += -(-a.nbytes // ALIGN) * ALIGN
-    buf = bytearray(offset)
-    for (name, _, _, off), a in zip(table, contiguous.values()):
-        if a.nbytes:
-            np.frombuffer(buf, dtype=np.uint8, count=a.nbytes, offset=off)[:] = a.reshape(-1).view(np.uint8)
+        parts.append(memoryview(a.reshape(-1).view(np.uint8)))
+        pad = -a.nbytes % ALIGN
+        if pad:
+            parts.append(bytes(pad))
+        offset += a.nbytes + pad
     meta["arrays"] = table
-    return buf, msgpack.packb(meta, use_bin_type=True)
+    return b"".join(parts), msgpack.packb(meta, use_bin_type=True)
 
 
 # ---------------------------------------------------------------------------------------------------------------

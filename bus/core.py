@@ -104,7 +104,7 @@ class Core:
 class Encoded:
     name: str  # key-table name
     key: str  # full key expression
-    payload: bytes | bytearray
+    payload: bytes
     attachment: bytes | None
     spec: K.KeySpec
 

@@ -1,7 +1,7 @@
 """Large payloads into shared memory before they are put: one provider per publishing process, reused.
 
-Why: a payload handed to Zenoh as a ``bytearray`` is copied into Zenoh's own bytes (``ZBytes`` copies a
-bytearray or bytes), and with shared memory on, the transport then copies those bytes into its own pool
+Why: a payload handed to Zenoh as ``bytes`` is copied into Zenoh's own bytes (``ZBytes`` copies bytes and
+bytearrays alike), and with shared memory on, the transport then copies those bytes into its own pool
 (``transport_optimization``) before it sends a reference. Written once into a buffer of this module's provider,
 the payload goes out as that reference with no further copy: for a 1280x720 RGBD frame (6.5 MB) that is one
 copy of ~0.5 ms fewer on the publisher's thread (bench/README.md). The provider is made once (mapping its pool

@@ -204,9 +204,10 @@ def test_a_core_that_writes_into_a_received_frame_gets_a_named_rejection_and_the
     shell = NodeShell(Scribbler(), Session(), gen=7)
     fields, arrays = M.example("RGBD")
     payload, att = encode("RGBD", fields, arrays, seq=0, stamp_ns=5, source="cam", gen=1)
-    # a bytearray, as lockstep hands every subscriber the publisher's one buffer: still read-only views
-    assert shell.runner.receive("rgbd", payload, att, S) is not None
+    # even from a writable buffer the arrays are read-only views: the buffer stays as it was sent
+    buf = bytearray(payload)
+    assert shell.runner.receive("rgbd", buf, att, S) is not None
     assert shell._step(S)
     assert shell.step_rejected == 1 and shell.step_errors == 0
     assert "step raised ValueError: assignment destination is read-only" in shell.runner.last_reject["rgbd"]
-    assert bytes(payload) == bytes(encode("RGBD", fields, arrays, seq=0, stamp_ns=5, source="cam", gen=1)[0])
+    assert buf == payload

@@ -138,7 +138,7 @@ def test_a_shell_without_shared_memory_puts_plain_bytes():
     try:
         assert shell._step(0)
         (p, att), = [(p, att) for key, p, att in session.sent if key.endswith("sensor/camera/rgbd")]
-        assert isinstance(p, bytearray) and shell.payloads.providers_made == 0
+        assert isinstance(p, bytes) and shell.payloads.providers_made == 0
         np.testing.assert_array_equal(decode(p, att)["rgb"], M.example("RGBD", height=64, width=96)[1]["rgb"])
     finally:
         shell.close()
