@@ -53,6 +53,16 @@ def test_rgbd_frame_round_trip_is_exact_and_arrays_ride_outside_msgpack():
     np.testing.assert_array_equal(m["depth"], depth)
 
 
+def test_arrays_are_joined_into_bytes_at_aligned_offsets_with_zero_padding():
+    f, a = M.example("RGBD")  # rgb 4 x 6 x 3 = 72 bytes, padded to 128; depth 96 bytes, padded to 128
+    payload, att = encode("RGBD", f, a | {"rgb": np.full((4, 6, 3), 7, np.uint8)}, seq=0, stamp_ns=1, source="c",
+                          gen=1)
+    assert type(payload) is bytes and len(payload) == 256
+    table = msgpack.unpackb(att)["arrays"]
+    assert [(r[0], r[3]) for r in table] == [("rgb", 0), ("depth", 128)]
+    assert payload[:72] == bytes([7]) * 72 and payload[72:128] == bytes(56) and payload[224:] == bytes(32)
+
+
 def _reason(payload, att=None, expect=None):
     with pytest.raises(MessageError) as e:
         decode(payload, att, expect=expect)
