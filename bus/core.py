@@ -53,6 +53,10 @@ class Inputs:
     latest: dict[str, Message]  # the newest accepted message of each input (may be stale: check status)
     status: dict[str, InputStatus]
     wall_ns: int
+    # Why this step: the core's regular tick (True), or only the arrival of a ``wake_on`` input (False). A core
+    # that does something once per cycle (a heartbeat, a rate-limited report) does it on ticks only, so extra
+    # steps on arrivals do not change its cadence.
+    tick: bool = True
 
     def fresh(self, name: str) -> Message | None:
         """The newest message of ``name`` if that input is ok (alive, at rate, valid), else None."""
@@ -74,7 +78,9 @@ class Core:
     # input name -> key-table name; the input name is what ``Inputs`` uses (usually the same string).
     inputs: dict[str, str] = {}
     outputs: tuple[str, ...] = ()
-    # Ticks per second of ``step``; 0 = step only when an input in ``wake_on`` arrives.
+    # Ticks per second of ``step``; 0 = step only when an input in ``wake_on`` arrives. A good message on a
+    # ``wake_on`` input steps the core at once, between ticks (``Inputs.tick`` is then False): the shell, lockstep
+    # and process replay all do so.
     rate_hz: float = 10.0
     wake_on: tuple[str, ...] = ()
     grace_s: float = 3.0
@@ -223,9 +229,11 @@ class CoreRunner:
         return Inputs({n: list(v) for n, v in self.pending.items()}, dict(self.latest), status,
                       now_ns + self.wall_offset_ns)
 
-    def step(self, now_ns: int, wall_ns: int | None = None) -> list[Encoded]:
+    def step(self, now_ns: int, wall_ns: int | None = None, *, tick: bool = True) -> list[Encoded]:
+        """One step of the core; ``tick`` False when only a ``wake_on`` arrival caused it (``Inputs.tick``)."""
         self.last_new = {}
         inp = self.inputs(now_ns)
+        inp.tick = tick
         if wall_ns is not None:
             inp.wall_ns = wall_ns
         for v in self.pending.values():

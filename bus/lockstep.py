@@ -113,7 +113,7 @@ class Lockstep:
                 self._push(due.t_ns + int(round(NS / r.core.rate_hz)), due.idx)
             elif r.last_step_ns == due.t_ns:
                 continue  # already stepped at this instant
-            self.publish(r.step(due.t_ns), due.t_ns)
+            self.publish(r.step(due.t_ns, tick=due.periodic), due.t_ns)
             if stop is not None and stop():
                 return self.now_ns
         self.now_ns = max(self.now_ns, end_ns)

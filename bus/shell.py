@@ -8,9 +8,10 @@ What the shell does, and nothing more:
 * subscribes to the core's inputs with callbacks that only copy the bytes into a bounded latest-value queue and
   set an event: the session's receive path is never blocked by decoding or by the core's work (a slow callback
   would stall every subscriber of the session);
-* runs the core on the main thread at its rate (or when a ``wake_on`` input arrives) and publishes what it
-  returns with the key table's QoS, a large payload as a buffer of the process's one shared-memory provider
-  (``bus/shm.py``);
+* runs the core on the main thread at its rate, and at once when a ``wake_on`` input arrives (``Inputs.tick``
+  tells the two apart; what arrived while a step ran is handed over together, the newest last, so a slow step
+  never builds a backlog), and publishes what it returns with the key table's QoS, a large payload as a buffer of
+  the process's one shared-memory provider (``bus/shm.py``);
 * keeps running whatever arrives: a sample larger than its key's limit is rejected before it is copied, a
   message that does not decode is rejected (``CoreRunner.receive``), and a step that raises on the messages
   that arrived for it rejects those messages and steps again without them. Only the node's own logic failing
@@ -149,7 +150,7 @@ class NodeShell:
                     if next_tick <= now:  # fell behind (a slow step): skip ticks, do not burst
                         self.overruns += 1
                         next_tick = now + period
-                if not self._step(now):
+                if not self._step(now, tick=due):
                     return 3
             self.loop_mono = now
             self._snapshot = self.runner.status_fields(now)
@@ -167,7 +168,7 @@ class NodeShell:
                     woke = True
         return woke
 
-    def _step(self, now: int) -> bool:
+    def _step(self, now: int, tick: bool = True) -> bool:
         """One step of the core. Returns False when the process should exit.
 
         Which failures are whose: a step that raises after new messages arrived is retried at once without them.
@@ -176,7 +177,7 @@ class NodeShell:
         the node goes on. If the step raises with no new messages, or again without them, the node's own logic
         failed: ``step_errors`` counts it, and ``MAX_STEP_ERRORS`` in a row end the process."""
         try:
-            encoded = self.runner.step(now, time.time_ns())
+            encoded = self.runner.step(now, time.time_ns(), tick=tick)
         except Exception as e:
             if not self.runner.last_new:
                 return self._own_failure()
@@ -186,7 +187,7 @@ class NodeShell:
                            f"{traceback.format_exc()}")
             self.step_rejected += self.runner.reject_last_new(reason, now)
             try:
-                encoded = self.runner.step(now, time.time_ns())
+                encoded = self.runner.step(now, time.time_ns(), tick=tick)
             except Exception:
                 return self._own_failure()
         self.step_errors = 0

@@ -1,17 +1,20 @@
 """The actuator: the last line of defence between the plan and the wheels.
 
-It turns the latest plan (4 Hz) into drive commands for the WHILL driver at 20 Hz, because the WHILL drops a
-command after 200 ms and must hear from us at >= 10 Hz. It
+It turns the latest plan (4 Hz) into drive commands for the WHILL driver: one as soon as a new plan arrives (the
+plan does not wait for the next cycle), and one every 20 Hz cycle, because the WHILL drops a command after 200 ms
+and must hear from us at >= 10 Hz. Every command, on a plan or on a cycle, passes the same gate. It
 
 * refuses to move until every required input (plan, wheel state, local route) is fresh, valid and at rate,
   and until autonomy is engaged (``control.engage``; disengaged at start unless ``--engage``);
 * stops (throttle 0, steering 0) on the first 50 ms cycle in which an input goes stale, a plan is computed from
   a camera frame older than ``max_frame_age_s``, or the route is done; it drives again once all is fresh (the
   reason it stopped is in its state);
-* clamps steering to [-1, 1] and throttle to [0, max_throttle], and limits the steering change per cycle so a
-  jumpy plan cannot jerk the vehicle; ``filter_active`` says when a clamp or limit changed the command;
-* publishes its state (engaged, the reason when not, the command, the plan's age) at least at the key table's
-  rate for ``control.actuator`` (10 Hz).
+* clamps steering to [-1, 1] and throttle to [0, max_throttle], and limits the steering change to
+  ``max_steer_step`` per cycle's worth of time since the previous command, so a jumpy plan cannot jerk the vehicle
+  and the extra commands on plans cannot steer faster than the cycles alone would; ``filter_active`` says when a
+  clamp or limit changed the command;
+* publishes its state (engaged, the reason when not, the command, the plan's age) on its cycles, at least at the
+  key table's rate for ``control.actuator`` (10 Hz).
 
 Pure core; ``main`` is its process.
 """
@@ -34,7 +37,7 @@ log = logging.getLogger(__name__)
 class ActuatorConfig:
     rate_hz: float = 20.0
     max_throttle: float = 1.0
-    # Largest steering change per cycle (20 Hz): full lock to lock in 0.5 s.
+    # Largest steering change per cycle's worth of time (20 Hz: per 50 ms): full lock to lock in 0.5 s.
     max_steer_step: float = 0.2
     # A plan made from a camera frame older than this (wall clock, capture to now) is not acted on.
     max_frame_age_s: float = 0.8
@@ -57,6 +60,9 @@ class ActuatorCore(Core):
     name = "actuator"
     inputs = {"plan": "plan.prediction", "whill": "whill.state", "route": "route.local", "engage": "control.engage"}
     outputs = ("control.cmd", "control.actuator")
+    # A new plan is acted on when it arrives, not up to a cycle later; the cycles keep the watchdog and the resend.
+    wake_on = ("plan",)
+    rate_hz = ActuatorConfig.rate_hz  # the default; an instance takes its config's
     REQUIRED = ("plan", "whill", "route")
 
     def __init__(self, config: ActuatorConfig | None = None):
@@ -68,6 +74,8 @@ class ActuatorCore(Core):
         self.steering = 0.0
         self.throttle = 0.0
         self.ticks = 0
+        self.period_ns = NS / self.rate_hz
+        self.last_cmd_ns: int | None = None
         self.reason = "disengaged"
         self.engaged = False
         # The state goes out every n-th cycle, n rounded down so its rate never falls below the table's.
@@ -106,23 +114,31 @@ class ActuatorCore(Core):
         if not (math.isfinite(st) and math.isfinite(th)):  # decode rejects NaN; this is belt and braces
             st, th, reason = 0.0, 0.0, reason or "non-finite plan"
         filter_active = st != steer_target or th != throttle_target
+        # The steering budget is time, not steps: a command on a plan between two cycles gets the part of a cycle
+        # that has passed, the next cycle the rest. Capped at one cycle, so a pause never allows a jump.
+        since = self.period_ns if self.last_cmd_ns is None else min(self.period_ns, now_ns - self.last_cmd_ns)
+        max_step = self.cfg.max_steer_step * max(0.0, since) / self.period_ns
         d = st - self.steering
-        if abs(d) > self.cfg.max_steer_step:
-            st = self.steering + math.copysign(self.cfg.max_steer_step, d)
+        if abs(d) > max_step:
+            st = self.steering + math.copysign(max_step, d)
             filter_active = True
+        self.last_cmd_ns = now_ns
         self.steering, self.throttle = st, th
         if reason != self.reason:
             self.counters["state_changes"] += 1
         self.reason = reason
         self.engaged = not reason
         self.note = "driving" if self.engaged else reason[:200]
-        if reason and reason != "disengaged":
+        if reason and reason != "disengaged" and inp.tick:
             self.counters["held_cycles"] += 1
         plan_seq = plan.seq if plan is not None and not reason else -1
         cmd = {"steering": st, "throttle": th, "plan_seq": plan_seq}
         if plan is not None and not reason:
             cmd["plan_stamp_ns"] = int(plan["camera_stamp_ns"])
         outs = [Out("control.cmd", cmd, valid=True)]
+        if not inp.tick:  # a command on a new plan, between cycles: the state keeps to the cycles' cadence
+            self.counters["commands_on_plan"] += 1
+            return outs
         self.ticks += 1
         if (self.ticks - 1) % self.state_every == 0:  # the first cycle, then every n-th
             plan_age = (inp.wall_ns - plan.stamp_ns) / 1e6 if plan is not None else math.nan
@@ -152,7 +168,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("actuator")
     g.add_argument("--engage", action="store_true", help="engage autonomy at start (default: wait for a request)")
     g.add_argument("--max-throttle", type=float, default=1.0)
-    g.add_argument("--max-steer-step", type=float, default=0.2, help="largest steering change per 50 ms cycle")
+    g.add_argument("--max-steer-step", type=float, default=0.2,
+                   help="largest steering change per 50 ms cycle's worth of time")
     g.add_argument("--max-frame-age", type=float, default=0.8, help="seconds; older camera frames are not acted on")
 
 

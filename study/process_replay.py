@@ -189,7 +189,7 @@ def run_process(cfg: ProcessConfig, log: str | Path | None = None) -> list[dict[
     def step(t: int, wake: bool = False) -> None:
         if wake and runner.last_step_ns == t:
             return  # already stepped at this instant (a tick), as bus.lockstep does
-        for e in runner.step(t, t):
+        for e in runner.step(t, t, tick=not wake):
             outputs.append({"t_ns": t - t0, "key": e.name, **summarise(decode(e.payload, e.attachment))})
 
     pending_wake: int | None = None

@@ -13,7 +13,7 @@ from bus.messages import example
 from units import NS as S, NS_PER_MS as MS
 
 
-def _plan(steer, thr, camera_ns):
+def _plan(steer=0.0, thr=0.5, camera_ns=0):
     f, a = example("Prediction")
     f.update(steering=steer, throttle=thr, camera_stamp_ns=camera_ns)
     return f
@@ -106,8 +106,87 @@ def test_clamps_and_steering_rate_limit_with_filter_flag():
     state = decode(outs[1].payload)
     assert cmd["throttle"] == 0.4 and cmd["steering"] == pytest.approx(0.2)
     assert state["filter_active"] and state["engaged"]
-    steer = [f.step(S + i * MS)[0]["steering"] for i in range(1, 6)]
+    steer = [f.step(S + i * 50 * MS)[0]["steering"] for i in range(1, 6)]  # 20 Hz cycles
     assert steer == pytest.approx([0.4, 0.6, 0.8, 1.0, 1.0])
+
+
+def test_a_new_plan_is_commanded_at_once_between_cycles():
+    """A plan that arrives between two 20 Hz cycles wakes the actuator: its command goes out at the arrival, through
+    the same gate, without a state message (those keep to the cycles)."""
+    ls = Lockstep()
+    r = ls.add(ActuatorCore(ActuatorConfig(engage_at_start=True, grace_s=0.5)))
+    sent = []
+    ls.tap(lambda m, t: sent.append((m.name, t, decode(m.payload))))
+
+    def feed(t, *msgs):
+        for name, mtype, fields in msgs:
+            payload, att = encode(mtype, fields, seq=t // MS, stamp_ns=t, source="t", gen=1)
+            ls.publish([_ext(name, payload, att)], t)
+
+    # 20 ms after every cycle (cycles at 0, 50, 100, ... ms): wheel states at 20 Hz, route and plans at 10 Hz
+    for k in range(40):
+        t = k * 50 * MS + 20 * MS
+        ls.run_until(t)
+        feed(t, ("whill.state", "WhillState", example("WhillState")[0]))
+        if k % 2 == 0:
+            feed(t, ("route.local", "LocalRoute", _route()),
+                 ("plan.prediction", "Prediction", _plan(0.0, 0.3 + 0.01 * (k // 2), t)))
+    ls.run_until(2 * S)
+    on_plan = [(t, c) for n, t, c in sent if n == "control.cmd" and t % (50 * MS)]
+    assert len(on_plan) == 20 and r.core.counters["commands_on_plan"] == 20
+    assert [t for t, _ in on_plan] == [k * 100 * MS + 20 * MS for k in range(20)]
+    assert [c["throttle"] for _, c in on_plan[-15:]] == pytest.approx([0.3 + 0.01 * k for k in range(5, 20)])
+    assert all(t % (50 * MS) == 0 for n, t, _ in sent if n == "control.actuator")
+    assert ls.counts["control.actuator"] == 21 and ls.counts["control.cmd"] == 41 + 20  # the cycles, unchanged
+
+
+def test_a_command_on_a_plan_cannot_steer_faster_than_the_cycles():
+    """The steering limit is per cycle's worth of time: a plan 10 ms after a cycle may move the steering 1/5 of a
+    step, the next cycle the other 4/5; over the two, one step, as without the extra command."""
+    f = Feed(ActuatorConfig(engage_at_start=True, max_steer_step=0.2, grace_s=0.5))
+    f.sensors(S)
+    f.plan(S, steer=0.0)
+    assert f.step(S)[0]["steering"] == 0.0
+    f.plan(S + 10 * MS, steer=1.0)
+    assert f.r.step(S + 10 * MS, tick=False) and f.r.core.steering == pytest.approx(0.04)
+    assert f.step(S + 50 * MS)[0]["steering"] == pytest.approx(0.2)
+    f.plan(S + 50 * MS, steer=-1.0)  # at the same instant as the cycle: no time has passed, no steering change
+    cmd = decode(f.r.step(S + 50 * MS, tick=False)[0].payload)
+    assert cmd["steering"] == pytest.approx(0.2) and cmd["plan_seq"] >= 0
+    assert f.step(S + 10 * S)[0]["steering"] == pytest.approx(0.0)  # a long pause allows one step, not more
+
+
+def test_a_command_on_a_plan_keeps_every_stop():
+    """The gate is the same for a command on a plan: a plan from an old frame, an invalid plan, a disengage or stale
+    sensors stop the vehicle at once, and the cycles still stop it when the plans stop coming."""
+    f = Feed()
+    f.sensors(S)
+    f.plan(S)
+    assert f.step(S)[0]["throttle"] == 0.5
+    f.plan(S + 10 * MS, camera_ns=0)  # a plan made from a frame a second old
+    cmd = decode(f.r.step(S + 10 * MS, tick=False)[0].payload)
+    assert cmd["throttle"] == 0 and cmd["plan_seq"] == -1 and "stale camera frame" in f.r.core.reason
+    f.put("plan", "Prediction", _plan(0.0, 0.5, S + 20 * MS), S + 20 * MS, valid=False)
+    cmd = decode(f.r.step(S + 20 * MS, tick=False)[0].payload)
+    assert cmd["throttle"] == 0 and "plan" in f.r.core.reason
+    f.plan(S + 30 * MS)
+    assert decode(f.r.step(S + 30 * MS, tick=False)[0].payload)["throttle"] == 0.5
+    f.put("engage", "EngageRequest", {"engage": False, "requester": "test"}, S + 40 * MS)
+    f.plan(S + 40 * MS)
+    cmd = decode(f.r.step(S + 40 * MS, tick=False)[0].payload)
+    assert cmd["throttle"] == 0 and f.r.core.reason == "disengaged"
+    f.put("engage", "EngageRequest", {"engage": True, "requester": "test"}, S + 45 * MS)
+    f.plan(S + 700 * MS)  # whill and route last came at 1 s: stale by now
+    cmd = decode(f.r.step(S + 700 * MS, tick=False)[0].payload)
+    assert cmd["throttle"] == 0 and "whill" in f.r.core.reason
+
+
+def _ext(name, payload, att):
+    """A message from outside the lockstep (what another process would have published)."""
+    from bus.core import Encoded
+
+    s = K.spec(name)
+    return Encoded(name, s.key("sim"), payload, att, s)
 
 
 def test_route_completed_stops():

@@ -133,6 +133,23 @@ def test_plans_at_4_hz_on_average_each_on_a_fresh_frame(predictor):
     assert set(np.round(gaps).astype(int)) <= {200, 300}  # 200/300 ms apart: 4 Hz on average
 
 
+def test_frames_that_came_during_a_plan_make_one_plan_on_the_newest(predictor):
+    """The frames that arrived while a slow plan ran (the shell hands them over together) make one plan, from the
+    newest of them, at once; nothing is left queued for a later plan."""
+    core = InferenceCore(predictor, model_name="untrained-tiny")
+    r = CoreRunner(core, start_ns=0)
+    ms = 1_000_000
+    _feed(r, S, seq=1)
+    assert len(r.step(S)) == 1
+    calls = predictor.calls
+    for k in range(3):  # 10 Hz frames during a 300 ms plan
+        _feed(r, S + (k + 1) * 100 * ms, seq=2 + k)
+    out = r.step(S + 300 * ms + 1)
+    assert len(out) == 1 and predictor.calls == calls + 1
+    assert decode(out[0].payload, out[0].attachment)["camera_stamp_ns"] == S + 300 * ms - 30_000_000
+    assert r.step(S + 300 * ms + 2) == [] and predictor.calls == calls + 1
+
+
 def test_precision_flag_defaults_to_auto_and_bf16_needs_openvino():
     import argparse
 
