@@ -7,9 +7,10 @@ command that carries a new plan computes
 
 * e2e      = arrival of the command here - capture stamp of the camera frame behind it (wall clock, one host);
 * compute  = the inference node's own compute time for that plan (preprocessing + network + BEV + control);
-* transport = e2e - compute: the bus hops and every wait between them (a frame waits for the 4 Hz inference
-  tick, a plan for the 20 Hz actuator tick), printed split into its parts:
-  frame age when inference starts, plan -> command pickup, command transport.
+* transport = e2e - compute: the camera's rendering, the bus hops and every wait between them, printed split into
+  its parts: frame age when inference starts (rendering, the frame's encode, hop and decode; the inference node
+  plans as a frame arrives, 4 Hz on average), plan -> command (the plan's hop: the actuator commands a new plan as
+  it arrives), command transport.
 
     .venv/bin/python bench/pipeline.py [--seconds 40] [--backend fast] [--json]
 
@@ -138,8 +139,8 @@ def main() -> int:
           f"p99 {res['e2e_ms_p99']} ms")
     print(f"  compute (inference node) median {res['compute_ms_median']} ms, p99 {res['compute_ms_p99']} ms")
     print(f"  transport and waits median {res['transport_ms_median']} ms = frame age when inference starts "
-          f"{res['frame_age_at_inference_ms_median']} ms (4 Hz tick on a 10 Hz camera, camera rendering included) "
-          f"+ plan -> command {res['plan_to_command_ms_median']} ms (20 Hz actuator) + command transport "
+          f"{res['frame_age_at_inference_ms_median']} ms (camera rendering and the frame's hop included) "
+          f"+ plan -> command {res['plan_to_command_ms_median']} ms + command transport "
           f"{res['command_transport_ms_median']} ms")
     if model:
         print("  (an untrained model ran: timing only)")
