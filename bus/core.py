@@ -246,6 +246,10 @@ class CoreRunner:
         self._stepped_latest = dict(self.latest)
         return encoded
 
+    def woken(self) -> bool:
+        """True when a ``wake_on`` input has brought a message since the last step: a step is owed to it."""
+        return any(self.pending[n] for n in self.core.wake_on)
+
     def reject_last_new(self, reason: str, recv_ns: int) -> int:
         """After a step that raised: rejects the messages that step saw arrive (counted and logged as bad input,
         the input invalid until a good one comes), and puts back, as the newest of each input, the message the

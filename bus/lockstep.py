@@ -6,7 +6,9 @@ exercises exactly the bytes a Zenoh run would carry; only the transport is repla
 
 Scheduling is deterministic: each core ticks at its ``rate_hz`` from its first due time; cores due at the
 same instant run in the order they were added; a message reaches its subscribers at the instant it is
-published (plus ``latency_ns``), and a subscriber that lists the input in ``wake_on`` steps at that instant.
+published (plus ``latency_ns``), and a subscriber that lists the input in ``wake_on`` steps at that instant, once
+for all that arrived at it, and again if it had already ticked at that instant before the message came: a step on
+arrival as in a process, where the wake follows the message (``Inputs.tick`` False).
 """
 
 from __future__ import annotations
@@ -111,8 +113,8 @@ class Lockstep:
             self.now_ns = due.t_ns
             if due.periodic:
                 self._push(due.t_ns + int(round(NS / r.core.rate_hz)), due.idx)
-            elif r.last_step_ns == due.t_ns:
-                continue  # already stepped at this instant
+            elif r.last_step_ns == due.t_ns and not r.woken():
+                continue  # already stepped at this instant, after what woke it (a tick or an earlier arrival)
             self.publish(r.step(due.t_ns, tick=due.periodic), due.t_ns)
             if stop is not None and stop():
                 return self.now_ns

@@ -66,7 +66,8 @@ class InferenceCore(Core):
     outputs = ("plan.prediction",)
     # Plans at 4 Hz on average, each made the moment a camera frame arrives (not on a free-running tick, which
     # would add up to a camera period of waiting): a frame is used when it arrives no earlier than half a frame
-    # period before the next plan is due. The 4 Hz tick remains as a watchdog that counts stale cycles.
+    # period before the next plan is due. The 4 Hz tick remains as a watchdog that counts stale cycles; it never
+    # plans itself.
     rate_hz = 4.0
     wake_on = ("camera",)
     grace_s = 10.0
@@ -93,7 +94,9 @@ class InferenceCore(Core):
             self.note = "skipping: " + "; ".join(bad)
             return []
         cam, route, whill = inp.latest["camera"], inp.latest["route"], inp.latest["whill"]
-        if (cam.gen, cam.seq) == self.last_camera_seq:
+        # A plan starts only as its frame arrives (or, after a plan that ran long, with the newest frame that came
+        # meanwhile): a tick never plans on a frame that arrived too early and has waited since.
+        if (cam.gen, cam.seq) == self.last_camera_seq or not inp.new["camera"]:
             self.counters["skipped_no_new_frame"] += 1
             return []
         if self.next_due_ns is not None and now_ns < self.next_due_ns - self.EARLY_NS:

@@ -187,8 +187,8 @@ def run_process(cfg: ProcessConfig, log: str | Path | None = None) -> list[dict[
     period = int(round(NS / core.rate_hz)) if core.rate_hz > 0 else 0
 
     def step(t: int, wake: bool = False) -> None:
-        if wake and runner.last_step_ns == t:
-            return  # already stepped at this instant (a tick), as bus.lockstep does
+        if wake and runner.last_step_ns == t and not runner.woken():
+            return  # already stepped at this instant after the arrivals, as bus.lockstep does
         for e in runner.step(t, t, tick=not wake):
             outputs.append({"t_ns": t - t0, "key": e.name, **summarise(decode(e.payload, e.attachment))})
 

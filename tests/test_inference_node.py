@@ -150,6 +150,25 @@ def test_frames_that_came_during_a_plan_make_one_plan_on_the_newest(predictor):
     assert r.step(S + 300 * ms + 2) == [] and predictor.calls == calls + 1
 
 
+def test_a_tick_never_plans_on_a_frame_that_has_waited(predictor):
+    """A frame that came too early for the next plan is not planned on later by the tick: the plan waits for the
+    next frame and starts as it arrives."""
+    core = InferenceCore(predictor, model_name="untrained-tiny")
+    r = CoreRunner(core, start_ns=0)
+    ms = 1_000_000
+    _feed(r, S, seq=1)
+    assert len(r.step(S)) == 1  # the next plan is due at S + 250 ms
+    _feed(r, S + 190 * ms, seq=2)  # 60 ms before it is due: too early
+    assert r.step(S + 190 * ms) == []
+    r.receive("whill", *encode("WhillState", example("WhillState")[0], seq=9, stamp_ns=S, source="w", gen=1),
+              S + 240 * ms)
+    assert r.step(S + 250 * ms) == []  # the tick: the frame of S + 190 ms has waited 60 ms, no plan on it
+    _feed(r, S + 290 * ms, seq=3)
+    out = r.step(S + 290 * ms)
+    assert len(out) == 1
+    assert decode(out[0].payload, out[0].attachment)["camera_stamp_ns"] == S + 290 * ms - 30_000_000
+
+
 def test_precision_flag_defaults_to_auto_and_bf16_needs_openvino():
     import argparse
 

@@ -99,7 +99,8 @@ def test_an_arrival_steps_the_core_at_once_and_a_burst_is_one_step_on_the_newest
 
 
 def test_lockstep_tells_ticks_from_arrivals():
-    """In lockstep an arrival steps the core at its instant (tick False), a tick at the tick's (tick True)."""
+    """In lockstep an arrival steps the core at its instant (tick False), a tick at the tick's (tick True); two
+    arrivals at one instant are one step."""
     core = Waker()
     core.rate_hz = 10.0
     ls = Lockstep()
@@ -110,6 +111,13 @@ def test_lockstep_tells_ticks_from_arrivals():
     spec = K.spec("control.cmd")
     ls.publish([Encoded(spec.name, spec.key("sim"), payload, att, spec)], 130_000_000)
     ls.run_until(200_000_000)
+    # a message at the instant of a tick, after the tick ran: the arrival still gets its own step at that instant
+    payload, att = encode("DriveCommand", {"steering": 0.0, "throttle": 0.1, "plan_seq": -1}, seq=4,
+                          stamp_ns=5, source="t", gen=1)
+    ls.publish([Encoded(spec.name, spec.key("sim"), payload, att, spec), Encoded(spec.name, spec.key("sim"),
+                *encode("DriveCommand", {"steering": 0.0, "throttle": 0.1, "plan_seq": -1}, seq=5, stamp_ns=5,
+                        source="t", gen=1), spec)], 200_000_000)
+    ls.run_until(250_000_000)
     steps = [core.steps.get_nowait() for _ in range(core.steps.qsize())]
-    assert steps == [(True, [], None), (True, [], None), (False, [3], 3), (True, [], 3)]
+    assert steps == [(True, [], None), (True, [], None), (False, [3], 3), (True, [], 3), (False, [4, 5], 5)]
     assert r.last_step_ns == 200_000_000
