@@ -51,6 +51,10 @@ class WhillCore(BridgeCore):
     intermittent = ("manual",)  # the joystick is only published while somebody drives with it
     outputs = ("whill.state",)
     rate_hz = 20.0
+    # A new command is written to the chair the moment it arrives, not on the next 20 Hz tick (up to 50 ms more
+    # between plan and wheels, as the actuator's own wake on a plan removed on its side). The tick stays: it
+    # repeats the command, drops a stale one and reads the chair's frames.
+    wake_on = ("cmd", "manual")
 
     def __init__(self, link, *, model: str = "cr2", interval_ms: int = 50, codec=None,
                  mapping: W.DriveMapping | None = None, power_on: str = "at-start", silent_s: float = 1.0,
@@ -141,7 +145,7 @@ class WhillCore(BridgeCore):
             if self._last_start_ns is None or now_ns - self._last_start_ns >= self.restart_every_ns:
                 if st.connected and self._init_due is None:
                     self._send_start(now_ns, writes)
-            if not outs:
+            if not outs and inp.tick:  # "no chair" once per cycle, not again on every command's arrival
                 outs.append(self._state(None, None, valid=False))
             self.note = f"{self.link_reason}; sending joystick {front}/{side} ({source})"
         else:

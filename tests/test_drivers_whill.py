@@ -215,10 +215,10 @@ class _Rig:
         self.seq += 1
         self.runner.receive(key, p, a, self.t)
 
-    def step(self, dt_ms=50):
+    def step(self, dt_ms=50, tick=True):
         self.t += dt_ms * MS
         self.link.now_ns = self.t
-        return self.runner.step(self.t, wall_ns=self.t)
+        return self.runner.step(self.t, wall_ns=self.t, tick=tick)
 
     def sent(self):
         out = []
@@ -292,6 +292,19 @@ def test_core_commands_manual_override_and_stale_stop():
         r.cmd(0.0, 0.9, valid=False)
         r.step()
     assert r.joysticks()[-1][1:] == (0, 0)
+
+
+def test_a_new_command_goes_to_the_chair_when_it_arrives_not_on_the_next_tick():
+    r = _Rig()
+    assert set(r.core.wake_on) == {"cmd", "manual"}
+    for _ in range(30):
+        r.cmd(0.3, 0.6)
+        r.step()
+    n = len(r.joysticks())
+    r.cmd(-0.5, 0.4)
+    outs = r.step(10, tick=False)  # woken 10 ms after the tick by the arrival
+    assert r.joysticks()[n:] == [(r.t, 40, -50)]
+    assert not outs  # no chair frame came in: nothing to publish, and no extra "no chair" state on a wake
 
 
 def test_core_publishes_state_per_frame_and_goes_degraded_when_silent():
