@@ -3,7 +3,8 @@
 Each mock publishes exactly the keys and messages of its real device bridge, so a real bridge swaps in for it.
 
 World:   world (file format, loading, routes) <- town (procedural generation) + routes (route planning);
-         raster (ground grids, cached), primitives (objects as solids), scene (a run's obstacles, collisions).
+         raster (ground grids, cached), primitives (objects as solids), scene (a run's obstacles, collisions)
+         <- agents (moving pedestrians, cyclists and cars: where each is at a time).
 Camera:  render (one frame) <- raycast (objects), materials (textures), lighting (noon / evening).
 Devices: whill (plant) <- kinematics, vehicle.whill (what a command means, shared with the real WHILL bridge); gnss
          <- sky; imu <- sensing.heading_filter (shared with the real IMU bridge), magnetics; camera <-

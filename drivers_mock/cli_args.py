@@ -2,7 +2,9 @@
 
 All mock devices of one run must build the same scene (the same obstacles in the same places), so they all take
 the same world options and derive everything from them: ``--world-seed`` (or ``--world FILE``), ``--route``,
-``--run-seed`` and ``--start-pose`` (where the vehicle starts is kept clear of obstacles).
+``--run-seed``, ``--start-pose`` (where the vehicle starts is kept clear of obstacles) and ``--agents``
+(``moving``: pedestrians, cyclists and cars move, and the run adds its own along the route; ``static``, the
+default: the world file's agents stand still and the run adds none, today's runs).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import argparse
 import math
 from dataclasses import dataclass
 
+from drivers_mock.agents import MODES as AGENT_MODES
 from drivers_mock.lighting import CONDITIONS
 from drivers_mock.scene import Scene
 from drivers_mock.world import DEFAULT_WORLD_SEED, WorldRoute, World, WorldError, resolve_world
@@ -32,6 +35,10 @@ def add_world_args(p: argparse.ArgumentParser, *, route: bool = True, condition:
                             "first point")
         g.add_argument("--run-seed", type=int, default=0,
                        help="which run: places parked cars and people and seeds the sensor noise (default 0)")
+        g.add_argument("--agents", choices=AGENT_MODES, default="static",
+                       help="moving: pedestrians, cyclists and cars walk and drive (the world file's and the run's "
+                            "own along the route); static: the world file's stand still, the run adds none "
+                            "(default static)")
     if condition:
         g.add_argument("--condition", choices=CONDITIONS, default="noon", help="lighting (default noon)")
 
@@ -69,13 +76,16 @@ class SimPlace:
 
 
 def place_from(world: World, route: str | WorldRoute | None = None, run_seed: int = 0,
-               start_pose: tuple[float, float, float] | None = None, cache_dir=None) -> SimPlace:
+               start_pose: tuple[float, float, float] | None = None, cache_dir=None,
+               agents: str = "static") -> SimPlace:
     r = route if isinstance(route, WorldRoute) else pick_route(world, route)
     pose = start_pose if start_pose is not None else r.start_pose
-    scene = Scene(world, run_seed, keep_clear=[(pose[0], pose[1])], cache_dir=cache_dir)
+    scene = Scene(world, run_seed, keep_clear=[(pose[0], pose[1])], cache_dir=cache_dir, agents=agents,
+                  lane_xy=r.path_xy)
     return SimPlace(world, r, pose, scene)
 
 
 def place_from_args(args: argparse.Namespace) -> SimPlace:
     return place_from(world_from_args(args), getattr(args, "route", None), getattr(args, "run_seed", 0),
-                      getattr(args, "start_pose", None), getattr(args, "world_cache", None))
+                      getattr(args, "start_pose", None), getattr(args, "world_cache", None),
+                      getattr(args, "agents", "static"))

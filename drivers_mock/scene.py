@@ -5,8 +5,11 @@ fills some of them from a ``run_seed`` (which slots, what stands there, a little
 runs of one route differ in their obstacles as the paper's three test days did. Placement is deterministic in
 (world, run_seed, keep_clear): every mock process of a run builds the same scene on its own.
 
-``Scene`` holds what the mocks share: the ground grid, all primitives, and the footprint tests the WHILL mock
-uses for collisions and leaving the drivable area.
+``Scene`` holds what the mocks share: the ground grid, all primitives, the run's moving agents
+(``drivers_mock.agents``: the world file's and, with ``agents="moving"``, the run's own along the route), and the
+footprint tests the WHILL mock uses for collisions and leaving the drivable area. An agent is where it is at a
+simulated time: a query given ``t_s`` (seconds of the plant's ``sim_time_ns``) sees the agents there, one without
+it sees only what stands still.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers_mock import materials as MAT
+from drivers_mock.agents import MODES, SIZES, Agent, place_agents
 from drivers_mock.primitives import VEHICLE_SIZE, Primitives, compile_objects
 from drivers_mock.raster import GroundGrid
 from drivers_mock.world import World
@@ -117,7 +121,10 @@ def place_variation(world: World, run_seed: int, static: Primitives,
 
 class Scene:
     def __init__(self, world: World, run_seed: int = 0, *, keep_clear: list[tuple[float, float]] = (),
-                 cache_dir: str | Path | None = None, variation: bool = True):
+                 cache_dir: str | Path | None = None, variation: bool = True, agents: str = "static",
+                 lane_xy: np.ndarray | None = None):
+        if agents not in MODES:
+            raise ValueError(f"agents must be one of {', '.join(MODES)}, got {agents!r}")
         self.world = world
         self.run_seed = int(run_seed)
         self.cache_dir = cache_dir
@@ -125,6 +132,39 @@ class Scene:
         self.static = compile_objects(world.objects)
         self.placed = place_variation(world, run_seed, self.static, list(keep_clear)) if variation else []
         self.prims = Primitives.concat([self.static, compile_objects(self.placed)])
+        self.agents_mode = agents
+        self.agents: list[Agent] = self._agents(agents, lane_xy, list(keep_clear))
+
+    def _agents(self, mode: str, lane_xy, keep_clear) -> list[Agent]:
+        if mode == "static":
+            return [a.frozen() for a in self.world.agents]
+        own = []
+        if lane_xy is not None:
+            def free(x, y, yaw, hl, hw):
+                return not self.prims.overlaps_rect(x, y, yaw, hl, hw, margin=0.15).any()
+
+            own = place_agents(lane_xy, self.run_seed, self.class_at, free, keep_clear, CLEAR_RADIUS_M)
+        return list(self.world.agents) + own
+
+    # -- moving agents -------------------------------------------------------------------------------------------
+    def agent_objects_at(self, t_s: float) -> list[dict]:
+        """The agents at simulated time ``t_s`` as world-file objects (what the camera draws)."""
+        return [a.object_at(t_s) for a in self.agents]
+
+    def agent_hit(self, x: float, y: float, yaw: float, t_s: float, footprint: "Footprint" = None,
+                  margin: float = 0.0) -> Agent | None:
+        """The agent the vehicle's outline at (x, y, yaw) touches at time ``t_s`` (within ``margin``), or None."""
+        if not self.agents:
+            return None
+        cx, cy, a, hl, hw = (footprint or WHILL_FOOTPRINT).rect(x, y, yaw)
+        reach = math.hypot(hl, hw) + margin
+        for ag in self.agents:
+            ax, ay, _, _ = ag.state_at(t_s)
+            if math.hypot(ax - cx, ay - cy) > reach + math.hypot(*SIZES[ag.kind]):
+                continue
+            if compile_objects([ag.object_at(t_s)]).overlaps_rect(cx, cy, a, hl, hw, margin).any():
+                return ag
+        return None
 
     # -- the vehicle in the world ------------------------------------------------------------------------------------
     # Collision queries come every step from the plant, the expert and the safety driver, all near one place:
@@ -133,7 +173,11 @@ class Scene:
     NEAR_RADIUS_M = 12.0
 
     def collides(self, x: float, y: float, yaw: float, footprint: Footprint = WHILL_FOOTPRINT,
-                 margin: float = 0.0) -> bool:
+                 margin: float = 0.0, t_s: float | None = None) -> bool:
+        """Does the outline at (x, y, yaw) touch anything solid (within ``margin``): the standing objects, and
+        the agents where they are at ``t_s`` when it is given."""
+        if t_s is not None and self.agent_hit(x, y, yaw, t_s, footprint, margin) is not None:
+            return True
         cx, cy, a, hl, hw = footprint.rect(x, y, yaw)
         reach = math.hypot(hl + margin, hw + margin)
         c = getattr(self, "_near_centre", None)

@@ -62,16 +62,18 @@ def build_sim(world: World | None = None, route: str | WorldRoute | None = None,
               start_pose: tuple[float, float, float] | None = None, gnss: GnssOptions = GnssOptions(),
               imu: ImuOptions = ImuOptions(), render: RenderOptions = RenderOptions(),
               camera: CameraModel = ZED_HD720, devices: tuple[str, ...] = DEVICES,
-              cache_dir: str | Path | None = None, trouble: str | Iterable[str] = ()) -> Sim:
+              cache_dir: str | Path | None = None, trouble: str | Iterable[str] = (),
+              agents: str = "static") -> Sim:
     """The mocks of a run. ``world`` (or ``world_file``, or ``world_seed``; default: the default town), the route
     (default: the first train-val route; the vehicle starts at its first point facing the second unless
-    ``start_pose`` is given), the lighting ``condition`` and the ``run_seed``."""
+    ``start_pose`` is given), the lighting ``condition``, the ``run_seed`` and the ``agents`` (``moving`` or
+    ``static``, as ``--agents``)."""
     unknown = set(devices) - set(DEVICES)
     if unknown:
         raise ValueError(f"unknown device(s) {', '.join(sorted(unknown))}; known: {', '.join(DEVICES)}")
     world = world or resolve_world(world_file, world_seed, cache_dir)
     effects = parse_spec(trouble, "trouble") | world.sensor_trouble
-    place = place_from(world, route, run_seed, start_pose, cache_dir)
+    place = place_from(world, route, run_seed, start_pose, cache_dir, agents)
     sim = Sim(place, condition, run_seed)
     if "whill" in devices:
         sim.whill = MockWhill(place.scene, place.start_pose, seed=run_seed)

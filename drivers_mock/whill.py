@@ -11,7 +11,8 @@ Published:
 * ``whill.state`` (20 Hz): left/right wheel angular speeds as its encoders report them (rad/s, quantised to the
   WHILL's 0.004 km/h unit), the command being applied and where it came from;
 * ``sim.pose`` (50 Hz, simulation only): the true pose and motion, whether the vehicle touches an object
-  (``collision``: the move into it was blocked, it stands still against it) and whether any part of it stands off
+  (``collision``: the move into it was blocked, it stands still against it; a moving agent where it is at this
+  ``sim_time_ns`` counts, ``drivers_mock.agents``) and whether any part of it stands off
   the drivable ground (``off_road``: road and sidewalk are drivable).
 
 The world does not jump when this process restarts: run by a launcher (``DEEPIPC_RUN_DIR`` set), it writes the
@@ -137,7 +138,7 @@ class MockWhill(Core):
         steering, throttle, source = self._command(inp)
         self.applied = (steering, throttle, source)
         if dt > 0:
-            self._integrate(steering, throttle, dt)
+            self._integrate(steering, throttle, dt, (now_ns - self.t0_ns) / NS)
         out = []
         if now_ns >= self.next_pose_ns:
             self.next_pose_ns = _next_due(self.next_pose_ns, now_ns, POSE_PERIOD_NS)
@@ -157,20 +158,25 @@ class MockWhill(Core):
         (``vehicle.whill``). A plant driven by joystick frames on a wire (``emulators.whill``) maps its own."""
         return command_to_wheels(steering, throttle, self.drive.limits)
 
-    def _integrate(self, steering: float, throttle: float, dt: float) -> None:
+    def _integrate(self, steering: float, throttle: float, dt: float, t_s: float) -> None:
         d = self.drive
         lt, rt = self.wheel_targets(steering, throttle)
         left, right = d.wheels_toward(lt, rt, dt)
         v, omega = (left + right) / 2, (right - left) / d.limits.track_m
         x, y, yaw = DiffDrive.advance(d.x, d.y, d.yaw, v, omega, dt)
-        blocked = self.scene is not None and self.scene.collides(x, y, yaw, self.footprint)
+        # The agents at this step's simulated time (the time ``sim.pose`` reports): every consumer sees them there.
+        # Only a vehicle that drives can run into one: a pedestrian who walks into a standing WHILL is no crash of
+        # its driver (their paths are fixed in time, they do not stop for it).
+        t_s = t_s if (throttle > 0 or abs(d.v) > 0.02) else None
+        blocked = self.scene is not None and self.scene.collides(x, y, yaw, self.footprint, t_s=t_s)
         if blocked:
             # something is in the way: the move is blocked and the wheels stall
             contact = True
             d.left = d.right = 0.0
         else:
             # touching (within 2 cm) counts as a collision too: the vehicle stands against the object
-            contact = self.scene is not None and self.scene.collides(x, y, yaw, self.footprint, margin=0.02)
+            contact = self.scene is not None and self.scene.collides(x, y, yaw, self.footprint, margin=0.02,
+                                                                     t_s=t_s)
             d.x, d.y, d.yaw = x, y, yaw
             d.left, d.right = left, right
         if contact and not self.collision:

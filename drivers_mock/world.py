@@ -11,6 +11,8 @@ A world file is plain JSON that a person can read and edit (``deepipc world --ou
 * ``markings``: paint on the road (colour only, the class stays road);
 * ``objects``: everything that stands up (buildings, walls, fences, poles, trees, parked cars, people...);
 * ``variation``: candidate places for parked cars and people, filled per run from a ``run_seed``;
+* ``agents`` (optional): moving agents, pedestrians (``person``), cyclists (``rider``) and cars on a path with a
+  speed, a start time and pauses (``drivers_mock.agents``); ``--agents static`` stands them where they start;
 * ``routes``: lists of route points (lat/lon, about 12 m apart) with the lane centre line the expert follows;
 * ``sensor_trouble`` (optional): a scenario's sensor trouble, effect names or presets of ``drivers_mock.trouble``
   (``["gnss.multipath", "mag.disturbance"]``) that every run in this world has.
@@ -37,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from drivers_mock import classes as C
+from drivers_mock.agents import Agent, AgentError, read_agent
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.materials import GROUND as _GROUND
 from drivers_mock.trouble import TroubleError, parse_spec
@@ -263,6 +266,7 @@ class World:
     source: str = "<dict>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
     sensor_trouble: frozenset[str] = frozenset()  # the scenario's effects (drivers_mock.trouble names)
+    agents: tuple[Agent, ...] = ()  # the scenario's moving agents (every run in this world has them)
 
     # -- routes ----------------------------------------------------------------------------------------------
     def route(self, name: str) -> WorldRoute:
@@ -379,6 +383,13 @@ class World:
             trouble = parse_spec(trouble, "sensor_trouble")
         except TroubleError as e:
             raise WorldError(str(e)) from None
+        agents_raw = d.get("agents", [])
+        if not isinstance(agents_raw, list):
+            raise WorldError(f"agents: expected a list of agents, got {type(agents_raw).__name__}")
+        try:
+            agents = tuple(read_agent(a, f"agents[{i}]") for i, a in enumerate(agents_raw))
+        except AgentError as e:
+            raise WorldError(str(e)) from None
         return cls(
             seed=seed, origin=origin,
             declination_deg=_num(_get(mag, "declination_deg", "magnetic"), "magnetic.declination_deg", -30, 30),
@@ -390,7 +401,7 @@ class World:
             person_slots=person_slots,
             person_probability=_num(people.get("probability", 0.0), "variation.people.probability", 0, 1),
             person_jitter_m=_num(people.get("jitter_m", 0.0), "variation.people.jitter_m", 0, 5),
-            routes=routes, source=source, raw=d, sensor_trouble=trouble)
+            routes=routes, source=source, raw=d, sensor_trouble=trouble, agents=agents)
 
 
 def _class(name: Any, where: str) -> int:

@@ -33,7 +33,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -114,11 +114,14 @@ class RunSpec:
     condition: str
     run_seed: int
     section: tuple[int, int] | None = None  # drive only route points first..last, from standstill at the first
+    agents: str = "static"  # drivers_mock.agents.MODES
 
     @property
     def stem(self) -> str:
         stem = f"{self.route}_{self.condition}_r{self.run_seed}"
-        return stem if self.section is None else f"{stem}_p{self.section[0]:02d}-{self.section[1]:02d}"
+        stem = stem if self.section is None else f"{stem}_p{self.section[0]:02d}-{self.section[1]:02d}"
+        # a drive among moving agents is another recording than today's static one: it never skips for it
+        return stem + ("_moving" if self.agents == "moving" else "")
 
 
 # `--starts obstacles`: where a drive may start at standstill behind something in the lane
@@ -231,7 +234,8 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
     route = world.route(spec.route)
     if spec.section is not None:
         route = route.section(*spec.section)
-    sim = build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir)
+    sim = build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir,
+                    agents=spec.agents)
     ls = Lockstep()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".mcap.part")
@@ -286,7 +290,7 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
             "crop": f"{CROP_HW[0]}x{CROP_HW[1]}", "camera_hz": camera_hz, "completed": done,
             "sim_s": ls.now_ns / NS, "driver": "expert",
             "route_length_m": sim.route.length_m,
-            "section": None if spec.section is None else list(spec.section)}
+            "section": None if spec.section is None else list(spec.section), "agents": spec.agents}
     w.add_metadata(METADATA_NAME, meta)
     w.close()
     os.replace(tmp, path)
@@ -306,6 +310,7 @@ def _rate(core: Core, hz: float) -> Core:
 
 # -- CLI -------------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from drivers_mock.agents import MODES as AGENT_MODES
     from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--out", default="data/recordings", help="folder for the MCAP files (default data/recordings)")
@@ -321,6 +326,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--starts", choices=("route", "obstacles"), default="route",
                    help="route: drive each whole route (default); obstacles: drive instead the ~24 m sections of "
                         "it that start at standstill with a parked car or a person in the lane ahead")
+    p.add_argument("--agents", choices=AGENT_MODES, default="static",
+                   help="moving: pedestrians, cyclists and cars walk and drive (files end in _moving); static: the "
+                        "world's agents stand still (default static, today's recordings)")
     p.add_argument("--store", type=parse_store, default=(128, 256),
                    help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
     p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")
@@ -339,7 +347,8 @@ def run(args: argparse.Namespace) -> int:
     world = resolve_world(None, args.world_seed, args.world_cache)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    specs = protocol(world, splits, args.routes, conds, args.runs, args.seeds, args.starts)
+    specs = [replace(s, agents=args.agents)
+             for s in protocol(world, splits, args.routes, conds, args.runs, args.seeds, args.starts)]
     out = Path(args.out)
     summaries = []
     t0 = time.perf_counter()

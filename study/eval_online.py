@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers_mock.agents import MODES as AGENT_MODES
 from study.eval_offline import add_common, command_line, out_dir
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
@@ -40,8 +41,9 @@ from vehicle.whill import SPEED_SETTING_MPS
 
 def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, model_name: str = "deepipc",
               max_s: float | None = None, stall_s: float = 60.0, camera_hz: float | None = None,
-              cache_dir=None, log=None) -> dict:
-    """One closed-loop drive with the safety driver. Returns the run's record (with the driven path)."""
+              cache_dir=None, log=None, agents: str = "static") -> dict:
+    """One closed-loop drive with the safety driver (``agents``: ``moving`` or ``static``, as ``--agents``).
+    Returns the run's record (with the driven path)."""
     from drivers_mock.safety import SafetyDriverCore
     from drivers_mock.sim import build_sim
     from nodes.actuator import ActuatorConfig, ActuatorCore
@@ -51,7 +53,7 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     from bus.lockstep import Lockstep, decoded
 
     t0 = time.perf_counter()
-    sim = build_sim(world, route=route, condition=condition, run_seed=run_seed, cache_dir=cache_dir)
+    sim = build_sim(world, route=route, condition=condition, run_seed=run_seed, cache_dir=cache_dir, agents=agents)
     if camera_hz:
         sim.camera.rate_hz = float(camera_hz)
     ls = Lockstep()
@@ -106,7 +108,7 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
         ls.run_for(0.2)  # let the safety driver publish its final counts
     interventions, inter_s = st["safety"] if st["safety"] else (0, 0.0)
     interventions, inter_s = max(interventions, safety.interventions), max(inter_s, safety.total_ns / NS)
-    rec = {"route": route, "condition": condition, "run_seed": run_seed, "completed": bool(st["arrived"]),
+    rec = {"route": route, "condition": condition, "run_seed": run_seed, "agents": agents, "completed": bool(st["arrived"]),
            "progress": 1.0 if st["arrived"] else st["progress"], "interventions": interventions,
            "intervention_s": inter_s, "collisions": st["collisions"], "off_road_events": st["off_road"],
            "drive_s": st["t"], "plans": st["plans"], "route_length_m": length,
@@ -170,6 +172,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--agents", choices=AGENT_MODES, default="static",
+                   help="moving: pedestrians, cyclists and cars walk and drive; static: the world's agents stand "
+                        "still (default static, today's runs)")
     g = p.add_argument_group("unseen towns (study.towns)")
     g.add_argument("--towns", type=int, default=None, metavar="N",
                    help="drive the test routes of towns 1..N (world seeds no training data came from) and write one "
@@ -227,7 +232,8 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
         for route in routes:
             for seed in range(1, args.runs + 1):
                 rec, sim = drive_run(world, route, cond, seed, predictor, model_name=name, max_s=args.max_s,
-                                     stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache)
+                                     stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache,
+                                     agents=args.agents)
                 rec["world_seed"] = world_seed
                 if not args.no_plots:
                     png = plot_run(rec, sim, out / "online" / f"{route}_{cond}_r{seed}.png")

@@ -1,0 +1,309 @@
+"""Moving agents: pedestrians, cyclists and vehicles that walk and drive along paths, and stop and start.
+
+An agent is data: what it is (``person``, ``rider``: a cyclist, ``car``), a path of world points, a speed, a
+start time and pauses (``[along_m, for_s]``: it stands ``for_s`` seconds when it has come ``along_m`` metres).
+Where it is at simulated time ``t`` is a pure function of (agent, t) (``Agent.state_at``): the plant, the
+camera, the expert and the safety driver each compute it from the time they are at (the plant's ``sim_time_ns``),
+so they agree without exchanging a message and a lockstep run stays deterministic. Before its start an agent
+stands at its path's first point, after its path's end at the last.
+
+Agents come from two places: a world file's ``agents`` list (a scenario a person wrote; fields as
+``AGENT_FIELDS``) and, with moving agents, ``place_agents``: per run, from the ``run_seed`` and along the route
+driven, pedestrians that cross the road ahead of the vehicle (timed to step out when a vehicle at cruise speed is
+still a stopping distance away, some waiting at the kerb first), pedestrians walking along the sidewalk, and
+cyclists and cars in the oncoming lane, one of which stops for a while.
+
+``MODES``: ``moving`` (the world file's agents move and the run adds its own) or ``static`` (the world file's
+agents stand where they start and the run adds none: a world without agents is exactly today's world).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from drivers_mock import classes as C
+from drivers_mock import materials as MAT
+
+MODES = ("moving", "static")
+KINDS = ("person", "rider", "car")
+NOUN = {"person": "pedestrian", "rider": "cyclist", "car": "vehicle"}  # how a person names it
+SPEED_RANGE = {"person": (0.3, 2.5), "rider": (1.0, 7.0), "car": (1.0, 12.0)}
+CRUISE_MPS = 1.25  # the vehicle's cruise speed: crossings are timed by it
+
+
+class AgentError(ValueError):
+    """An agent description that cannot be used; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Agent:
+    kind: str
+    path: np.ndarray  # (N >= 2, 2) world metres
+    speed_mps: float
+    start_s: float = 0.0
+    pauses: tuple[tuple[float, float], ...] = ()  # (along_m, for_s), in order along the path
+    look: int = 0  # clothes of a person or cyclist, colour of a car
+    height_m: float = 1.7  # a person's
+
+    def __post_init__(self):
+        seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
+        object.__setattr__(self, "_cum", np.concatenate([[0.0], np.cumsum(seg)]))
+
+    @property
+    def length_m(self) -> float:
+        return float(self._cum[-1])
+
+    def along_at(self, t_s: float) -> tuple[float, float]:
+        """(metres along the path, speed) at time ``t_s``."""
+        t = t_s - self.start_s
+        if t <= 0:
+            return 0.0, 0.0
+        d = 0.0
+        for at, hold in self.pauses:
+            leg = (min(at, self.length_m) - d) / self.speed_mps
+            if t < leg:
+                return d + t * self.speed_mps, self.speed_mps
+            t -= leg
+            d = min(at, self.length_m)
+            if t < hold:
+                return d, 0.0
+            t -= hold
+        d += t * self.speed_mps
+        if d >= self.length_m:
+            return self.length_m, 0.0
+        return d, self.speed_mps
+
+    def state_at(self, t_s: float) -> tuple[float, float, float, float]:
+        """(x, y, yaw, speed) at time ``t_s``: where it is, which way it faces, how fast it goes."""
+        d, v = self.along_at(t_s)
+        i = min(int(np.searchsorted(self._cum, d, side="right")) - 1, len(self.path) - 2)
+        a, b = self.path[i], self.path[i + 1]
+        f = (d - self._cum[i]) / max(self._cum[i + 1] - self._cum[i], 1e-9)
+        p = a + f * (b - a)
+        return float(p[0]), float(p[1]), math.atan2(b[1] - a[1], b[0] - a[0]), v
+
+    def object_at(self, t_s: float) -> dict[str, Any]:
+        """The agent at ``t_s`` as a world-file object (what ``primitives.compile_objects`` builds)."""
+        x, y, yaw, _ = self.state_at(t_s)
+        yaw_deg = math.degrees(yaw)
+        if self.kind == "person":
+            return {"kind": "person", "at": [x, y], "yaw_deg": yaw_deg, "height": self.height_m,
+                    "clothes": self.look}
+        if self.kind == "rider":
+            return {"kind": "rider", "center": [x, y], "yaw_deg": yaw_deg, "clothes": self.look}
+        return {"kind": "car", "center": [x, y], "yaw_deg": yaw_deg, "color": self.look}
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {"kind": self.kind, "path": self.path.round(3).tolist(), "speed_mps": self.speed_mps,
+             "start_s": self.start_s, "pauses": [list(p) for p in self.pauses]}
+        d["color" if self.kind == "car" else "clothes"] = self.look
+        if self.kind == "person":
+            d["height"] = self.height_m
+        return d
+
+    def frozen(self) -> "Agent":
+        """The same agent standing where it starts, for ever (``--agents static``)."""
+        return Agent(self.kind, self.path, self.speed_mps, math.inf, (), self.look, self.height_m)
+
+
+def _num(v: Any, where: str, lo: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise AgentError(f"{where}: expected a finite number, got {v!r}")
+    if not lo <= v <= hi:
+        raise AgentError(f"{where}: {v} is outside [{lo}, {hi}]")
+    return float(v)
+
+
+AGENT_FIELDS = ("kind", "path", "speed_mps", "start_s", "pauses", "clothes", "color", "height")
+
+
+def read_agent(d: Any, where: str) -> Agent:
+    """A world file's agent (``{"kind": "person", "path": [[x, y], ...], "speed_mps": 1.3, "start_s": 0,
+    "pauses": [[along_m, for_s], ...]}``); AgentError names the field that is wrong."""
+    if not isinstance(d, dict):
+        raise AgentError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    unknown = set(d) - set(AGENT_FIELDS)
+    if unknown:
+        raise AgentError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(AGENT_FIELDS)}")
+    kind = d.get("kind")
+    if kind not in KINDS:
+        raise AgentError(f"{where}.kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+    pts = d.get("path")
+    if not isinstance(pts, list) or len(pts) < 2:
+        raise AgentError(f"{where}.path: expected a list of at least 2 [x, y] points")
+    path = []
+    for i, p in enumerate(pts):
+        if not isinstance(p, list) or len(p) != 2:
+            raise AgentError(f"{where}.path[{i}]: expected [x, y], got {p!r}")
+        path.append([_num(v, f"{where}.path[{i}][{j}]", -1e6, 1e6) for j, v in enumerate(p)])
+    path = np.array(path, dtype=np.float64)
+    if np.any(np.linalg.norm(np.diff(path, axis=0), axis=1) < 1e-3):
+        raise AgentError(f"{where}.path: two consecutive points are the same")
+    if "speed_mps" not in d:
+        raise AgentError(f"{where}: missing 'speed_mps'")
+    speed = _num(d["speed_mps"], f"{where}.speed_mps", *SPEED_RANGE[kind])
+    start = _num(d.get("start_s", 0.0), f"{where}.start_s", 0.0, 1e6)
+    pauses_raw = d.get("pauses", [])
+    if not isinstance(pauses_raw, list):
+        raise AgentError(f"{where}.pauses: expected a list of [along_m, for_s]")
+    pauses = []
+    for i, p in enumerate(pauses_raw):
+        if not isinstance(p, list) or len(p) != 2:
+            raise AgentError(f"{where}.pauses[{i}]: expected [along_m, for_s], got {p!r}")
+        at = _num(p[0], f"{where}.pauses[{i}][0] (along_m)", 0.0, 1e6)
+        hold = _num(p[1], f"{where}.pauses[{i}][1] (for_s)", 0.0, 1e6)
+        if pauses and at < pauses[-1][0]:
+            raise AgentError(f"{where}.pauses[{i}]: along_m {at} comes before the previous pause's")
+        pauses.append((at, hold))
+    look_key = "color" if kind == "car" else "clothes"
+    look = d.get(look_key, 0)
+    if isinstance(look, bool) or not isinstance(look, int) or look < 0:
+        raise AgentError(f"{where}.{look_key}: expected an integer >= 0, got {look!r}")
+    height = _num(d.get("height", 1.7), f"{where}.height", 1.0, 2.2) if kind == "person" else 1.7
+    return Agent(kind, path, speed, start, tuple(pauses), look, height)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# a run's own agents, along the route it drives
+
+ROAD, SIDEWALK = C.ID["road"], C.ID["sidewalk"]
+STOP_AHEAD_M = (4.5, 10.0)  # a crossing pedestrian steps into the lane when the vehicle is this far away
+ACCEL_LAG_S = 1.0  # the vehicle starts from standstill: it arrives about this much later than at cruise
+HALF_LANE_M = 1.0  # a pedestrian this close to the lane centre is in the vehicle's way
+MAX_CROSSING_SIDE_M = 7.0  # from the lane centre to either sidewalk, at most
+SIZES = {"person": (0.25, 0.25), "rider": (0.9, 0.3), "car": (2.2, 0.9)}  # half length, half width
+
+
+class _Lane:
+    """The route's lane centre line with its arc length and left normals, for laying paths beside it."""
+
+    def __init__(self, path: np.ndarray):
+        self.path = np.asarray(path, np.float64)
+        seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        tang = np.gradient(self.path, axis=0)
+        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+        self.normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def straight(self, i: int, reach_m: float = 5.0, max_turn_deg: float = 8.0) -> bool:
+        """Is the lane straight within ``reach_m`` either side of point ``i``?"""
+        lo, hi = self.index(self.s[i] - reach_m), self.index(self.s[i] + reach_m)
+        dots = self.normal[lo:hi + 1] @ self.normal[i]
+        return bool(dots.min() >= math.cos(math.radians(max_turn_deg)))
+
+    def index(self, s: float) -> int:
+        return int(np.clip(np.searchsorted(self.s, s), 0, len(self.path) - 1))
+
+
+def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndarray], np.ndarray],
+                 free: Callable[[float, float, float, float, float], bool],
+                 keep_clear: list[tuple[float, float]] = (), clear_radius_m: float = 4.0) -> list[Agent]:
+    """The agents a run adds along the lane ``path_xy`` it drives: deterministic in (path, run_seed, ground,
+    obstacles). ``class_at`` gives the ground's class under points, ``free(x, y, yaw, half_l, half_w)`` whether a
+    footprint stays clear of the standing objects. Every candidate draws all its random numbers whether it is
+    kept or not, so that one candidate's outcome does not reshuffle the later ones."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(run_seed), 0xA6E7]))
+    lane = _Lane(path_xy)
+    out: list[Agent] = []
+
+    def clear_of(p: np.ndarray, kind: str, yaw: float) -> bool:
+        hl, hw = SIZES[kind]
+        return (all(math.hypot(p[0] - x, p[1] - y) >= clear_radius_m + hl for x, y in keep_clear)
+                and free(float(p[0]), float(p[1]), yaw, hl, hw))
+
+    def path_ok(pts: np.ndarray, kind: str, ground: tuple[int, ...]) -> bool:
+        if not np.isin(class_at(pts), ground).all():
+            return False
+        d = np.diff(pts, axis=0)
+        yaws = np.arctan2(d[:, 1], d[:, 0])
+        return all(clear_of(p, kind, float(a)) for p, a in zip(pts[::2], yaws[::2]))
+
+    def side_offset(i: int, sign: float) -> float | None:
+        """How far to the left (sign 1) or right (-1) of the lane centre the far sidewalk begins, + 0.8 m."""
+        p, n = lane.path[i], lane.normal[i]
+        offs = np.arange(0.5, 12.0, 0.25)
+        cls = class_at(p + sign * offs[:, None] * n)
+        side = np.nonzero(cls == SIDEWALK)[0]
+        if not len(side) or not (cls[:side[0]] == ROAD).all():
+            return None
+        return float(offs[side[0]] + 0.8)
+
+    # pedestrians crossing ahead: one per 45 m of route, at least one
+    n_cross = max(1, int(lane.length // 45))
+    for k in range(n_cross):
+        s = rng.uniform(12.0 + k * lane.length / n_cross, max(12.5, (k + 1) * lane.length / n_cross - 8.0))
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        speed = rng.uniform(1.0, 1.5)
+        ahead = rng.uniform(*STOP_AHEAD_M)
+        kerb_wait = rng.uniform(1.0, 3.0) if rng.random() < 0.5 else 0.0
+        look = int(rng.integers(len(MAT.SHIRTS)))
+        height = float(np.clip(rng.normal(1.68, 0.08), 1.5, 1.9))
+        if s > lane.length - 6.0:
+            continue
+        i = lane.index(s)
+        w0, w1 = side_offset(i, side), side_offset(i, -side)
+        # on a straight stretch of an ordinary street only: at a corner the scan across runs along the junction
+        if w0 is None or w1 is None or max(w0, w1) > MAX_CROSSING_SIDE_M or not lane.straight(i):
+            continue
+        p, n = lane.path[i], lane.normal[i]
+        pts = np.array([p + side * w0 * n, p - side * w1 * n])
+        kerb = w0 - 0.8  # where the road begins: it waits there
+        t_in = (s - ahead) / CRUISE_MPS + ACCEL_LAG_S  # when the vehicle is ``ahead`` metres away
+        start = t_in - kerb_wait - (w0 - HALF_LANE_M) / speed
+        if start < 0 or not path_ok(np.linspace(pts[0], pts[1], 8), "person", (ROAD, SIDEWALK)):
+            continue
+        out.append(Agent("person", pts, speed, start, ((kerb, kerb_wait),) if kerb_wait else (), look, height))
+
+    # pedestrians walking along the sidewalk on the vehicle's left, pausing on the way
+    for k in range(2):
+        s0 = rng.uniform(0.0, max(0.0, lane.length - 20.0))
+        forward = rng.random() < 0.5
+        speed = rng.uniform(0.9, 1.4)
+        start = rng.uniform(0.0, 20.0)
+        pause = (rng.uniform(3.0, 10.0), rng.uniform(1.5, 4.0))
+        look = int(rng.integers(len(MAT.SHIRTS)))
+        height = float(np.clip(rng.normal(1.68, 0.08), 1.5, 1.9))
+        i0, i1 = lane.index(s0), lane.index(s0 + 20.0)
+        w = side_offset((i0 + i1) // 2, 1.0)
+        if w is None or i1 - i0 < 5:
+            continue
+        pts = lane.path[i0:i1 + 1] + w * lane.normal[i0:i1 + 1]
+        pts = pts if forward else pts[::-1]
+        if not path_ok(pts, "person", (SIDEWALK,)):
+            continue
+        out.append(Agent("person", pts, speed, start, (pause,), look, height))
+
+    # a cyclist and a car in the oncoming lane, meeting the vehicle part-way; the car stops for a while
+    for kind, (lo, hi) in (("rider", (3.0, 4.5)), ("car", (2.5, 4.0))):
+        s_meet = rng.uniform(15.0, max(15.5, lane.length - 10.0))
+        speed = rng.uniform(lo, hi)
+        stop = (rng.uniform(5.0, 15.0), rng.uniform(2.0, 5.0)) if kind == "car" else None
+        look = int(rng.integers(len(MAT.CAR_COLORS if kind == "car" else MAT.SHIRTS)))
+        if s_meet > lane.length - 5.0:
+            continue
+        i_meet = lane.index(s_meet)
+        i_end = lane.index(s_meet + 30.0)
+        right = side_offset(i_meet, -1.0)
+        left = side_offset(i_meet, 1.0)
+        if right is None or left is None or i_end - i_meet < 5:
+            continue
+        # the oncoming lane is the mirror of ours across the road's middle
+        off = (right - 0.8) - (left - 0.8)
+        pts = (lane.path[i_meet:i_end + 1] - off * lane.normal[i_meet:i_end + 1])[::-1]
+        if not path_ok(pts, kind, (ROAD,)):
+            continue
+        travel = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        hold = stop[1] if stop and stop[0] < travel else 0.0
+        start = s_meet / CRUISE_MPS + ACCEL_LAG_S - travel / speed - hold
+        if start < 0:
+            continue
+        out.append(Agent(kind, pts, speed, start, (stop,) if stop else (), look))
+    return out
