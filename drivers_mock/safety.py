@@ -2,7 +2,8 @@
 
 Every 50 ms it rolls the vehicle forward along the arc of what autonomy is commanding now (``control.cmd``)
 for ``horizon_s`` and checks the predicted poses against the world: a collision, leaving the drivable area, or
-straying far from the route is *imminent* -> it takes over by publishing ``control.manual`` (which the WHILL obeys
+straying far from the route is *imminent* (a moving agent of ``drivers_mock.agents`` is checked where it will be
+at each predicted instant, and named: "collision with a pedestrian in 1.2 s") -> it takes over by publishing ``control.manual`` (which the WHILL obeys
 over ``control.cmd``): it brakes and then steers back onto the route's lane with the expert's planner, slowly.
 It hands back once the vehicle is on the lane, heading along it, and at least ``min_takeover_s`` has passed.
 Interventions are counted with their total time on ``sim.safety`` (10 Hz), as the paper's online test scores.
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers_mock.agents import NOUN
 from drivers_mock.expert import ExpertOptions, PathFollower
 from drivers_mock.scene import Scene
 from drivers_mock.world import WorldRoute
@@ -63,8 +65,10 @@ class SafetyDriverCore(Core):
         self.ticks = 0
         self.events: list[dict] = []  # where and why each take-over happened (trajectory plots)
 
-    def imminent(self, x: float, y: float, yaw: float, steering: float, throttle: float, v_now: float) -> str:
-        """Why the commanded motion leads to trouble within the horizon ("" if it does not)."""
+    def imminent(self, x: float, y: float, yaw: float, steering: float, throttle: float, v_now: float,
+                 t_s: float | None = None) -> str:
+        """Why the commanded motion leads to trouble within the horizon ("" if it does not). ``t_s``: the simulated
+        time now (the pose's ``sim_time_ns``), where the moving agents are; None: only what stands still."""
         lt, rt = command_to_wheels(steering, throttle, self.limits)
         v_cmd = (lt + rt) / 2
         omega_cmd = (rt - lt) / self.limits.track_m
@@ -83,13 +87,18 @@ class SafetyDriverCore(Core):
                 px += r * (math.sin(pyaw + omega * self.opt.dt_s) - math.sin(pyaw))
                 py -= r * (math.cos(pyaw + omega * self.opt.dt_s) - math.cos(pyaw))
                 pyaw += omega * self.opt.dt_s
+            if t_s is not None:
+                hit = self.scene.agent_hit(px, py, pyaw, t_s + t, margin=self.opt.clearance_m)
+                if hit is not None:
+                    return f"collision with a {NOUN[hit.kind]} in {t:.1f} s"
             if self.scene.collides(px, py, pyaw, margin=self.opt.clearance_m):
                 return f"collision in {t:.1f} s"
             if self.scene.off_road(px, py, pyaw):
                 return f"leaving the drivable area in {t:.1f} s"
         return ""
 
-    def takeover(self, x: float, y: float, yaw: float, v: float, plan, danger: bool) -> tuple[float, float]:
+    def takeover(self, x: float, y: float, yaw: float, v: float, plan, danger: bool,
+                 t_s: float | None = None) -> tuple[float, float]:
         """What the safety driver does while in control: brake while the danger is ahead and the vehicle still
         rolls; then drive back onto the lane slowly along the expert's arc if that arc is safe, else along the
         safe arc that best points along the route, else stay stopped."""
@@ -98,12 +107,15 @@ class SafetyDriverCore(Core):
         self.braking = False
         if plan.done:
             return 0.0, 0.0
-        if not self.imminent(x, y, yaw, plan.steering, plan.throttle, v):
+        if not self.imminent(x, y, yaw, plan.steering, plan.throttle, v, t_s):
             return plan.steering, plan.throttle
         slow = 0.4 / self.limits.v_max
         best, best_score = None, math.inf
+        agent_in_way = False
         for st in np.linspace(-1.0, 1.0, 9):
-            if self.imminent(x, y, yaw, float(st), slow, 0.0):
+            why = self.imminent(x, y, yaw, float(st), slow, 0.0, t_s)
+            if why:
+                agent_in_way |= why.startswith("collision with a")
                 continue
             # score: heading error after a short move along this arc, relative to the lane direction
             kappa = -st * 0.5
@@ -111,6 +123,10 @@ class SafetyDriverCore(Core):
             score = abs(math.remainder(yaw_after - (yaw - plan.heading_error_rad), math.tau))
             if score < best_score:
                 best, best_score = float(st), score
+        if best is None and agent_in_way:
+            # a pedestrian or a car passing in front: a person waits for it to pass, they do not push the chair
+            self.counters["waiting_for_agents"] += 1
+            return 0.0, 0.0
         if best is None:
             self.counters["stuck_cycles"] += 1
             self.stuck_ticks += 1
@@ -127,6 +143,7 @@ class SafetyDriverCore(Core):
         pose = inp.fresh("pose")
         if pose is not None:
             x, y, yaw = pose["x_m"], pose["y_m"], pose["yaw_rad"]
+            t_s = pose["sim_time_ns"] / NS  # the plant's clock: where the agents are
             plan = self.follower.command(x, y, yaw, self.opt.takeover_speed_scale)
             cmd = inp.fresh("cmd")
             st, th = (cmd["steering"], cmd["throttle"]) if cmd is not None else (0.0, 0.0)
@@ -136,7 +153,7 @@ class SafetyDriverCore(Core):
             elif abs(plan.cross_track_m) > self.opt.max_cross_track_m and not plan.done:
                 danger = f"{abs(plan.cross_track_m):.1f} m off the route"
             elif cmd is not None:
-                danger = self.imminent(x, y, yaw, st, th, pose["v_mps"])
+                danger = self.imminent(x, y, yaw, st, th, pose["v_mps"], t_s)
             # With no fresh command there is nothing to judge: the WHILL drops a command 200 ms after it arrived
             # and stops by itself. (Judging "no command" as steering 0 at the current speed made a safety driver
             # restarted mid-route take over on every curve: 2.4 s of manual control after its kill -9.)
@@ -156,7 +173,7 @@ class SafetyDriverCore(Core):
                     self.intervening = False
                     self.reason = ""
             if self.intervening:
-                steering, throttle = self.takeover(x, y, yaw, pose["v_mps"], plan, bool(danger))
+                steering, throttle = self.takeover(x, y, yaw, pose["v_mps"], plan, bool(danger), t_s)
                 outs.append(Out("control.manual", {"steering": steering, "throttle": throttle, "plan_seq": -1}))
                 if self.stuck_ticks >= self.opt.stuck_s * self.rate_hz:
                     # Boxed in (no arc forward is safe): like a person would, push the chair back onto the lane.

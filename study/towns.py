@@ -10,7 +10,10 @@ completion.
 Causes come from the safety driver's own words for each take-over (``drivers_mock.safety``), sorted into:
 
 * ``collided``: it took over after a collision;
-* ``imminent collision``: the command would have hit something within its horizon ("collision in 1.2 s");
+* ``imminent collision``: the command would have hit a standing object within its horizon ("collision in
+  1.2 s");
+* ``imminent collision with a moving agent``: it would have hit a pedestrian, cyclist or car of
+  ``drivers_mock.agents`` where that agent will be ("collision with a pedestrian in 1.2 s");
 * ``leaving the drivable area``: the command would have left the road ("leaving the drivable area in 0.8 s");
 * ``off the route``: the vehicle was already too far from the lane centre;
 * ``other``: anything it said that is none of these (counted, never dropped).
@@ -29,7 +32,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-CAUSES = ("collided", "imminent collision", "leaving the drivable area", "off the route", "other")
+CAUSES = ("collided", "imminent collision", "imminent collision with a moving agent", "leaving the drivable area",
+          "off the route", "other")
 TRAINING_WORLD_SEEDS = (0,)  # the shipped checkpoints' recordings (checkpoints/README.md, "Data")
 
 
@@ -65,6 +69,8 @@ def cause_of(reason: str) -> str:
         return "collided"
     if r.startswith("collision in"):
         return "imminent collision"
+    if r.startswith("collision with a"):
+        return "imminent collision with a moving agent"
     if r.startswith("leaving the drivable area"):
         return "leaving the drivable area"
     if r.endswith("off the route"):
