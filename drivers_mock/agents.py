@@ -9,9 +9,10 @@ stands at its path's first point, after its path's end at the last.
 
 Agents come from two places: a world file's ``agents`` list (a scenario a person wrote; fields as
 ``AGENT_FIELDS``) and, with moving agents, ``place_agents``: per run, from the ``run_seed`` and along the route
-driven, pedestrians that cross the road ahead of the vehicle (timed to step out when a vehicle at cruise speed is
-still a stopping distance away, some waiting at the kerb first), pedestrians walking along the sidewalk, and
-cyclists and cars in the oncoming lane, one of which stops for a while.
+driven, pedestrians that cross the road ahead of the vehicle (timed to step off the kerb when a vehicle driving like the
+expert is 2.5-4.5 m short of the crossing: it can stop, it cannot pass first; some wait at the kerb before),
+pedestrians walking along the sidewalk and pausing, and a cyclist and a car in the oncoming lane that pass the
+vehicle and drive off (the car stops for a while on the way).
 
 ``MODES``: ``moving`` (the world file's agents move and the run adds its own) or ``static`` (the world file's
 agents stand where they start and the run adds none: a world without agents is exactly today's world).
@@ -48,6 +49,7 @@ class Agent:
     pauses: tuple[tuple[float, float], ...] = ()  # (along_m, for_s), in order along the path
     look: int = 0  # clothes of a person or cyclist, colour of a car
     height_m: float = 1.7  # a person's
+    leaves: bool = False  # gone once at its path's end (drove off), instead of standing there
 
     def __post_init__(self):
         seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
@@ -77,6 +79,10 @@ class Agent:
             return self.length_m, 0.0
         return d, self.speed_mps
 
+    def present_at(self, t_s: float) -> bool:
+        """Is it in the world at ``t_s``? (One that ``leaves`` is gone after its path's end.)"""
+        return not self.leaves or self.along_at(t_s)[0] < self.length_m
+
     def state_at(self, t_s: float) -> tuple[float, float, float, float]:
         """(x, y, yaw, speed) at time ``t_s``: where it is, which way it faces, how fast it goes."""
         d, v = self.along_at(t_s)
@@ -99,7 +105,7 @@ class Agent:
 
     def to_dict(self) -> dict[str, Any]:
         d = {"kind": self.kind, "path": self.path.round(3).tolist(), "speed_mps": self.speed_mps,
-             "start_s": self.start_s, "pauses": [list(p) for p in self.pauses]}
+             "start_s": self.start_s, "pauses": [list(p) for p in self.pauses], "leaves": self.leaves}
         d["color" if self.kind == "car" else "clothes"] = self.look
         if self.kind == "person":
             d["height"] = self.height_m
@@ -107,7 +113,7 @@ class Agent:
 
     def frozen(self) -> "Agent":
         """The same agent standing where it starts, for ever (``--agents static``)."""
-        return Agent(self.kind, self.path, self.speed_mps, math.inf, (), self.look, self.height_m)
+        return Agent(self.kind, self.path, self.speed_mps, math.inf, (), self.look, self.height_m)  # never leaves
 
 
 def _num(v: Any, where: str, lo: float, hi: float) -> float:
@@ -118,7 +124,7 @@ def _num(v: Any, where: str, lo: float, hi: float) -> float:
     return float(v)
 
 
-AGENT_FIELDS = ("kind", "path", "speed_mps", "start_s", "pauses", "clothes", "color", "height")
+AGENT_FIELDS = ("kind", "path", "speed_mps", "start_s", "pauses", "clothes", "color", "height", "leaves")
 
 
 def read_agent(d: Any, where: str) -> Agent:
@@ -164,17 +170,24 @@ def read_agent(d: Any, where: str) -> Agent:
     if isinstance(look, bool) or not isinstance(look, int) or look < 0:
         raise AgentError(f"{where}.{look_key}: expected an integer >= 0, got {look!r}")
     height = _num(d.get("height", 1.7), f"{where}.height", 1.0, 2.2) if kind == "person" else 1.7
-    return Agent(kind, path, speed, start, tuple(pauses), look, height)
+    leaves = d.get("leaves", False)
+    if not isinstance(leaves, bool):
+        raise AgentError(f"{where}.leaves: expected true or false, got {leaves!r}")
+    return Agent(kind, path, speed, start, tuple(pauses), look, height, leaves)
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # a run's own agents, along the route it drives
 
 ROAD, SIDEWALK = C.ID["road"], C.ID["sidewalk"]
-STOP_AHEAD_M = (4.5, 10.0)  # a crossing pedestrian steps into the lane when the vehicle is this far away
+# A crossing pedestrian steps off the kerb when a vehicle driving like the expert is this far short of the crossing:
+# far enough to stop (~0.7 m from 1.25 m/s at the WHILL's 1.5 m/s^2), too close to pass before it is in the lane
+STOP_AHEAD_M = (2.5, 4.5)
 ACCEL_LAG_S = 1.0  # the vehicle starts from standstill: it arrives about this much later than at cruise
-HALF_LANE_M = 1.0  # a pedestrian this close to the lane centre is in the vehicle's way
+TURN_LATERAL_ACCEL = 0.5  # m/s^2: the expert's in turns (drivers_mock.expert.ExpertOptions.lateral_accel)
 MAX_CROSSING_SIDE_M = 7.0  # from the lane centre to either sidewalk, at most
+ONCOMING_KERB_GAP_M = 0.4  # an oncoming cyclist's or car's side from the right kerb
+ONCOMING_MIN_GAP_M = 0.6  # and at least this much room between it and the vehicle in its lane
 SIZES = {"person": (0.25, 0.25), "rider": (0.9, 0.3), "car": (2.2, 0.9)}  # half length, half width
 
 
@@ -188,6 +201,13 @@ class _Lane:
         tang = np.gradient(self.path, axis=0)
         tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
         self.normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+        # when a vehicle driving like the expert (cruise speed, slower in turns: v = sqrt(a_lat / curvature))
+        # gets to each point, from standstill at the first
+        heading = np.unwrap(np.arctan2(tang[:, 1], tang[:, 0]))
+        kappa = np.abs(np.gradient(heading) / np.maximum(np.gradient(self.s), 1e-6))
+        kappa = np.convolve(kappa, np.ones(5) / 5, mode="same")
+        v = np.clip(np.sqrt(TURN_LATERAL_ACCEL / np.maximum(kappa, 1e-6)), 0.3, CRUISE_MPS)
+        self.arrival_s = ACCEL_LAG_S + np.concatenate([[0.0], np.cumsum(seg / v[1:])])
 
     @property
     def length(self) -> float:
@@ -226,22 +246,24 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         yaws = np.arctan2(d[:, 1], d[:, 0])
         return all(clear_of(p, kind, float(a)) for p, a in zip(pts[::2], yaws[::2]))
 
-    def side_offset(i: int, sign: float) -> float | None:
-        """How far to the left (sign 1) or right (-1) of the lane centre the far sidewalk begins, + 0.8 m."""
+    def side_offset(i: int, sign: float) -> tuple[float, float] | None:
+        """(where the road ends, the middle of the sidewalk beyond it): metres to the left (sign 1) or right (-1)
+        of the lane centre, or None when the road is not followed by a sidewalk there."""
         p, n = lane.path[i], lane.normal[i]
-        offs = np.arange(0.5, 12.0, 0.25)
+        offs = np.arange(0.5, 12.0, 0.1)
         cls = class_at(p + sign * offs[:, None] * n)
         side = np.nonzero(cls == SIDEWALK)[0]
         if not len(side) or not (cls[:side[0]] == ROAD).all():
             return None
-        return float(offs[side[0]] + 0.8)
+        end = side[0] + int(np.argmax(cls[side[0]:] != SIDEWALK)) if (cls[side[0]:] != SIDEWALK).any() else len(cls)
+        return float(offs[side[0]]), float(offs[side[0]] + offs[end - 1]) / 2
 
-    # pedestrians crossing ahead: one per 45 m of route, at least one
-    n_cross = max(1, int(lane.length // 45))
+    # pedestrians crossing ahead: one per 30 m of route, at least two
+    n_cross = max(2, int(lane.length // 30))
     for k in range(n_cross):
         s = rng.uniform(12.0 + k * lane.length / n_cross, max(12.5, (k + 1) * lane.length / n_cross - 8.0))
         side = 1.0 if rng.random() < 0.5 else -1.0
-        speed = rng.uniform(1.0, 1.5)
+        speed = rng.uniform(0.9, 1.4)
         ahead = rng.uniform(*STOP_AHEAD_M)
         kerb_wait = rng.uniform(1.0, 3.0) if rng.random() < 0.5 else 0.0
         look = int(rng.integers(len(MAT.SHIRTS)))
@@ -249,15 +271,15 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         if s > lane.length - 6.0:
             continue
         i = lane.index(s)
-        w0, w1 = side_offset(i, side), side_offset(i, -side)
+        near, far = side_offset(i, side), side_offset(i, -side)
         # on a straight stretch of an ordinary street only: at a corner the scan across runs along the junction
-        if w0 is None or w1 is None or max(w0, w1) > MAX_CROSSING_SIDE_M or not lane.straight(i):
+        if near is None or far is None or max(near[0], far[0]) > MAX_CROSSING_SIDE_M or not lane.straight(i):
             continue
         p, n = lane.path[i], lane.normal[i]
-        pts = np.array([p + side * w0 * n, p - side * w1 * n])
-        kerb = w0 - 0.8  # where the road begins: it waits there
-        t_in = (s - ahead) / CRUISE_MPS + ACCEL_LAG_S  # when the vehicle is ``ahead`` metres away
-        start = t_in - kerb_wait - (w0 - HALF_LANE_M) / speed
+        pts = np.array([p + side * near[1] * n, p - side * far[1] * n])
+        kerb = near[1] - near[0]  # the road begins this far along its path: it waits there
+        t_off = float(lane.arrival_s[lane.index(s - ahead)])  # when the vehicle is ``ahead`` metres away
+        start = t_off - kerb_wait - kerb / speed
         if start < 0 or not path_ok(np.linspace(pts[0], pts[1], 8), "person", (ROAD, SIDEWALK)):
             continue
         out.append(Agent("person", pts, speed, start, ((kerb, kerb_wait),) if kerb_wait else (), look, height))
@@ -275,13 +297,14 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         w = side_offset((i0 + i1) // 2, 1.0)
         if w is None or i1 - i0 < 5:
             continue
-        pts = lane.path[i0:i1 + 1] + w * lane.normal[i0:i1 + 1]
+        pts = lane.path[i0:i1 + 1] + w[1] * lane.normal[i0:i1 + 1]
         pts = pts if forward else pts[::-1]
         if not path_ok(pts, "person", (SIDEWALK,)):
             continue
         out.append(Agent("person", pts, speed, start, (pause,), look, height))
 
-    # a cyclist and a car in the oncoming lane, meeting the vehicle part-way; the car stops for a while
+    # a cyclist and a car in the oncoming lane, passing the vehicle part-way and driving off; the car stops for a
+    # while on the way
     for kind, (lo, hi) in (("rider", (3.0, 4.5)), ("car", (2.5, 4.0))):
         s_meet = rng.uniform(15.0, max(15.5, lane.length - 10.0))
         speed = rng.uniform(lo, hi)
@@ -289,21 +312,22 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         look = int(rng.integers(len(MAT.CAR_COLORS if kind == "car" else MAT.SHIRTS)))
         if s_meet > lane.length - 5.0:
             continue
-        i_meet = lane.index(s_meet)
-        i_end = lane.index(s_meet + 30.0)
+        i_meet, i_end, i_gone = lane.index(s_meet), lane.index(s_meet + 30.0), lane.index(s_meet - 15.0)
         right = side_offset(i_meet, -1.0)
-        left = side_offset(i_meet, 1.0)
-        if right is None or left is None or i_end - i_meet < 5:
+        if right is None or i_end - i_meet < 5 or i_meet - i_gone < 5:
             continue
-        # the oncoming lane is the mirror of ours across the road's middle
-        off = (right - 0.8) - (left - 0.8)
-        pts = (lane.path[i_meet:i_end + 1] - off * lane.normal[i_meet:i_end + 1])[::-1]
+        # it keeps to the right kerb of the road (the vehicle's lane is near the road's middle), and only where
+        # that leaves room to pass
+        off = right[0] - SIZES[kind][1] - ONCOMING_KERB_GAP_M
+        if off < SIZES[kind][1] + 0.31 + ONCOMING_MIN_GAP_M:
+            continue
+        pts = (lane.path[i_gone:i_end + 1] - off * lane.normal[i_gone:i_end + 1])[::-1]
         if not path_ok(pts, kind, (ROAD,)):
             continue
-        travel = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-        hold = stop[1] if stop and stop[0] < travel else 0.0
-        start = s_meet / CRUISE_MPS + ACCEL_LAG_S - travel / speed - hold
+        to_meet = float(lane.s[i_end] - lane.s[i_meet])
+        hold = stop[1] if stop and stop[0] < to_meet else 0.0
+        start = float(lane.arrival_s[i_meet]) - to_meet / speed - hold
         if start < 0:
             continue
-        out.append(Agent(kind, pts, speed, start, (stop,) if stop else (), look))
+        out.append(Agent(kind, pts, speed, start, (stop,) if stop else (), look, leaves=True))
     return out

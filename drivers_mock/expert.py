@@ -2,7 +2,9 @@
 
 It follows the lane centre line (``WorldRoute.path_xy``) with pure pursuit at 1.25 m/s (the paper's speed),
 slows for tight turns, steers around obstacles on its path (parked cars on the road side, people) by shifting its
-path sideways onto free drivable ground, stops when no way round is free, and stops at the end of the route. It
+path sideways onto free drivable ground, stops when no way round is free, yields to a moving agent (a pedestrian
+crossing, a car turning across: ``drivers_mock.agents``) whose way it would meet within ``yield_horizon_s`` and
+drives on once it has passed, and stops at the end of the route. It
 publishes ``control.manual`` the way the WHILL joystick is recorded (steering [-1, 1] + = right, throttle [0, 1]),
 mapped through what a command means to the WHILL (``vehicle.whill``), so what it commands is what the
 vehicle does.
@@ -22,6 +24,7 @@ import numpy as np
 from drivers_mock.scene import WHILL_FOOTPRINT, Scene
 from drivers_mock.world import WorldRoute
 from bus.core import Core, Inputs, Out
+from units import NS
 from vehicle.whill import CURVATURE_MAX, SPEED_SETTING_MPS, DriveLimits
 
 CRUISE_MPS = SPEED_SETTING_MPS  # the paper's 1.25 m/s: full throttle at the WHILL's default speed setting
@@ -40,6 +43,10 @@ class ExpertOptions:
     roomy_clearance_m: float = 0.5
     offsets_m: tuple[float, ...] = (0.6, -0.6, 1.0, -1.0, 1.4, -1.4, 1.8, -1.8, 2.3, -2.3)
     goal_tolerance_m: float = 1.0
+    # Moving agents: where the vehicle would be at cruise speed along its path over the next few seconds is
+    # checked against where each agent will be then; meeting one within this margin makes it stop and wait
+    yield_horizon_s: float = 3.0
+    yield_margin_m: float = 0.4
 
 
 @dataclass
@@ -51,6 +58,7 @@ class Command:
     done: bool  # at the end of the route
     cross_track_m: float  # distance from the route's lane centre
     heading_error_rad: float
+    yielding: bool = False  # stopped for a moving agent in its way
 
 
 class PathFollower:
@@ -151,7 +159,30 @@ class PathFollower:
         p, yaw = self._point_at(float(self.s[i]) + ahead_m, 0.0)
         return float(p[0]), float(p[1]), yaw
 
-    def command(self, x: float, y: float, yaw: float, speed_scale: float = 1.0) -> Command:
+    def _agent_ahead(self, s0: float, offset: float, t_s: float) -> bool:
+        """Would the vehicle, going on along its path at cruise speed, meet a moving agent where that agent will
+        be, within the yield horizon?"""
+        agents = self.scene.agents if self.scene is not None else ()
+        if not agents:
+            return False
+        # only agents that can come near within the horizon
+        p0, _ = self._point_at(s0, offset)
+        reach = self.opt.cruise_mps * self.opt.yield_horizon_s + 4.0
+        near = [a for a in agents if math.hypot(a.state_at(t_s)[0] - p0[0], a.state_at(t_s)[1] - p0[1])
+                < reach + a.speed_mps * self.opt.yield_horizon_s]
+        if not near:
+            return False
+        for tau in np.arange(0.0, self.opt.yield_horizon_s + 1e-9, 0.25):
+            p, yaw = self._point_at(s0 + self.opt.cruise_mps * tau, offset)
+            if self.scene.agent_hit(p[0], p[1], yaw, t_s + tau, margin=self.opt.yield_margin_m,
+                                    agents=near) is not None:
+                return True
+        return False
+
+    def command(self, x: float, y: float, yaw: float, speed_scale: float = 1.0,
+                t_s: float | None = None) -> Command:
+        """The command at pose (x, y, yaw); ``t_s``, the simulated time (the pose's ``sim_time_ns``), is where
+        the moving agents are (None: it sees only what stands still)."""
         i = self._nearest(x, y)
         # arc length of the projection onto the segment at i
         j = min(i, len(self.path) - 2)
@@ -178,8 +209,11 @@ class PathFollower:
         v = min(v, max(0.3, (self.length_m - s0) * 0.8))  # ease in at the goal
         if blocked:
             v = 0.0
+        yielding = t_s is not None and self._agent_ahead(s0, offset, t_s)
+        if yielding:
+            v = 0.0
         return Command(steering, max(0.0, min(1.0, v / self.limits.v_max)), offset, blocked, False, cross,
-                       heading_err)
+                       heading_err, yielding)
 
 
 class ExpertCore(Core):
@@ -200,12 +234,15 @@ class ExpertCore(Core):
         if pose is None:
             self.note = "waiting for the pose: " + "; ".join(inp.failures("pose"))
             return [Out("control.manual", {"steering": 0.0, "throttle": 0.0, "plan_seq": -1})]
-        cmd = self.follower.command(pose["x_m"], pose["y_m"], pose["yaw_rad"])
+        cmd = self.follower.command(pose["x_m"], pose["y_m"], pose["yaw_rad"], t_s=pose["sim_time_ns"] / NS)
         self.done = cmd.done
         if cmd.blocked:
             self.counters["blocked_cycles"] += 1
+        if cmd.yielding:
+            self.counters["yield_cycles"] += 1
         self.note = (f"route {self.route.name}: {100 * self.follower.s[self.follower.index] / self.follower.length_m:.0f} %"
                      + (" done" if cmd.done else "") + (" BLOCKED" if cmd.blocked else "")
+                     + (" yielding to a moving agent" if cmd.yielding else "")
                      + (f" passing at {cmd.offset_m:+.1f} m" if cmd.offset_m else ""))
         return [Out("control.manual", {"steering": cmd.steering, "throttle": cmd.throttle, "plan_seq": -1})]
 

@@ -144,7 +144,7 @@ class SafetyDriverCore(Core):
         if pose is not None:
             x, y, yaw = pose["x_m"], pose["y_m"], pose["yaw_rad"]
             t_s = pose["sim_time_ns"] / NS  # the plant's clock: where the agents are
-            plan = self.follower.command(x, y, yaw, self.opt.takeover_speed_scale)
+            plan = self.follower.command(x, y, yaw, self.opt.takeover_speed_scale, t_s=t_s)
             cmd = inp.fresh("cmd")
             st, th = (cmd["steering"], cmd["throttle"]) if cmd is not None else (0.0, 0.0)
             danger = ""

@@ -149,16 +149,20 @@ class Scene:
     # -- moving agents -------------------------------------------------------------------------------------------
     def agent_objects_at(self, t_s: float) -> list[dict]:
         """The agents at simulated time ``t_s`` as world-file objects (what the camera draws)."""
-        return [a.object_at(t_s) for a in self.agents]
+        return [a.object_at(t_s) for a in self.agents if a.present_at(t_s)]
 
-    def agent_hit(self, x: float, y: float, yaw: float, t_s: float, footprint: "Footprint" = None,
-                  margin: float = 0.0) -> Agent | None:
-        """The agent the vehicle's outline at (x, y, yaw) touches at time ``t_s`` (within ``margin``), or None."""
-        if not self.agents:
+    def agent_hit(self, x: float, y: float, yaw: float, t_s: float, footprint: Footprint | None = None,
+                  margin: float = 0.0, agents: list[Agent] | None = None) -> Agent | None:
+        """The agent (of ``agents``, default all) the vehicle's outline at (x, y, yaw) touches at time ``t_s``
+        (within ``margin``), or None."""
+        agents = self.agents if agents is None else agents
+        if not agents:
             return None
         cx, cy, a, hl, hw = (footprint or WHILL_FOOTPRINT).rect(x, y, yaw)
         reach = math.hypot(hl, hw) + margin
-        for ag in self.agents:
+        for ag in agents:
+            if not ag.present_at(t_s):
+                continue
             ax, ay, _, _ = ag.state_at(t_s)
             if math.hypot(ax - cx, ay - cy) > reach + math.hypot(*SIZES[ag.kind]):
                 continue

@@ -66,26 +66,25 @@ def test_a_run_places_the_same_moving_agents_for_a_seed_and_others_for_another()
     assert static.agents == []
 
 
-def test_a_crossing_pedestrian_starts_in_time_to_step_out_ahead_of_the_vehicle():
+def test_most_runs_have_pedestrians_crossing_from_sidewalk_to_sidewalk_over_its_lane():
+    from drivers_mock import classes as C
+
     world = testing.default_world()
-    route = world.route("test_03")
-    lane = route.path_xy
-    s_lane = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))])
-    found = 0
-    for seed in range(6):
-        for a in _agents(world, "test_03", seed):
-            if a.kind != "person" or len(a.path) != 2:
-                continue
-            p0, d = a.path[0], a.path[1] - a.path[0]
-            f = np.clip((lane - p0) @ d / (d @ d), 0, 1)  # the lane point the crossing passes over
-            i = int(np.argmin(np.linalg.norm(lane - (p0 + f[:, None] * d), axis=1)))
-            # in the lane when a vehicle at cruise speed (from standstill) is 4.5-10 m short of the crossing
-            t_in = next(t for t in np.arange(0, 400, 0.05) if np.linalg.norm(
-                np.array(a.state_at(t)[:2]) - lane[i]) < 1.0)
-            gap = s_lane[i] - 1.25 * (t_in - 1.0)
-            assert 4.0 < gap < 10.5, (seed, gap)
-            found += 1
-    assert found >= 3
+    lane = world.route("test_03").path_xy
+    runs = 0
+    for seed in range(1, 7):
+        scene = Scene(world, seed, keep_clear=[tuple(lane[0])], cache_dir=testing.cache_dir(), agents="moving",
+                      lane_xy=lane)
+        crossing = [a for a in scene.agents if a.kind == "person" and len(a.path) == 2]
+        runs += bool(crossing)
+        for a in crossing:
+            assert (scene.class_at(a.path) == C.ID["sidewalk"]).all()
+            # its ends lie on either side of the lane: the lane's nearest point sees one left, one right
+            i = int(np.argmin(np.linalg.norm(lane - a.path.mean(axis=0), axis=1)))
+            t = lane[min(i + 1, len(lane) - 1)] - lane[max(i - 1, 0)]
+            sides = [np.sign(t[0] * (p[1] - lane[i][1]) - t[1] * (p[0] - lane[i][0])) for p in a.path]
+            assert sides[0] == -sides[1], (seed, a.to_dict())
+    assert runs >= 4, "most runs have a pedestrian crossing"
 
 
 def test_the_plant_collides_with_a_pedestrian_where_it_is_at_that_time():

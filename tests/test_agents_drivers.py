@@ -50,3 +50,50 @@ def test_without_moving_agents_the_safety_driver_has_nothing_to_do():
     safety = SafetyDriverCore(route, scene)
     _run([MockWhill(scene, route.start_pose), Joystick(lambda t: (0.0, 1.0)), safety], 12.0)
     assert not any(e["reason"].startswith("collision") for e in safety.events)
+
+
+def test_the_expert_stops_for_a_pedestrian_crossing_ahead_and_drives_on_after():
+    from drivers_mock.expert import ExpertCore
+
+    scene = _scene()
+    route = scene.world.route("straight")
+    expert = ExpertCore(route, scene)
+    ls = Lockstep()
+    poses = []
+    ls.tap(lambda m, t: poses.append((t / NS, decoded(m).fields)) if m.name == "sim.pose" else None)
+    ls.add(MockWhill(scene, route.start_pose))
+    ls.add(expert)
+    ls.run_until(int(40 * NS), stop=lambda: expert.done)
+    assert expert.done and not any(p["collision"] for _, p in poses)
+    assert expert.counters["yield_cycles"] > 0
+    walker = scene.agents[0]
+    # it stood still short of the crossing while the pedestrian was in its lane, then drove on past it
+    stopped = [(t, p) for t, p in poses if abs(p["v_mps"]) < 0.02 and 3.0 < p["x_m"] < 8.0]
+    assert stopped, "it stopped before the crossing"
+    assert any(abs(walker.state_at(p["sim_time_ns"] / NS)[1]) < 0.8 for _, p in stopped)
+    assert poses[-1][1]["x_m"] > 20.0
+    # the same route with the pedestrian standing at the kerb: no stop at all
+    scene = _scene("static")
+    expert = ExpertCore(route, scene)
+    ls = Lockstep()
+    ls.add(MockWhill(scene, route.start_pose))
+    ls.add(expert)
+    ls.run_until(int(40 * NS), stop=lambda: expert.done)
+    assert expert.done and expert.counters.get("yield_cycles", 0) == 0
+
+
+def test_in_the_town_the_expert_yields_to_the_runs_crossing_pedestrians_and_completes_the_route():
+    from drivers_mock.expert import ExpertCore
+    from drivers_mock.sim import build_sim
+
+    sim = build_sim(testing.default_world(), route="test_01", run_seed=1, devices=("whill",), agents="moving",
+                    cache_dir=testing.cache_dir())
+    ls = Lockstep()
+    collisions = []
+    ls.tap(lambda m, t: collisions.append(decoded(m)["collision"]) if m.name == "sim.pose" else None)
+    ls.add(sim.whill)
+    expert = ExpertCore(sim.route, sim.scene)
+    ls.add(expert)
+    ls.run_until(int(2.5 * sim.route.length_m / 1.25 * NS), stop=lambda: expert.done)
+    assert expert.done and not any(collisions)
+    assert expert.counters["yield_cycles"] > 0, "a pedestrian stepped out ahead of it: it stopped"
