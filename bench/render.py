@@ -1,11 +1,12 @@
 """Benchmark of the mock camera: time to render one 1280x720 RGB + depth + labels frame on one core.
 
-    python bench/render.py [--world-seed N] [--condition noon|evening] [--frames N] [--json]
+    python bench/render.py [--world-seed N] [--condition noon|evening] [--frames N] [--agents moving|static] [--json]
 
 Renders frames along a route of the default world (poses 1.25 m apart, so each frame sees a different view) and
 reports the median frame time (wall clock, ``frame_ms``) and the CPU time the rendering thread used for it
 (``frame_cpu_ms``: on a shared machine the wall time also counts the time other processes held the core), with a
-per-stage breakdown. It also times a plain copy of a 1280x720x3 uint8 image, interleaved with the frames, and
+per-stage breakdown. ``--agents moving`` adds the run's moving agents (``drivers_mock.agents``), one simulated
+second per frame. It also times a plain copy of a 1280x720x3 uint8 image, interleaved with the frames, and
 reports the ratio frame / copy. OpenCV is limited to one thread; numpy's element-wise operations use one anyway.
 With ``--json`` the last line is one JSON object (``frame_ms`` first).
 """
@@ -51,13 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--condition", default="noon", choices=("noon", "evening"))
     ap.add_argument("--route", default=None, help="route to drive along (default: the first)")
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--agents", default="static", choices=("moving", "static"),
+                    help="moving: with the run's moving agents, 1 s of simulated time per frame (default static)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
 
     world = world_for_seed(args.world_seed)
     route = world.route(args.route or next(iter(world.routes)))
-    scene = Scene(world, run_seed=0, keep_clear=[route.start_pose[:2]])
+    scene = Scene(world, run_seed=0, keep_clear=[route.start_pose[:2]], agents=args.agents, lane_xy=route.path_xy)
     r = Renderer(scene, args.condition)
     poses = poses_along(route.path_xy, 1.25, args.frames)
     r.render(*poses[0])  # warm-up: first-touch page faults of the grids
@@ -65,12 +68,12 @@ def main(argv: list[str] | None = None) -> int:
     src = np.random.default_rng(0).integers(0, 255, (720, 1280, 3), dtype=np.uint8)
     frame_t, frame_cpu, copy_t = [], [], []
     stages: dict[str, list[float]] = {}
-    for pose in poses:
+    for k, pose in enumerate(poses):
         t = time.perf_counter()
         src.copy()
         copy_t.append(time.perf_counter() - t)
         t, c = time.perf_counter(), time.thread_time()
-        r.render(*pose)
+        r.render(*pose, t_s=float(k))
         frame_cpu.append(time.thread_time() - c)
         frame_t.append(time.perf_counter() - t)
     # the stages once more, one by one, for the breakdown
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         "frame_ms_p90": round(float(np.percentile(frame_t, 90)) * 1e3, 3),
         "stages_ms": {k: round(statistics.median(v), 3) for k, v in stages.items()},
         "condition": args.condition, "world_seed": args.world_seed, "size": [1280, 720],
-        "primitives": len(scene.prims),
+        "primitives": len(scene.prims), "agents": len(scene.agents),
     }
     if args.json:
         print(json.dumps(result))

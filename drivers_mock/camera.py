@@ -4,7 +4,8 @@ Publishes ``camera.rgbd`` exactly as the ZED bridge will (BGR colour, metric dep
 ZED's invalid codes, HD720 intrinsics and the stereo baseline) and, in simulation only, ``sim.labels``: the
 ground-truth classes of the same frame (same stamp, ``camera_seq`` = the frame's seq). The pose is moved forward
 from the last ``sim.pose`` to the capture time along its arc, so a frame shows where the vehicle is, not where it
-was at the last pose message.
+was at the last pose message; the moving agents are drawn where they are at the plant's ``sim_time_ns`` moved forward
+the same way.
 
 Camera trouble (``--camera-trouble exposure,blur,drops`` or ``--sensor-trouble``) is applied to the rendered frame
 by ``drivers_mock.camera_trouble``; a dropped frame is neither rendered nor published, and without trouble the
@@ -56,7 +57,7 @@ class MockCamera(Core):
             self.counters["dropped_frames"] += 1
             self.note = f"frame dropped at ({p.x:.1f}, {p.y:.1f})"
             return []
-        f = self.renderer.render(p.x, p.y, p.yaw, frame_index=self.captures - 1)
+        f = self.renderer.render(p.x, p.y, p.yaw, frame_index=self.captures - 1, t_s=p.sim_t_s)
         bgr = f.bgr if t is None else t.apply(f.bgr, p.omega)
         cam = self.camera
         stamp = inp.wall_ns

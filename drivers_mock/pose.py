@@ -19,6 +19,7 @@ class TruePose:
     v: float
     omega: float
     stamp_ns: int
+    sim_t_s: float = 0.0  # the plant's simulated clock at this pose (``sim_time_ns``): where the moving agents are
 
 
 def pose_at(msg: Message, t_ns: int) -> TruePose:
@@ -27,4 +28,4 @@ def pose_at(msg: Message, t_ns: int) -> TruePose:
     f = msg.fields
     dt = min(max((t_ns - msg.stamp_ns) / NS, 0.0), MAX_EXTRAPOLATION_S)
     x, y, yaw = DiffDrive.advance(f["x_m"], f["y_m"], f["yaw_rad"], f["v_mps"], f["omega_radps"], dt)
-    return TruePose(x, y, yaw, f["v_mps"], f["omega_radps"], t_ns)
+    return TruePose(x, y, yaw, f["v_mps"], f["omega_radps"], t_ns, f["sim_time_ns"] / NS + dt)

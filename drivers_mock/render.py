@@ -44,6 +44,7 @@ from drivers_mock import classes as C
 from drivers_mock import materials as MAT
 from drivers_mock.lighting import Lighting
 from drivers_mock.lighting import lighting as lighting_of
+from drivers_mock.primitives import Primitives, compile_objects
 from drivers_mock.raycast import View, paint, visible_pieces
 from drivers_mock.scene import Scene
 from drivers_mock.world import _atomic_write, default_cache_dir
@@ -297,8 +298,11 @@ class Renderer:
         return View(cx, cy, cam.mount_height_m, (ca, sa), (sa, -ca), cam.width, cam.height, cam.fx, cam.fy, cam.cx,
                     cam.cy)
 
-    def render(self, x: float, y: float, yaw: float, frame_index: int | None = None) -> Frame:
-        """A frame from the vehicle pose (x, y, yaw: world frame, yaw counter-clockwise from east)."""
+    def render(self, x: float, y: float, yaw: float, frame_index: int | None = None,
+               t_s: float | None = None) -> Frame:
+        """A frame from the vehicle pose (x, y, yaw: world frame, yaw counter-clockwise from east); ``t_s``, the
+        simulated time (the plant's ``sim_time_ns``), puts the scene's moving agents where they are then (None:
+        at time 0)."""
         cam = self.cam
         W, H = cam.width, cam.height
         k = self.frames if frame_index is None else frame_index
@@ -311,7 +315,7 @@ class Renderer:
         self._sky_into(bgr, yaw)
         self._ground_into(bgr, labels, v)
         depth = self.depth_ground.copy()
-        self._objects_into(bgr, labels, depth, v)
+        self._objects_into(bgr, labels, depth, v, self._prims_at(0.0 if t_s is None else t_s, v))
         self._camera_effects(bgr, rng)
         self._depth_effects(depth, rng)
         return Frame(bgr, depth, labels)
@@ -371,14 +375,27 @@ class Renderer:
         d3 = cv2.merge([d, d, d])
         cv2.multiply(bgr[vd:], d3, dst=bgr[vd:], scale=1 / 128)
 
-    def _objects_into(self, bgr, labels, depth, v: View) -> None:
+    def _prims_at(self, t_s: float, v: View) -> Primitives:
+        """The scene's primitives with its moving agents where they are at ``t_s`` (those within the objects'
+        range): a scene without agents costs nothing and draws exactly as before."""
+        if not self.scene.agents:
+            return self.scene.prims
+        reach = self.opt.object_range_m + 6.0  # a bus-length beyond the range: its far end may still show
+        near = [o for o in self.scene.agent_objects_at(t_s)
+                if math.hypot(o.get("at", o.get("center"))[0] - v.cx_w, o.get("at", o.get("center"))[1] - v.cy_w)
+                < reach]
+        if not near:
+            return self.scene.prims
+        return Primitives.concat([self.scene.prims, compile_objects(near)])
+
+    def _objects_into(self, bgr, labels, depth, v: View, prims: Primitives | None = None) -> None:
         """Objects are cast on a half-resolution camera (the even pixels of the full one: exactly the pixels the
         model's 2x nearest down-sampling keeps) and enlarged to full size; the ground stays at full resolution."""
         cam = self.cam
         W, H = cam.width, cam.height
         w, h = W // 2, H // 2
         vh = View(v.cx_w, v.cy_w, v.h, v.fwd, v.right, w, h, v.fx / 2, v.fy / 2, v.cx / 2, v.cy / 2)
-        pcs = visible_pieces(self.scene.prims, vh, self.opt.object_range_m)
+        pcs = visible_pieces(self.scene.prims if prims is None else prims, vh, self.opt.object_range_m)
         if pcs is None or not len(pcs.col):
             return
         n = len(pcs.col)

@@ -17,9 +17,10 @@ Published:
 
 The world does not jump when this process restarts: run by a launcher (``DEEPIPC_RUN_DIR`` set), it writes the
 plant's pose to ``whill_plant.json`` in the run folder at 10 Hz, and a new life (a restart, a promoted standby)
-that finds one written within ``RESUME_MAX_AGE_S`` for the same world and route starts from there, standing
+that finds one written within ``RESUME_MAX_AGE_S`` for the same world, route and agents starts from there, standing
 still (the real WHILL stops 200 ms after its last command, so a vehicle whose driver restarted stands), instead
-of at the route's start. Anything else (no file, a stale or unreadable one, another place) starts at the start,
+of at the route's start, and the simulated clock (``sim_time_ns``, where the moving agents are) goes on from the
+last life's plus the time it was away. Anything else (no file, a stale or unreadable one, another place) starts at the start,
 and the log says why.
 
 Run it as a process with ``python -m drivers_mock.whill`` (options: ``--help``).
@@ -83,6 +84,7 @@ class MockWhill(Core):
         self.load_plant: Callable[[], dict | None] | None = None
         self.persist: Callable[[dict], None] | None = None
         self.next_persist_ns = 0
+        self.resume_sim_ns = 0  # simulated time at the first step (a resumed life's clock continues the last one's)
 
     # -- for a safety driver or an evaluation: put the vehicle somewhere and stop it -------------------------------
     def reset(self, x: float, y: float, yaw: float) -> None:
@@ -113,18 +115,23 @@ class MockWhill(Core):
             return "the earlier plant state is not finite: starting at the start"
         self.reset(x, y, yaw)
         self.battery = battery
+        sim_ns = plant.get("sim_time_ns")
+        if type(sim_ns) is int and sim_ns >= 0:
+            # the world's clock ran on while no plant stepped it (agents kept walking): it goes on from there
+            self.resume_sim_ns = sim_ns + int(age * NS)
         return f"resumed the plant of {age:.2f} s ago at ({x:.2f}, {y:.2f}), standing"
 
     def plant_state(self, wall_ns: int) -> dict:
         d = self.drive
+        sim_ns = 0 if self.last_ns is None or self.t0_ns is None else self.last_ns - self.t0_ns
         return {"wall_ns": int(wall_ns), "place": self.place_id, "x_m": d.x, "y_m": d.y, "yaw_rad": d.yaw,
-                "battery_pct": self.battery}
+                "battery_pct": self.battery, "sim_time_ns": int(sim_ns)}
 
     def step(self, inp: Inputs, now_ns: int) -> list[Out]:
         if self.t0_ns is None:
             if self.load_plant is not None:
                 log.info("mock_whill: %s", self.resume(self.load_plant(), inp.wall_ns))
-            self.t0_ns = now_ns
+            self.t0_ns = now_ns - self.resume_sim_ns
             self.next_state_ns = self.next_pose_ns = now_ns
             self.collision = self.scene is not None and self.scene.collides(self.drive.x, self.drive.y,
                                                                               self.drive.yaw, self.footprint)
@@ -243,7 +250,8 @@ def build(args: argparse.Namespace, plant: type[MockWhill] = MockWhill) -> MockW
     state = RunState.of_run(PLANT_FILE, log)
     if state is not None:
         core.place_id = {"world": args.world or None, "world_seed": args.world_seed, "route": args.route,
-                         "run_seed": args.run_seed, "start": [round(float(v), 6) for v in place.start_pose]}
+                         "run_seed": args.run_seed, "start": [round(float(v), 6) for v in place.start_pose],
+                         "agents": getattr(args, "agents", "static")}
         core.load_plant, core.persist = state.load, state.save
     return core
 

@@ -321,6 +321,8 @@ def test_a_restarted_plant_resumes_where_the_last_one_was_standing(tmp_path, mon
     x0, y0 = seen["sim.pose"][0][1]["x_m"], seen["sim.pose"][0][1]["y_m"]
     assert math.dist((x0, y0), moved) < 0.15  # written at 10 Hz: within one period's travel
     assert seen["sim.pose"][0][1]["v_mps"] == 0.0  # standing: the WHILL stopped when its driver died
+    # the world's clock goes on from the last life's (moving agents do not jump back to their starts)
+    assert seen["sim.pose"][0][1]["sim_time_ns"] / NS == pytest.approx(4.5, abs=0.15)
 
     third = _built(tmp_path, monkeypatch, "--run-seed", "1")  # another run of the route: its own start
     drive(third, 0.2, start_s=5.0)
