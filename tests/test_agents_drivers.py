@@ -1,7 +1,10 @@
 """The simulated humans and moving agents: the safety driver sees a pedestrian crossing and names it (the
-benchmark counts it apart from a standing object); the expert stops for it and drives on after."""
+benchmark counts it apart from a standing object); the expert stops for it and drives on after; the study's
+commands take ``--agents``."""
 
 from __future__ import annotations
+
+import pytest
 
 from drivers_mock import testing
 from drivers_mock.safety import SafetyDriverCore
@@ -97,3 +100,24 @@ def test_in_the_town_the_expert_yields_to_the_runs_crossing_pedestrians_and_comp
     ls.run_until(int(2.5 * sim.route.length_m / 1.25 * NS), stop=lambda: expert.done)
     assert expert.done and not any(collisions)
     assert expert.counters["yield_cycles"] > 0, "a pedestrian stepped out ahead of it: it stopped"
+
+
+def test_the_study_commands_take_agents_and_keep_their_recordings_apart(tmp_path, capsys):
+    import argparse
+    import json
+
+    from study import collect, eval_online
+
+    assert collect.RunSpec("test_01", "test", "noon", 1, agents="moving").stem == "test_01_noon_r1_moving"
+    assert collect.RunSpec("test_01", "test", "noon", 1).stem == "test_01_noon_r1"  # today's names unchanged
+    p = argparse.ArgumentParser()
+    eval_online.add_arguments(p)
+    args = p.parse_args(["--untrained", "tiny", "--backend", "eager", "--routes", "test_01", "--conditions", "noon",
+                         "--runs", "1", "--max-s", "2", "--out", str(tmp_path / "res"), "--json", "--threads", "1",
+                         "--no-plots", "--agents", "moving"])
+    args.world_cache = str(testing.cache_dir())
+    assert eval_online.run(args) == 0
+    rec = json.loads((tmp_path / "res" / "online.json").read_text())["runs"][0]
+    assert rec["agents"] == "moving"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--agents", "flying"])
