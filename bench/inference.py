@@ -1,8 +1,9 @@
-"""Latency of the DeepIPC inference API, eager PyTorch vs the fast backend, in one run.
+"""Latency of the inference API, eager PyTorch vs the fast backend, in one run, for any model of the registry.
 
-    .venv/bin/python bench/inference.py                       # paper and lite, 30 timed calls each
+    .venv/bin/python bench/inference.py                       # DeepIPC paper and lite, 30 timed calls each
     .venv/bin/python bench/inference.py --configs paper --repeats 50 --json
     .venv/bin/python bench/inference.py --checkpoint runs/best.pt   # a trained model instead of random weights
+    .venv/bin/python bench/inference.py --model aim-mt,huang  # the baselines' paper and lite (deepipc.models)
 
 What is timed: ``Predictor.__call__`` on a raw synthetic 720x1280 observation (centre crop + nearest resize, depth
 back-projection, the network including argmax and BEV projection, and Algorithm 1), wall clock, batch 1. Eager and
@@ -20,10 +21,16 @@ chaotic (its segmentation logits have no margins), so its deviations are an uppe
 a trained model measures what a vehicle would see, and ``--frames`` adds the deviation on recorded frames (the
 network inputs of a data-set cache, ``deepipc train --cache``), spread evenly over all its runs.
 
-FLOPs are counted from the conv/linear/GRU layers (``deepipc.flops``); "achieved GFLOP/s" divides them by the
-median end-to-end latency, so it includes preprocessing and control. With ``--json`` the last line is one JSON
-object: {"cpu": {"model", "flags", "openvino"}, "paper": {"params", "eager_ms", "fast_ms", "fast_backend",
-"wp_dev_m", "gflops", ...}, "lite": {...}}: ``cpu`` names the processor, the instruction sets of
+``--model`` (comma-separated registry names, default ``deepipc``) benches each model's presets in turn, on the
+same fast backend (OpenVINO for every model where it is installed; the baselines as one graph,
+:mod:`deepipc.single_graph`). A baseline has only some of DeepIPC's outputs: AIM-MT no MLP commands (its
+``mlp_*`` figures are its PID's), Huang et al. no waypoints (its waypoint deviation is 0).
+
+FLOPs are counted from the conv/linear/GRU layers (``deepipc.flops``, DeepIPC only: null for the baselines);
+"achieved GFLOP/s" divides them by the median end-to-end latency, so it includes preprocessing and control. With
+``--json`` the last line is one JSON object: {"cpu": {"model", "flags", "openvino"}, "paper": {"model", "params",
+"eager_ms", "fast_ms", "fast_backend", "wp_dev_m", "gflops", ...}, "lite": {...}} (a baseline's configs are keyed
+``aim-mt-paper``, ``huang-lite``, ...): ``cpu`` names the processor, the instruction sets of
 ``deepipc.cpu.FLAGS_OF_INTEREST`` it has and OpenVINO's capabilities, so figures from different machines are never
 mixed up.
 
@@ -63,6 +70,7 @@ from deepipc.dataset import DatasetError, DrivingDataset, open_runs  # noqa: E40
 from deepipc.flops import count_flops  # noqa: E402
 from deepipc.inference import Predictor  # noqa: E402
 from deepipc.model import DeepIPC, count_parameters  # noqa: E402
+from deepipc.models import MODEL_NAMES, get_spec, spec_of  # noqa: E402
 from deepipc.observation import NetworkInputs  # noqa: E402
 from deepipc.synthetic import calibrate_batchnorm, synthetic_observation  # noqa: E402
 
@@ -95,8 +103,8 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
     wp_dev = st_dev = th_dev = final_st_dev = final_th_dev = seg_diff = wp_scale = 0.0
     for obs in observations:
         e, f = eager(obs), fast(obs)
-        wp_dev = max(wp_dev, float(np.abs(e.waypoints - f.waypoints).max()))
-        wp_scale = max(wp_scale, float(np.abs(e.waypoints).max()))
+        wp_dev = max(wp_dev, float(np.abs(e.waypoints - f.waypoints).max(initial=0.0)))
+        wp_scale = max(wp_scale, float(np.abs(e.waypoints).max(initial=0.0)))
         st_dev = max(st_dev, abs(e.mlp_steering - f.mlp_steering))
         th_dev = max(th_dev, abs(e.mlp_throttle - f.mlp_throttle))
         final_st_dev = max(final_st_dev, abs(e.steering - f.steering))
@@ -139,9 +147,10 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
             extra["perf_counts_ms"] = {"fp32": layer_times(fp32.backend, frames or []),
                                        "int8": layer_times(fast.backend, frames or [])}
 
-    flops = count_flops(model)["total"]
+    flops = count_flops(model)["total"] if isinstance(model, DeepIPC) else None
     e_med, f_med = statistics.median(eager_ms), statistics.median(fast_ms)
     return {
+        "model": spec_of(model).name,
         "params": count_parameters(model),
         "input": f"{cfg.input_height}x{cfg.input_width}",
         "eager_ms": round(e_med, 2),
@@ -155,9 +164,9 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
         "final_steering_dev": float(f"{final_st_dev:.3g}"),
         "final_throttle_dev": float(f"{final_th_dev:.3g}"),
         "seg_pixels_differing": float(f"{seg_diff:.3g}"),
-        "gflops": round(flops / 1e9, 3),
-        "eager_gflops_per_s": round(flops / 1e9 / (e_med / 1e3), 1),
-        "fast_gflops_per_s": round(flops / 1e9 / (f_med / 1e3), 1),
+        "gflops": round(flops / 1e9, 3) if flops else None,
+        "eager_gflops_per_s": round(flops / 1e9 / (e_med / 1e3), 1) if flops else None,
+        "fast_gflops_per_s": round(flops / 1e9 / (f_med / 1e3), 1) if flops else None,
         "eager_p90_ms": round(float(np.percentile(eager_ms, 90)), 2),
         "fast_p90_ms": round(float(np.percentile(fast_ms, 90)), 2),
         "eager_min_ms": round(min(eager_ms), 2),
@@ -227,8 +236,9 @@ def frame_deviation(eager, fast, frames: list[NetworkInputs]) -> dict:
     wp, ctl, seg = [], [], []
     for inputs in frames:
         e, f = eager.backend.run(inputs), fast.backend.run(inputs)
-        wp.append(float(np.abs(e.waypoints - f.waypoints).max()))
-        ctl.append(max(abs(e.mlp_steering - f.mlp_steering), abs(e.mlp_throttle - f.mlp_throttle)))
+        wp.append(float(np.abs(e.waypoints - f.waypoints).max(initial=0.0)))
+        # np.nanmax: AIM-MT's network has no commands (NaN from both backends)
+        ctl.append(float(np.nanmax([abs(e.mlp_steering - f.mlp_steering), abs(e.mlp_throttle - f.mlp_throttle), 0.0])))
         seg.append(float(np.mean(e.seg_class != f.seg_class)))
     return {"frames": len(frames), "frames_wp_dev_m": float(f"{max(wp):.3g}"),
             "frames_wp_dev_median_m": float(f"{statistics.median(wp):.3g}"),
@@ -238,6 +248,8 @@ def frame_deviation(eager, fast, frames: list[NetworkInputs]) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    parser.add_argument("--model", default="deepipc",
+                        help=f"comma-separated models of the registry: {', '.join(MODEL_NAMES)} (default deepipc)")
     parser.add_argument("--configs", default="paper,lite", help="comma-separated presets (default paper,lite)")
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per backend and config (default 30)")
     parser.add_argument("--observations", type=int, default=4, help="distinct synthetic observations (default 4)")
@@ -275,12 +287,20 @@ def main(argv=None) -> int:
         models = {"checkpoint": load_checkpoint(args.checkpoint).model}
     else:
         models = {}
-        for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
-            torch.manual_seed(args.seed)
-            model = DeepIPC(get_config(name))
-            if args.calibrate_bn:
-                calibrate_batchnorm(model, seed=args.seed)
-            models[name] = model.eval()
+        for model_name in [m.strip() for m in args.model.split(",") if m.strip()]:
+            try:
+                spec = get_spec(model_name)
+            except ValueError as exc:
+                parser.error(f"--model: {exc}")
+            for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
+                torch.manual_seed(args.seed)
+                try:
+                    model = DeepIPC(get_config(name)) if model_name == "deepipc" else spec.build(name)
+                except ValueError as exc:
+                    parser.error(f"--configs: {exc}")
+                if args.calibrate_bn:
+                    calibrate_batchnorm(model, seed=args.seed)
+                models[name if model_name == "deepipc" else f"{model_name}-{name}"] = model.eval()
     print(cpu.describe())
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY="
           f"{os.environ.get('OMP_WAIT_POLICY')}; fast backend {fast_backend}; {args.repeats} timed calls per backend, "
@@ -292,12 +312,12 @@ def main(argv=None) -> int:
         r = bench_config(model, fast_backend, args.repeats, args.observations, args.threads, args.cache_dir,
                          args.precision, args.block, frames, calibration, args.calibration_samples, args.perf_counts)
         results[model.config.name if name == "checkpoint" else name] = r
-        print(f"\n[{name}] {r['params']:,} params, input {r['input']}, {r['gflops']} GFLOP/frame")
+        print(f"\n[{name}] {r['model']}, {r['params']:,} params, input {r['input']}, {r['gflops']} GFLOP/frame")
         print(f"  eager          median {r['eager_ms']:8.2f} ms  p90 {r['eager_p90_ms']:8.2f}  "
-              f"min {r['eager_min_ms']:8.2f}  {r['eager_gflops_per_s']:6.1f} GFLOP/s")
+              f"min {r['eager_min_ms']:8.2f}  {r['eager_gflops_per_s']} GFLOP/s")
         print(f"  {r['fast_backend']:<14} median {r['fast_ms']:8.2f} ms  p90 {r['fast_p90_ms']:8.2f}  "
               f"min {r['fast_min_ms']:8.2f}  "
-              f"{r['fast_gflops_per_s']:6.1f} GFLOP/s  (preprocess {r['fast_preprocess_ms']} ms, "
+              f"{r['fast_gflops_per_s']} GFLOP/s  (preprocess {r['fast_preprocess_ms']} ms, "
               f"network {r['fast_network_ms']} ms, control {r['fast_control_ms']} ms)")
         print(f"  speedup {r['speedup']}x; deviation vs eager: waypoints {r['wp_dev_m']:.2e} m "
               f"(largest waypoint coordinate {r['wp_max_abs_m']:.3g} m), "

@@ -25,8 +25,9 @@ network) is then loaded from the checkpoint on first use only.
 
 Models: a checkpoint names its model (:mod:`deepipc.models`: ``deepipc``, ``aim-mt``, ``huang``) and
 ``Predictor.load`` builds that one, with its controller (DeepIPC: Algorithm 1; AIM-MT: the PIDs; Huang: the branch
-of Algorithm 2). DeepIPC runs on every backend; the baselines on eager and ONNX Runtime (one exported graph,
-:mod:`deepipc.single_graph`; ``fast`` gives them ONNX Runtime, ``openvino`` raises
+of Algorithm 2). Every model runs on every backend: the baselines as one exported graph
+(:mod:`deepipc.single_graph`) on ONNX Runtime (fp32) and OpenVINO (fp32, bf16 where native, ``auto``; ``fast`` is
+OpenVINO for them too); int8 is DeepIPC's only (asked of a baseline it raises
 :class:`~deepipc.models.BackendUnavailableError`). A model without waypoints (Huang) gives an
 empty (0, 2) ``waypoints``; one without a BEV (both baselines) has ``has_bev`` False.
 
@@ -167,8 +168,12 @@ class Predictor:
         spec = spec_of(model)
         if spec.name != "deepipc":
             backend = resolve_model_backend(spec, backend)
-            if precision not in (None, "fp32", "auto"):  # auto: fp32, the only precision they have
-                raise BackendUnavailableError(f"model {spec.name!r} runs in fp32 only, not {precision!r}")
+            if backend == "openvino" and precision == "int8":
+                raise BackendUnavailableError(f"model {spec.name!r} has no int8 (it quantizes DeepIPC's perception "
+                                              f"graph only): use 'fp32', 'bf16' or 'auto'")
+            if backend != "openvino" and precision not in (None, "fp32", "auto"):  # auto: their only one, fp32
+                raise BackendUnavailableError(f"model {spec.name!r} runs in fp32 only on {backend}, not "
+                                              f"{precision!r}")
         if num_threads and backend == "eager":
             torch.set_num_threads(int(num_threads))
         self._model = model.eval()
@@ -185,6 +190,15 @@ class Predictor:
             from .single_graph import SingleGraphOnnxBackend
 
             self.backend = SingleGraphOnnxBackend(self._model, cache_dir, num_threads)
+            self.backend.warmup(warmup_runs)
+        elif backend == "openvino":
+            from .precision import auto_single_graph
+            from .single_graph import SingleGraphOpenVinoBackend
+
+            if calibration is not None:  # int8 calibration data: nothing of a baseline uses it
+                log.info("%s: --calibration ignored (int8 is DeepIPC's only)", spec.name)
+            self.backend = (auto_single_graph(self._model, cache_dir, num_threads) if precision == "auto" else
+                            SingleGraphOpenVinoBackend(self._model, cache_dir, num_threads, precision))
             self.backend.warmup(warmup_runs)
         else:
             self.backend = EagerModelBackend(self._model)

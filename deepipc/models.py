@@ -16,9 +16,12 @@ inference API, the checkpoints, ``deepipc train``, both evaluations and the infe
 - ``controller(control_config, policy_weights)``: the stateful controller turning one frame's outputs into commands
   (DeepIPC: Algorithm 1's PID+MLP policy; AIM-MT: the PIDs only; Huang: the branch Algorithm 2 chose, clipped);
 - ``backends``: the inference backends it has. DeepIPC's ONNX/OpenVINO export (``deepipc.backends``) is its own
-  two-graph split (perception with the BEV scatter, then driving); the baselines are exported whole, as one graph,
-  to ONNX Runtime (:mod:`deepipc.single_graph`; fp32; OpenVINO not wired for them). Asking for a backend a model
-  lacks raises :class:`BackendUnavailableError`; ``fast`` means the fastest one the model has.
+  two-graph split (perception with the BEV scatter, then driving; OpenVINO fp32, bf16, int8); the baselines are
+  exported whole, as one graph (:mod:`deepipc.single_graph`), to ONNX Runtime (fp32) and OpenVINO (fp32, bf16 where
+  the CPU has it), compiled and cached as DeepIPC's graphs are (:class:`deepipc.runtime.OpenVinoCompiled`), and
+  ``precision='auto'`` judges them by DeepIPC's rule on the outputs each has (:mod:`deepipc.precision`). Asking
+  for a backend a model lacks raises :class:`BackendUnavailableError`; ``fast`` means the fastest one the model
+  has: OpenVINO for every model where it is installed.
 
 :func:`build_registry` checks every entry when this module is imported and raises :class:`RegistryError` naming the
 model and the missing or malformed piece, so a broken entry never gets as far as a training run.
@@ -268,7 +271,7 @@ TABLE: dict[str, dict[str, Any]] = {
         forward=_aim_forward, losses=_aim_losses,
         loss_weights={"seg": 1.0, "depth": 1.0, "wp": 1.0}, adaptive_loss_weights=False,
         outputs=_aim_outputs, controller=AIMMTDriver,
-        backends=("eager", "onnxruntime"), load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
+        backends=BACKEND_NAMES, load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
         description="AIM-MT: RGB, segmentation and depth decoders as extra supervision, GRU waypoints, PID only"),
     "huang": dict(
         config_class=huang.HuangConfig, presets=huang.PRESETS, network=huang.Huang,
@@ -276,7 +279,7 @@ TABLE: dict[str, dict[str, Any]] = {
         forward=_huang_forward, losses=_huang_losses,
         loss_weights=dict(huang.LOSS_WEIGHTS), adaptive_loss_weights=False,
         outputs=_huang_outputs, controller=HuangDriver,
-        backends=("eager", "onnxruntime"), load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
+        backends=BACKEND_NAMES, load_imagenet=lambda net, path: net.load_imagenet_encoder(path),
         description="Huang et al.: RGB-D fused at the input, segmentation decoder, command branches (Algorithm 2)"),
 }
 
@@ -400,6 +403,5 @@ def resolve_model_backend(spec: ModelSpec, backend: str) -> str:
     name = resolve_backend_name(backend)
     if name not in spec.backends:
         raise BackendUnavailableError(
-            f"model {spec.name!r} has the backends {list(spec.backends)} only, not {backend!r}: the OpenVINO path "
-            f"(deepipc.backends) is DeepIPC's perception/driving split")
+            f"model {spec.name!r} has the backends {list(spec.backends)} only, not {backend!r}")
     return name

@@ -19,6 +19,16 @@ same fixed check frames as the fp32 one, and is judged against it by :data:`RULE
 The segmentation pixels that change class are recorded beside, not judged (they reach the plan only through the
 BEV, which the waypoints already measure).
 
+The baselines (:mod:`deepipc.single_graph`, :func:`auto_single_graph`) are judged by the same rule on the outputs
+each one has, the ones its controller drives with: AIM-MT's waypoints (its PID steers and brakes on them, it has no
+commands of its own), Huang et al.'s direct steering and throttle (its final commands before clipping; it has no
+waypoints). An output a model lacks is NaN or empty for every precision and counts as no deviation; a candidate
+that gives NaN where fp32 gives a number deviates infinitely. Their segmentation does not reach the plan at all,
+so it is recorded and not judged either. Their candidates are fp32 and, where native, bf16 (no int8: it quantizes
+DeepIPC's perception graph only), and their check frames are the same synthetic observations with the route points
+and wheel speeds of :data:`BRANCH_INPUTS` in turn, so that every one of Huang's three command branches is checked
+(the synthetic route points all select the straight branch).
+
 Check frames: the int8 calibration frames when calibration data is given (recorded trainval frames, the closest
 to what the vehicle sees; :data:`CHECK_FRAMES` of them spread over the set), else as many synthetic observations
 (:func:`deepipc.synthetic.synthetic_observation`, fixed seeds): a vehicle has no data set on board, and synthetic
@@ -47,6 +57,7 @@ import functools
 import hashlib
 import json
 import logging
+import math
 import os
 import statistics
 import tempfile
@@ -54,13 +65,13 @@ import time
 from dataclasses import asdict, dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
 from .config import DeepIPCConfig
 from .cpu import CpuInfo
-from .runtime import ExportedGraphs, OpenVinoBackend, _import_openvino
+from .runtime import ExportedGraphs, OpenVinoBackend, OpenVinoCompiled, _import_openvino
 
 log = logging.getLogger(__name__)
 # Bump when the candidates, the frames, the timing or RULE's meaning change: part of every verdict's key.
@@ -77,6 +88,13 @@ DRIVING_INPUTS = (
     (((-5.0, 4.0), (-12.0, 6.0)), (4.0, 6.0)),
     (((0.5, 5.0), (1.0, 15.0)), (2.0, 2.0)),
     (((0.0, 6.0), (0.5, 18.0)), (0.0, 0.0)),
+)
+# The baselines' check frames: Algorithm 2's straight, left and right in turn (deepipc.control.route_command).
+BRANCH_INPUTS = (
+    (((0.0, 6.0), (0.0, 18.0)), (8.3, 8.3)),
+    (((-5.0, 4.0), (-12.0, 6.0)), (4.0, 6.0)),
+    (((5.0, 4.0), (12.0, 6.0)), (6.0, 4.0)),
+    (((-1.0, 6.0), (-4.0, 16.0)), (7.5, 8.3)),
 )
 
 
@@ -120,7 +138,9 @@ class Measured:
         numbers = ("median_ms", "waypoints_m", "controls", "controls_mean", "seg_pixel_fraction")
         if d["precision"] not in PRECISIONS:
             raise ValueError(f"a measurement names an unknown precision {d['precision']!r}")
-        bad = [k for k in numbers if not isinstance(d[k], (int, float)) or not np.isfinite(d[k])]
+        # A deviation may be infinite (a candidate lacking an output fp32 has), never NaN or negative; a time finite.
+        bad = [k for k in numbers if not isinstance(d[k], (int, float)) or np.isnan(d[k]) or d[k] < 0
+               or (k == "median_ms" and not np.isfinite(d[k]))]
         if bad:
             raise ValueError(f"a measurement of {d['precision']} holds bad {', '.join(bad)}: {d}")
         return cls(d["precision"], *(float(d[k]) for k in numbers))
@@ -209,8 +229,9 @@ def verdict_key(model_key: str, cpu: CpuInfo, runtime: str, calibration_key: str
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:32]
 
 
-def verdict_path(graphs: ExportedGraphs, key: str) -> Path:
-    return graphs.directory / "precision" / f"{key}.json"
+def verdict_path(directory: Path, key: str) -> Path:
+    """Where the verdict of ``key`` lives in the export ``directory``."""
+    return Path(directory) / "precision" / f"{key}.json"
 
 
 def load_verdict(path: Path, key: str, cpu: CpuInfo) -> Verdict | None:
@@ -254,10 +275,14 @@ def save_verdict(path: Path, verdict: Verdict) -> bool:
 
 @dataclass(frozen=True)
 class CheckFrame:
+    """One frame as a backend's ``run_check`` takes it: DeepIPC's graphs read the BEV cells, the baselines' single
+    graph the point cloud (the int8 calibration frames carry only cells)."""
+
     rgb: np.ndarray  # (1, H, W, 3) uint8
-    bev_cells: np.ndarray  # (1, H, W) int32
+    bev_cells: np.ndarray | None  # (1, H, W) int32
     route_points: np.ndarray  # (1, 2, 2) float32
     wheel_speeds: np.ndarray  # (1, 2) float32
+    point_cloud: np.ndarray | None = None  # (1, H, W, 3) float32
 
 
 def calibration_check_frames(calibration_npz: Path, count: int = CHECK_FRAMES) -> list[CheckFrame]:
@@ -291,13 +316,46 @@ def _synthetic_check_frames(config: DeepIPCConfig, count: int) -> tuple[CheckFra
         cells = bev_cell_index(x.point_cloud, config.bev_height, config.bev_width, config.bev_lateral_range_m,
                                config.bev_forward_range_m)
         out.append(CheckFrame(x.rgb, cells, x.route_points, x.wheel_speeds))
-    for f in out:  # shared between calls: nobody may change them
-        for a in (f.rgb, f.bev_cells, f.route_points, f.wheel_speeds):
-            a.flags.writeable = False
-    return tuple(out)
+    return _frozen(out)
 
 
-def measure(backends: dict[str, OpenVinoBackend], frames: list[CheckFrame],
+def single_graph_check_frames(config, count: int = CHECK_FRAMES) -> list[CheckFrame]:
+    """The baselines' check frames: ``count`` synthetic observations (seeds 1000...) preprocessed for ``config``,
+    with :data:`BRANCH_INPUTS` in turn."""
+    return list(_single_graph_check_frames(config, count))
+
+
+@functools.lru_cache(maxsize=4)
+def _single_graph_check_frames(config, count: int) -> tuple[CheckFrame, ...]:
+    from .observation import FramePreprocessor
+    from .synthetic import synthetic_observation
+
+    prep = FramePreprocessor(config)
+    out = []
+    for i in range(count):
+        x = prep(synthetic_observation(seed=1000 + i))
+        rp, ws = BRANCH_INPUTS[i % len(BRANCH_INPUTS)]
+        out.append(CheckFrame(x.rgb, None, np.array([rp], np.float32), np.array([ws], np.float32), x.point_cloud))
+    return _frozen(out)
+
+
+def _frozen(frames: list[CheckFrame]) -> tuple[CheckFrame, ...]:
+    for f in frames:  # shared between calls: nobody may change them
+        for a in (f.rgb, f.bev_cells, f.route_points, f.wheel_speeds, f.point_cloud):
+            if a is not None:
+                a.flags.writeable = False
+    return tuple(frames)
+
+
+def _deviation(a: float, b: float) -> float:
+    """|a - b| of one command; 0 when neither has it (NaN: the model has no such output), inf when one lacks it."""
+    if math.isnan(a) and math.isnan(b):
+        return 0.0
+    d = abs(a - b)
+    return math.inf if math.isnan(d) else d
+
+
+def measure(backends: dict[str, OpenVinoCompiled], frames: list[CheckFrame],
             blocks: int = TIMING_BLOCKS) -> list[Measured]:
     """Each backend against ``backends['fp32']`` on ``frames``, and its median time per frame."""
     if "fp32" not in backends or not frames:
@@ -306,10 +364,10 @@ def measure(backends: dict[str, OpenVinoBackend], frames: list[CheckFrame],
     outputs: dict[str, list] = {p: [] for p in backends}
     for block in range(blocks):
         for p, b in backends.items():
-            b.run_cells(frames[0].rgb, frames[0].bev_cells, frames[0].route_points, frames[0].wheel_speeds)
+            b.run_check(frames[0])
             for f in frames:
                 t0 = time.perf_counter()
-                out = b.run_cells(f.rgb, f.bev_cells, f.route_points, f.wheel_speeds)
+                out = b.run_check(f)
                 times[p].append((time.perf_counter() - t0) * 1e3)
                 if block == 0:
                     outputs[p].append(out)
@@ -319,7 +377,7 @@ def measure(backends: dict[str, OpenVinoBackend], frames: list[CheckFrame],
         wp, ctl, seg = [], [], []
         for a, r in zip(outputs[p], ref):
             wp.append(float(np.abs(a.waypoints - r.waypoints).max(initial=0.0)))
-            ctl.append(max(abs(a.mlp_steering - r.mlp_steering), abs(a.mlp_throttle - r.mlp_throttle)))
+            ctl.append(max(_deviation(a.mlp_steering, r.mlp_steering), _deviation(a.mlp_throttle, r.mlp_throttle)))
             seg.append(float(np.mean(a.seg_class != r.seg_class)))
         result.append(Measured(p, round(statistics.median(times[p]), 3), float(f"{max(wp):.4g}"),
                                float(f"{max(ctl):.4g}"), float(f"{statistics.fmean(ctl):.4g}"),
@@ -331,45 +389,80 @@ def auto_backend(graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int
                  calibration_samples: int | None = None) -> OpenVinoBackend:
     """The OpenVINO backend of the precision chosen for this CPU and model (its :class:`Verdict` in ``.auto``):
     read from the cached verdict, or measured now and cached."""
-    from .cpu import detect
-
-    ov = _import_openvino()
-    cpu = detect(ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+    cpu = _this_cpu()
     native = cpu.native_precisions()
-    runs = calibration_key = None
+    calibration_key = None
     if calibration is not None and "int8" in native:
         from .int8 import CALIBRATION_SAMPLES, calibration_runs, int8_key
 
         roots = [calibration] if isinstance(calibration, (str, os.PathLike)) else list(calibration)
         runs = calibration_runs(roots)  # bad calibration data is refused here, by name, as for 'int8'
         calibration_key = int8_key(runs, calibration_samples or CALIBRATION_SAMPLES)
-    key = verdict_key(graphs.directory.name, cpu, openvino_version(), calibration_key, num_threads)
-    path = verdict_path(graphs, key)
+
+    def frames(backends):
+        if "int8" in backends:
+            f = calibration_check_frames(backends["int8"].int8.calibration)
+            return f, f"{len(f)} int8 calibration frames"
+        f = synthetic_check_frames(config)
+        return f, f"{len(f)} synthetic frames"
+
+    return _choose_backend(
+        graphs.directory, cpu, [p for p in native if p != "int8" or calibration_key is not None],
+        lambda p: OpenVinoBackend(graphs, config, num_threads, p, calibration, calibration_samples), frames,
+        num_threads, calibration_key)
+
+
+def auto_single_graph(network, cache_dir=None, num_threads: int | None = None) -> OpenVinoCompiled:
+    """:func:`auto_backend` for a baseline's single graph (:mod:`deepipc.single_graph`): fp32 and, where native,
+    bf16 on :func:`single_graph_check_frames`, by the same rule, the verdict cached beside its export."""
+    from .single_graph import SingleGraphOpenVinoBackend, export_single_graph
+
+    directory = export_single_graph(network, cache_dir).parent
+    cpu = _this_cpu()
+
+    def frames(backends):
+        f = single_graph_check_frames(network.config)
+        return f, f"{len(f)} synthetic frames, Algorithm 2's three branches"
+
+    return _choose_backend(directory, cpu, [p for p in cpu.native_precisions() if p != "int8"],
+                           lambda p: SingleGraphOpenVinoBackend(network, cache_dir, num_threads, p), frames,
+                           num_threads, None)
+
+
+def _this_cpu() -> CpuInfo:
+    from .cpu import detect
+
+    ov = _import_openvino()
+    return detect(ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+
+
+def _choose_backend(directory: Path, cpu: CpuInfo, candidates: list[str], make: Callable[[str], OpenVinoCompiled],
+                    check_frames: Callable[[dict], tuple[list[CheckFrame], str]], num_threads: int | None,
+                    calibration_key: str | None) -> OpenVinoCompiled:
+    """The backend ``make(precision)`` of the verdict cached in the export ``directory``, or of the one measured
+    now on ``check_frames(backends)`` (frames and their description) among ``candidates``, and cached."""
+    native = cpu.native_precisions()
+    key = verdict_key(directory.name, cpu, openvino_version(), calibration_key, num_threads)
+    path = verdict_path(directory, key)
     cached = load_verdict(path, key, cpu)
     if cached is not None:
-        backend = OpenVinoBackend(graphs, config, num_threads, cached.precision, calibration, calibration_samples)
+        backend = make(cached.precision)
         backend.auto = cached
         return backend
 
-    candidates = [p for p in native if p != "int8" or calibration_key is not None]
-    log.info("precision auto: measuring %s against fp32 for %s on %s", ", ".join(candidates),
-             graphs.directory.name, cpu.model)
+    log.info("precision auto: measuring %s against fp32 for %s on %s", ", ".join(candidates), directory.name,
+             cpu.model)
     backends, broken = {}, []
     for p in candidates:
         try:
-            backends[p] = OpenVinoBackend(graphs, config, num_threads, p, calibration, calibration_samples)
+            backends[p] = make(p)
         except RuntimeError as e:  # OpenVINO cannot compile this one here: it is no candidate, fp32 still is
             if p == "fp32":
                 raise
             first = str(e).splitlines()[0] if str(e) else type(e).__name__
             log.warning("precision auto: %s could not be compiled (%s); it is no candidate", p, first)
             broken.append(f"{p} could not be compiled: {first}")
-    if "int8" in backends:
-        frames = calibration_check_frames(backends["int8"].int8.calibration)
-        described = f"{len(frames)} int8 calibration frames"
-    else:
-        frames = synthetic_check_frames(config)
-        described = f"{len(frames)} synthetic frames"
+    frames, described = check_frames(backends)
     measured = measure(backends, frames)
     precision, reason = choose(measured, native)
     if broken:

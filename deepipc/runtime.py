@@ -9,7 +9,8 @@ An export directory holds ``perception.onnx``, ``driving.onnx``, ``config.json``
 SHA-256 of each graph, written before the directory is moved into place): :meth:`ExportedGraphs.check` finds a
 truncated or altered graph before a runtime tries to parse it. OpenVINO keeps its compiled blobs in the export's
 ``openvino-cache/`` (``CACHE_DIR``): a blob it cannot load makes the cache be cleared and the graphs compiled
-again, never a failed start.
+again, never a failed start. That compile path, with the precision checks, is :class:`OpenVinoCompiled`, which the
+baselines' single-graph backend (:mod:`deepipc.single_graph`) shares.
 """
 
 from __future__ import annotations
@@ -217,7 +218,62 @@ def _import_openvino():
     return ov
 
 
-class OpenVinoBackend(InferenceBackend):
+class OpenVinoCompiled(InferenceBackend):
+    """What every OpenVINO backend shares, DeepIPC's two graphs (:class:`OpenVinoBackend`) and the baselines' one
+    (:class:`deepipc.single_graph.SingleGraphOpenVinoBackend`): the CPU read once (:mod:`deepipc.cpu`), a precision
+    this CPU runs natively (default bf16 where it has it, else fp32), and compiling into the export directory's
+    ``openvino-cache/`` (``CACHE_DIR``), where a blob OpenVINO cannot load is cleared and compiled again, never a
+    failed start. A subclass compiles its graphs in :meth:`_compile` and runs a precision check frame
+    (:class:`deepipc.precision.CheckFrame`) in :meth:`run_check`."""
+
+    name = "openvino"
+
+    def _start(self, precision: str | None, allowed: tuple[str, ...], what: str):
+        """The OpenVINO core, with ``self.cpu``, ``self.precision`` and ``self.auto`` set; ValueError naming a
+        precision outside ``allowed`` or one this CPU has no native kernels for."""
+        ov = _import_openvino()
+        from .cpu import detect
+
+        core = ov.Core()
+        self.cpu = detect(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+        if precision is None:
+            precision = "bf16" if self.cpu.native_bf16 else "fp32"
+        if precision not in allowed:
+            names = ", ".join(repr(p) for p in allowed)
+            raise ValueError(f"openvino precision {what}must be one of {names}, got {precision!r} ('auto' is "
+                             f"chosen by deepipc.precision)")
+        if precision != "fp32" and precision not in self.cpu.native_precisions():
+            raise ValueError(f"this CPU ({self.cpu.model}) has no native {precision} (OpenVINO capabilities "
+                             f"{list(self.cpu.openvino)}); use 'fp32'")
+        self.precision = precision
+        self.auto = None  # the verdict of deepipc.precision when 'auto' chose this precision
+        return core
+
+    def _compile_cached(self, core, directory: Path, num_threads: int | None, ov_precision: str) -> None:
+        cache = Path(directory) / "openvino-cache"
+        common = {"PERFORMANCE_HINT": "LATENCY", "CACHE_DIR": str(cache)}
+        if num_threads:
+            common["INFERENCE_NUM_THREADS"] = int(num_threads)
+        try:
+            self._compile(core, common, ov_precision)
+        except RuntimeError as e:
+            # A compiled blob OpenVINO cannot load (cut short by a kill while it was written, another OpenVINO
+            # version's): compile from the graphs again, into a fresh cache.
+            log.warning("openvino: the compiled-model cache %s could not be used (%s); compiling again", cache,
+                        str(e).splitlines()[0] if str(e) else type(e).__name__)
+            shutil.rmtree(cache, ignore_errors=True)
+            self._compile(core, common, ov_precision)
+
+    @abstractmethod
+    def _compile(self, core, common: dict, ov_precision: str) -> None:
+        ...
+
+    @abstractmethod
+    def run_check(self, frame) -> RawOutputs:
+        """One :class:`deepipc.precision.CheckFrame` through the network."""
+
+
+class OpenVinoBackend(OpenVinoCompiled):
     """OpenVINO CPU. Perception in bf16 where the CPU has native bf16 (AMX / AVX-512 BF16), else fp32; the driving
     graph always fp32. ``precision='fp32'`` forces fp32 everywhere.
 
@@ -239,52 +295,24 @@ class OpenVinoBackend(InferenceBackend):
     convolutions and the fused element-wise subgraphs (activations, squeeze-excite, the quantize steps between
     them) stay in f32 and take 8.3 ms of the 25 (``bench/inference.py --precision int8 --perf-counts``)."""
 
-    name = "openvino"
-
     def __init__(self, graphs: ExportedGraphs, config: DeepIPCConfig, num_threads: int | None = None,
                  precision: str | None = None, calibration=None, calibration_samples: int | None = None) -> None:
         """``precision='int8'`` runs the perception graph quantized by NNCF (:mod:`deepipc.int8`, calibrated on
         the data-set caches of trainval recordings named by ``calibration``, cached in the export); the driving
         graph stays fp32."""
-        ov = _import_openvino()
         self.config = config
         self.graphs = graphs
-        from .cpu import detect
-
-        core = ov.Core()
-        self.cpu = detect(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
-        if precision is None:
-            precision = "bf16" if self.cpu.native_bf16 else "fp32"
-        if precision not in ("bf16", "fp32", "int8"):
-            raise ValueError(f"openvino precision must be 'bf16', 'fp32' or 'int8', got {precision!r} ('auto' is "
-                             f"chosen by deepipc.precision)")
-        if precision != "fp32" and precision not in self.cpu.native_precisions():
-            raise ValueError(f"this CPU ({self.cpu.model}) has no native {precision} (OpenVINO capabilities "
-                             f"{list(self.cpu.openvino)}); use 'fp32'")
-        self.precision = precision
-        self.auto = None  # the verdict of deepipc.precision when 'auto' chose this precision
+        core = self._start(precision, ("bf16", "fp32", "int8"), "")
         self.perception_graph = self.graphs.perception
         self.int8 = None
-        if precision == "int8":
+        if self.precision == "int8":
             from .int8 import CALIBRATION_SAMPLES, quantized_perception
 
             self.int8 = quantized_perception(graphs, config, calibration, calibration_samples or CALIBRATION_SAMPLES)
             self.perception_graph = self.int8.graph
-        cache = self.graphs.directory / "openvino-cache"
-        common = {"PERFORMANCE_HINT": "LATENCY", "CACHE_DIR": str(cache)}
-        if num_threads:
-            common["INFERENCE_NUM_THREADS"] = int(num_threads)
         # int8: the quantized layers run in int8 whatever the hint; what stays in floating point runs in f32.
-        ov_precision = {"bf16": "bf16", "fp32": "f32", "int8": "f32"}[precision]
-        try:
-            self._compile(core, common, ov_precision)
-        except RuntimeError as e:
-            # A compiled blob OpenVINO cannot load (cut short by a kill while it was written, another OpenVINO
-            # version's): compile from the graphs again, into a fresh cache.
-            log.warning("openvino: the compiled-model cache %s could not be used (%s); compiling again", cache,
-                        str(e).splitlines()[0] if str(e) else type(e).__name__)
-            shutil.rmtree(cache, ignore_errors=True)
-            self._compile(core, common, ov_precision)
+        self._compile_cached(core, self.graphs.directory, num_threads,
+                             {"bf16": "bf16", "fp32": "f32", "int8": "f32"}[self.precision])
         self._perception_request = self.perception.create_infer_request()
         self._driving_request = self.driving.create_infer_request()
 
@@ -296,6 +324,9 @@ class OpenVinoBackend(InferenceBackend):
 
     def run(self, inputs: NetworkInputs) -> RawOutputs:
         return self.run_cells(inputs.rgb, self.bev_cells(inputs), inputs.route_points, inputs.wheel_speeds)
+
+    def run_check(self, frame) -> RawOutputs:
+        return self.run_cells(frame.rgb, frame.bev_cells, frame.route_points, frame.wheel_speeds)
 
     def run_cells(self, rgb: np.ndarray, bev_cells: np.ndarray, route_points: np.ndarray,
                   wheel_speeds: np.ndarray) -> RawOutputs:

@@ -84,10 +84,14 @@ def synthetic_observation(seed: int = 0, height: int = 720, width: int = 1280,
 
 def calibrate_batchnorm(model: DeepIPC, num_frames: int = 8, batch_size: int = 2, seed: int = 0) -> DeepIPC:
     """Recompute every BatchNorm's running mean/var from synthetic frames (cumulative average); weights unchanged.
-    Only the BN layers run in training mode, so stochastic depth stays off. Returns the model in eval mode."""
+    Only the BN layers run in training mode, so stochastic depth stays off. Any model of the registry
+    (:mod:`deepipc.models`). Returns the model in eval mode."""
     import torch
     from torch import nn
 
+    from .models import spec_of
+
+    spec = spec_of(model)  # any registered model, through its own forward
     prep = FramePreprocessor(model.config)
     bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
     saved_momentum = [bn.momentum for bn in bns]
@@ -105,7 +109,7 @@ def calibrate_batchnorm(model: DeepIPC, num_frames: int = 8, batch_size: int = 2
                 pc = torch.from_numpy(np.concatenate([b.point_cloud for b in batch])).permute(0, 3, 1, 2)
                 rp = torch.from_numpy(np.concatenate([b.route_points for b in batch]))
                 ws = torch.from_numpy(np.concatenate([b.wheel_speeds for b in batch]))
-                model(rgb, pc, rp, ws)
+                spec.forward(model, {"rgb": rgb, "point_cloud": pc, "route_points": rp, "wheel_speeds": ws})
     finally:
         for bn, momentum in zip(bns, saved_momentum):
             bn.momentum = momentum

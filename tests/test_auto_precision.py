@@ -111,9 +111,9 @@ def test_measure_compares_every_candidate_with_fp32_frame_by_frame():
         def __init__(self, wp_off, st_off):
             self.wp_off, self.st_off, self.calls = wp_off, st_off, 0
 
-        def run_cells(self, rgb, bev_cells, route_points, wheel_speeds):
+        def run_check(self, frame):
             self.calls += 1
-            k = float(rgb[0, 0, 0, 0])  # the frame's number
+            k = float(frame.rgb[0, 0, 0, 0])  # the frame's number
             seg = np.zeros((2, 2), np.uint8)
             seg[0, 0] = self.st_off > 0
             return RawOutputs(seg, np.full((3, 2), k + self.wp_off * k, np.float32), 0.1 + self.st_off * k, 0.5)
@@ -129,6 +129,29 @@ def test_measure_compares_every_candidate_with_fp32_frame_by_frame():
     assert backends["bf16"].calls == 2 * (1 + len(frames)) and bf16.median_ms >= 0  # an untimed call per block
     with pytest.raises(ValueError, match="needs the fp32 backend"):
         precision.measure({"bf16": Fake(0, 0)}, frames)
+
+
+def test_a_command_no_precision_has_is_no_deviation_and_one_only_fp32_has_is_infinite():
+    import numpy as np
+
+    from deepipc.runtime import RawOutputs
+
+    class Waypoints:  # AIM-MT: waypoints only; ``lose`` drops the commands fp32 has (a broken candidate)
+        def __init__(self, steering):
+            self.steering = steering
+
+        def run_check(self, frame):
+            return RawOutputs(np.zeros((2, 2), np.uint8), np.zeros((4, 2), np.float32), self.steering, self.steering)
+
+    frames = [precision.CheckFrame(np.zeros((1, 2, 2, 3), np.uint8), None, np.zeros((1, 2, 2), np.float32),
+                                   np.zeros((1, 2), np.float32), np.zeros((1, 2, 2, 3), np.float32))]
+    nan = float("nan")
+    _, bf16 = precision.measure({"fp32": Waypoints(nan), "bf16": Waypoints(nan)}, frames, blocks=1)
+    assert bf16.controls == bf16.controls_mean == 0.0
+    _, lost = precision.measure({"fp32": Waypoints(0.1), "bf16": Waypoints(nan)}, frames, blocks=1)
+    assert lost.controls == float("inf") and Rule().failures(lost)
+    back = Verdict.from_json(_verdict("k").to_json().replace('"controls": 0.0', '"controls": Infinity', 1))
+    assert float("inf") in [m.controls for m in back.measured]  # a cached verdict may hold it
 
 
 # --- the cached verdict -----------------------------------------------------------------------------------------------

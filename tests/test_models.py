@@ -141,14 +141,16 @@ def test_the_predictor_runs_every_model_from_its_checkpoint(name, waypoints, bev
 
 
 @pytest.mark.parametrize("name", ["aim-mt", "huang"])
-def test_a_baseline_runs_on_onnxruntime_as_eager_does_and_refuses_openvino(name, tmp_path):
+def test_a_baseline_runs_on_onnxruntime_as_eager_does(name, tmp_path):
     from deepipc.inference import Predictor
+    from deepipc.runtime import openvino_available
 
-    with pytest.raises(BackendUnavailableError, match=f"model '{name}' has the backends \\['eager', 'onnxruntime'\\]"):
-        Predictor.untrained("tiny", model=name, backend="openvino", warmup_runs=0)
-    with pytest.raises(BackendUnavailableError, match="runs in fp32 only, not 'bf16'"):
+    with pytest.raises(BackendUnavailableError, match="runs in fp32 only on onnxruntime, not 'bf16'"):
         Predictor.untrained("tiny", model=name, backend="onnxruntime", precision="bf16", warmup_runs=0)
-    p = Predictor.untrained("tiny", model=name, backend="fast", cache_dir=tmp_path, num_threads=1, warmup_runs=1)
+    fast = Predictor.untrained("tiny", model=name, backend="fast", cache_dir=tmp_path, num_threads=1, warmup_runs=0)
+    assert fast.backend.name == ("openvino" if openvino_available() else "onnxruntime")  # tests/test_baseline_backends
+    p = Predictor.untrained("tiny", model=name, backend="onnxruntime", cache_dir=tmp_path, num_threads=1,
+                            warmup_runs=1)
     assert p.backend.name == "onnxruntime" and p.backend.path.is_file()
     observations = [_observation(seed) for seed in range(3)]
     dev = p.compare_with_eager(observations)
