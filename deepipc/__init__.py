@@ -12,5 +12,5 @@ node do not pay for torch):
   ``model`` (DeepIPC), ``losses``, ``mgn``, ``metrics``, ``checkpoint``, ``flops``; the baselines
   ``aim_mt``, ``huang``; ``models`` (the registry choosing DeepIPC, AIM-MT or Huang by name)
 - inference: ``inference`` (``Predictor``, ``Prediction``), ``backends`` (eager, ONNX Runtime, OpenVINO),
-  ``single_graph`` (the baselines on ONNX Runtime), ``precision`` (the precision chosen for this CPU, no torch)
+  ``single_graph`` (the baselines as one graph on ONNX Runtime and OpenVINO), ``precision`` (the precision chosen for this CPU, no torch)
 """

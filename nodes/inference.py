@@ -12,8 +12,8 @@ Model choice: ``--checkpoint PATH`` (the default is the project's shipped checkp
 ``--untrained CONFIG`` (with ``--model``) for a clearly labelled random model (pipeline smoke runs). The checkpoint
 names its model (``deepipc``, ``aim-mt``, ``huang``: ``deepipc.models``), and the node runs whichever it is; the
 baselines have no BEV image and Huang et al. no waypoints (:func:`plan_waypoints`). ``--backend`` picks the CPU
-runtime (``fast``: OpenVINO if installed, else ONNX Runtime, for DeepIPC; ONNX Runtime for the baselines; ``eager``
-is the PyTorch reference). ``--precision auto`` (the default) runs the fastest precision this CPU has natively that
+runtime (``fast``: OpenVINO if installed, else ONNX Runtime, for every model; ``eager`` is the PyTorch
+reference). ``--precision auto`` (the default) runs the fastest precision this CPU has natively that
 stays within :mod:`deepipc.precision`'s rule of fp32 on the loaded checkpoint, measured at the first start and
 cached; the node logs the CPU's capabilities and the choice at start, one line each.
 """

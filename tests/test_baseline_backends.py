@@ -170,3 +170,16 @@ def test_auto_judges_the_outputs_each_baseline_has_and_caches_its_verdict(name, 
     again = Predictor.untrained("tiny", model=name, backend="openvino", precision="auto", cache_dir=tmp_path,
                                 num_threads=1, warmup_runs=0)
     assert again.backend.auto.cached and again.backend.precision == v.precision
+
+
+def test_table_2_times_all_three_models_on_the_same_fast_backend(tmp_path, monkeypatch):
+    from deepipc.checkpoint import save_checkpoint
+    from study.compare import measure_latency
+
+    monkeypatch.setenv("DEEPIPC_CACHE_DIR", str(tmp_path / "cache"))
+    backends = {}
+    for name in ("deepipc", "aim-mt", "huang"):
+        torch.manual_seed(0)
+        path = save_checkpoint(tmp_path / f"{name}.pt", get_spec(name).build("tiny"))
+        backends[name] = measure_latency(str(path), "fast", repeats=2, threads=1)["backend"]
+    assert set(backends.values()) == {f"openvino-{'bf16' if _has_bf16() else 'fp32'}"}, backends
