@@ -36,6 +36,14 @@ mixed up.
 
     .venv/bin/python bench/inference.py --precision auto --json   # what the inference node would pick, and why
 
+    .venv/bin/python bench/inference.py --model deepipc,aim-mt,huang --interleave --precision bf16 --json
+
+``--interleave`` compares the models with each other instead of with eager: per config, every model's fast backend
+runs one frame in turn (round robin, ``--repeats`` rounds, network time of ``backend.run``), so all see the same
+machine load; it reports each model's median and the median over rounds of its time divided by the first model's
+in the same round (``ratio``), the figure to trust on a loaded machine. JSON: {"cpu", "interleaved": {config:
+{model: {"median_ms", "ratio", "backend"}}}}.
+
 With ``--precision auto`` each config's object gains ``auto``: the chosen precision, the reason, whether the verdict
 came from the cache, and each candidate's median network time and deviation from fp32 (``deepipc.precision``).
 """
@@ -181,6 +189,27 @@ def bench_config(model: DeepIPC, fast_backend: str, repeats: int, num_obs: int, 
     }
 
 
+def interleaved(models: dict[str, list], repeats: int, threads: int | None, cache_dir: str | None,
+                precision: str | None) -> dict:
+    """``models``: config -> [network, ...]; each config's fast backends run round robin (see the module doc)."""
+    out = {}
+    observations = [synthetic_observation(seed=100 + i) for i in range(4)]
+    for cfg, nets in models.items():
+        ps = [Predictor(net, "fast", precision=precision, num_threads=threads, cache_dir=cache_dir) for net in nets]
+        names = [spec_of(net).name for net in nets]
+        inputs = [[p.preprocessor(o) for o in observations] for p in ps]
+        times = [[] for _ in ps]
+        for r in range(repeats):
+            for k, p in enumerate(ps):
+                t0 = time.perf_counter()
+                p.backend.run(inputs[k][r % len(observations)])
+                times[k].append((time.perf_counter() - t0) * 1e3)
+        out[cfg] = {n: {"median_ms": round(statistics.median(t), 2),
+                        "ratio": round(statistics.median(a / b for a, b in zip(t, times[0])), 2),
+                        "backend": f"{p.backend.name}-{p.backend.precision}"} for n, t, p in zip(names, times, ps)}
+    return out
+
+
 def layer_times(backend, frames: list[NetworkInputs], runs: int = 10) -> dict:
     """Perception-graph time per OpenVINO kernel kind (exec type, e.g. ``jit_avx2_I8``; ms per frame, median
     frame of ``runs``), from OpenVINO's own counters (``PERF_COUNT``) on a separately compiled copy."""
@@ -251,6 +280,8 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default="deepipc",
                         help=f"comma-separated models of the registry: {', '.join(MODEL_NAMES)} (default deepipc)")
     parser.add_argument("--configs", default="paper,lite", help="comma-separated presets (default paper,lite)")
+    parser.add_argument("--interleave", action="store_true",
+                        help="time the models against each other, round robin per config (see above), not eager")
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per backend and config (default 30)")
     parser.add_argument("--observations", type=int, default=4, help="distinct synthetic observations (default 4)")
     parser.add_argument("--block", type=int, default=10, help="calls per backend before switching (default 10)")
@@ -302,6 +333,19 @@ def main(argv=None) -> int:
                     calibrate_batchnorm(model, seed=args.seed)
                 models[name if model_name == "deepipc" else f"{model_name}-{name}"] = model.eval()
     print(cpu.describe())
+    if args.interleave:
+        if args.checkpoint or len(models) < 2:
+            parser.error("--interleave compares two or more models of --model, without --checkpoint")
+        by_config: dict[str, list] = {}
+        for model in models.values():
+            by_config.setdefault(model.config.name, []).append(model)
+        results["interleaved"] = interleaved(by_config, args.repeats, args.threads, args.cache_dir, args.precision)
+        for cfg, row in results["interleaved"].items():
+            print(f"[{cfg}] " + ", ".join(f"{n} {r['backend']} {r['median_ms']} ms ({r['ratio']}x)"
+                                          for n, r in row.items()))
+        if args.json:
+            print(json.dumps(results))
+        return 0
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, OMP_WAIT_POLICY="
           f"{os.environ.get('OMP_WAIT_POLICY')}; fast backend {fast_backend}; {args.repeats} timed calls per backend, "
           f"alternating")
