@@ -253,6 +253,33 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
         raise
 
 
+def expert_drive(world, spec: RunSpec, *, max_s: float, cache_dir=None) -> dict:
+    """Whether the expert completes this run's route (same world, run seed, parked cars and agents) within ``max_s``
+    simulated seconds: the check that a route is drivable at all before a model is scored on it. No camera, nothing
+    recorded (the expert drives from the map), so it costs a few seconds."""
+    from drivers_mock.expert import ExpertCore
+    from drivers_mock.sim import build_sim
+    from bus.lockstep import Lockstep
+
+    t0 = time.perf_counter()
+    route = world.route(spec.route)
+    if spec.section is not None:
+        route = route.section(*spec.section)
+    sim = build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir,
+                    agents=spec.agents)
+    ls = Lockstep()
+    for core in sim.cores:
+        if core is sim.camera:
+            continue
+        if core is sim.whill:  # the expert drives with the joystick: no autonomy command comes, by design
+            core.intermittent = (*core.intermittent, "cmd")
+        ls.add(core)
+    expert = ExpertCore(sim.route, sim.scene)
+    ls.add(expert)
+    ls.run_until(int(max_s * NS), stop=lambda: expert.done)
+    return {"completed": bool(expert.done), "sim_s": ls.now_ns / NS, "wall_s": time.perf_counter() - t0}
+
+
 def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, camera_hz, max_s, tail_s,
                       t0) -> dict:
     from drivers_mock.expert import ExpertCore

@@ -180,6 +180,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drive the test routes of towns 1..N (world seeds no training data came from) and write one "
                         "table over them (OUT/towns.*), each town's Table 4 in OUT/town_<seed>/")
     g.add_argument("--world-seeds", default=None, metavar="A,B,C", help="the same for these world seeds")
+    g.add_argument("--expert-check", action=argparse.BooleanOptionalAction, default=None,
+                   help="drive the expert on each drive first (no camera: seconds); a drive it cannot complete "
+                        "either (a run's parked cars block the route) is reported as blocked and kept out of the "
+                        "towns table's scores (default: on with --towns / --world-seeds, off otherwise)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -187,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
     from study.towns import town_seeds
 
     seeds = town_seeds(args.towns, args.world_seeds, args.world_seed)  # refused before anything is loaded
+    if args.expert_check is None:
+        args.expert_check = len(seeds) > 1 or bool(args.towns)
     conds = [c for c in args.conditions.split(",") if c]
     if args.untrained:
         predictor, name = Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads,
@@ -222,7 +228,7 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
     """Table 4 of one town: every selected test route, condition and run seed driven; written to ``out``."""
     from deepipc.evaluate import ONLINE_COLUMNS, markdown_table, summarize, write_results
     from drivers_mock.world import resolve_world
-    from study.collect import select_routes
+    from study.collect import RunSpec, expert_drive, select_routes
 
     world = resolve_world(None, world_seed, args.world_cache)
     names = world.route_names("test")
@@ -235,6 +241,16 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
                                      stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache,
                                      agents=args.agents)
                 rec["world_seed"] = world_seed
+                if args.expert_check:
+                    limit = args.max_s if args.max_s is not None else \
+                        max(120.0, 3.0 * world.route(route).length_m / SPEED_SETTING_MPS)
+                    ex = expert_drive(world, RunSpec(route, "test", cond, seed, agents=args.agents), max_s=limit,
+                                      cache_dir=args.world_cache)
+                    rec["expert_completed"] = ex["completed"]
+                    if not ex["completed"]:
+                        print(f"town {world_seed} {route} {cond} r{seed}: the expert does not complete this drive "
+                              f"in {limit:.0f} s either: blocked, kept out of the towns table's scores",
+                              file=sys.stderr, flush=True)
                 if not args.no_plots:
                     png = plot_run(rec, sim, out / "online" / f"{route}_{cond}_r{seed}.png")
                     rec["plot"] = str(png) if png else None

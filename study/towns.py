@@ -21,6 +21,10 @@ Causes come from the safety driver's own words for each take-over (``drivers_moc
 A take-over in which the safety driver, boxed in, had to push the vehicle back onto the lane is counted once, by its
 cause; the push-backs are their own column (``repositioned``).
 
+A drive the expert cannot complete either (``eval-online --expert-check``, on by default for several towns: a
+run's parked cars can block a test route for everyone, the safety driver included, since it follows the expert's
+path) says nothing of the model: it is counted as ``blocked`` and kept out of every other column.
+
 Pure functions over the evaluation's per-route-drive records; ``study.eval_online`` drives and writes.
 """
 
@@ -86,6 +90,8 @@ def causes(events: Iterable[dict]) -> dict[str, int]:
 
 def _group(records: Sequence[dict], world_seed: int | None, condition: str) -> dict:
     rs = [r for r in records if r["condition"] == condition and (world_seed is None or r["world_seed"] == world_seed)]
+    blocked = [r for r in rs if r.get("expert_completed") is False]
+    rs = [r for r in rs if r.get("expert_completed") is not False]
     per_run: dict = {}
     for r in rs:
         per_run.setdefault((r["world_seed"], r["run_seed"]), []).append(r)
@@ -97,6 +103,7 @@ def _group(records: Sequence[dict], world_seed: int | None, condition: str) -> d
         cause.update(causes(r.get("events", [])))
     return {"town": "all" if world_seed is None else world_seed, "condition": condition,
             "towns": len({r["world_seed"] for r in rs}), "runs": len(per_run), "route_drives": len(rs),
+            "blocked": len(blocked), "blocked_drives": " ".join(f"town {r['world_seed']} {r['route']} r{r['run_seed']}" for r in blocked),
             "interventions_per_run_mean": float(np.mean(run_interventions)) if rs else math.nan,
             "interventions_per_run_std": float(np.std(run_interventions)) if rs else math.nan,
             "interventions_per_km": total / km if km > 0 else math.nan, "km": km, "interventions": total,
@@ -116,7 +123,7 @@ def towns_table(records: Sequence[dict]) -> list[dict]:
 
 def towns_markdown(rows: Sequence[dict], model: str) -> str:
     head = ["town", "condition", "runs", "interventions / run", "per km", "km", "collisions", "completed",
-            *CAUSES, "repositioned"]
+            *CAUSES, "repositioned", "blocked"]
     lines = [f"### Unseen towns: {model}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         town = "**all**" if r["town"] == "all" else str(r["town"])
@@ -125,5 +132,6 @@ def towns_markdown(rows: Sequence[dict], model: str) -> str:
             f"{r['interventions_per_run_mean']:.2f} +- {r['interventions_per_run_std']:.2f}",
             f"{r['interventions_per_km']:.2f}", f"{r['km']:.2f}", str(r["collisions"]),
             f"{100 * r['completed_fraction']:.0f} %",
-            *(str(r[f"cause_{k.replace(' ', '_')}"]) for k in CAUSES), str(r["repositioned"])]) + " |")
+            *(str(r[f"cause_{k.replace(' ', '_')}"]) for k in CAUSES), str(r["repositioned"]),
+            str(r["blocked"])]) + " |")
     return "\n".join(lines) + "\n"

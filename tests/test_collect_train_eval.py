@@ -249,9 +249,10 @@ def test_eval_online_over_two_towns_writes_each_towns_table_and_one_over_both(ch
     for ws in (1, 2):
         town = json.loads((out / f"town_{ws}" / "online.json").read_text())
         assert town["world_seed"] == ws and [r["world_seed"] for r in town["runs"]] == [ws]
+        assert town["runs"][0]["expert_completed"] is False  # checked by default with several towns; 2 s is short
     towns = json.loads((out / "towns.json").read_text())
     assert [(r["town"], r["condition"]) for r in towns["rows"]] == [(1, "noon"), (2, "noon"), ("all", "noon")]
-    assert towns["rows"][-1]["runs"] == 2 and towns["rows"][-1]["towns"] == 2
+    assert towns["rows"][-1]["blocked"] == 2  # the expert does not finish a route in 2 s either: nothing scored
     assert (out / "towns.csv").read_text().count("\n") == 4 and "| **all** | noon |" in (out / "towns.md").read_text()
 
 

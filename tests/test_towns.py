@@ -61,3 +61,15 @@ def test_the_table_per_town_and_over_all_towns():
 def test_a_town_with_nothing_driven_gives_nan_not_a_crash():
     rows = towns_table([_rec(1, "noon", 1, "a", 0, progress=0.0)])
     assert math.isnan(rows[0]["interventions_per_km"]) and rows[0]["km"] == 0.0
+
+
+def test_a_drive_the_expert_cannot_complete_is_blocked_and_kept_out_of_the_scores():
+    recs = [_rec(3, "noon", 1, "a", 0), _rec(3, "noon", 1, "b", 1, progress=0.8, reasons=["2.5 m off the route"])]
+    recs[0]["expert_completed"] = True
+    recs[1]["expert_completed"] = False  # a run's parked cars block route b for everyone
+    row = towns_table(recs)[0]
+    assert row["blocked"] == 1 and row["blocked_drives"] == "town 3 b r1"
+    assert row["route_drives"] == 1 and row["interventions"] == 0 and row["completed_fraction"] == 1.0
+    assert row["cause_off_the_route"] == 0 and row["km"] == pytest.approx(0.1)
+    unchecked = towns_table([_rec(3, "noon", 1, "b", 1, progress=0.8)])[0]  # no check made: scored as driven
+    assert unchecked["blocked"] == 0 and unchecked["interventions"] == 1
