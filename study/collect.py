@@ -226,16 +226,11 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
                 camera_hz: float = 4.0, max_s: float = 600.0, tail_s: float = 3.5, cache_dir=None,
                 compression_level: int = 3) -> dict:
     """Drive one run with the expert and record it to ``path``. Returns a summary dict."""
-    from drivers_mock.sim import build_sim
     from bus.lockstep import Lockstep
     from bus.mcap_io import McapWriter
 
     t0 = time.perf_counter()
-    route = world.route(spec.route)
-    if spec.section is not None:
-        route = route.section(*spec.section)
-    sim = build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir,
-                    agents=spec.agents)
+    sim = _run_sim(world, spec, cache_dir)
     ls = Lockstep()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".mcap.part")
@@ -253,27 +248,41 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
         raise
 
 
+def _run_sim(world, spec: RunSpec, cache_dir):
+    """The simulated devices of one run: its route (or section), condition, run seed and agents."""
+    from drivers_mock.sim import build_sim
+
+    route = world.route(spec.route)
+    if spec.section is not None:
+        route = route.section(*spec.section)
+    return build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir,
+                     agents=spec.agents)
+
+
+def _add_plant(ls, sim, *, camera) -> None:
+    """The run's device cores into ``ls`` for an expert drive: the camera as ``camera(core)`` makes it (None: no
+    camera, the expert drives from the map), the WHILL told that no autonomy command comes."""
+    for core in sim.cores:
+        if core is sim.camera:
+            if camera is None:
+                continue
+            core = camera(core)
+        if core is sim.whill:  # the expert drives with the joystick: no autonomy command comes, by design
+            core.intermittent = (*core.intermittent, "cmd")
+        ls.add(core)
+
+
 def expert_drive(world, spec: RunSpec, *, max_s: float, cache_dir=None) -> dict:
     """Whether the expert completes this run's route (same world, run seed, parked cars and agents) within ``max_s``
     simulated seconds: the check that a route is drivable at all before a model is scored on it. No camera, nothing
     recorded (the expert drives from the map), so it costs a few seconds."""
     from drivers_mock.expert import ExpertCore
-    from drivers_mock.sim import build_sim
     from bus.lockstep import Lockstep
 
     t0 = time.perf_counter()
-    route = world.route(spec.route)
-    if spec.section is not None:
-        route = route.section(*spec.section)
-    sim = build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir,
-                    agents=spec.agents)
+    sim = _run_sim(world, spec, cache_dir)
     ls = Lockstep()
-    for core in sim.cores:
-        if core is sim.camera:
-            continue
-        if core is sim.whill:  # the expert drives with the joystick: no autonomy command comes, by design
-            core.intermittent = (*core.intermittent, "cmd")
-        ls.add(core)
+    _add_plant(ls, sim, camera=None)
     expert = ExpertCore(sim.route, sim.scene)
     ls.add(expert)
     ls.run_until(int(max_s * NS), stop=lambda: expert.done)
@@ -295,13 +304,8 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
         counts[m.name] = counts.get(m.name, 0) + 1
 
     ls.tap(tap)
-    for core in sim.cores:
-        if core is sim.camera:
-            stride = CROP_HW[0] // store[0] if store else None
-            core = CroppedCamera(core, stride, camera_hz) if store else _rate(core, camera_hz)
-        if core is sim.whill:  # the expert drives with the joystick: no autonomy command comes, by design
-            core.intermittent = (*core.intermittent, "cmd")
-        ls.add(core)
+    stride = CROP_HW[0] // store[0] if store else None
+    _add_plant(ls, sim, camera=lambda cam: CroppedCamera(cam, stride, camera_hz) if store else _rate(cam, camera_hz))
     loc = LocalizationCore(GeoRoute(spec.route, sim.route.latlon))
     ls.add(loc)
     expert = ExpertCore(sim.route, sim.scene)
