@@ -24,7 +24,7 @@ from drivers_mock.cli_args import add_world_args, place_from_args
 from drivers_mock.lighting import lighting
 from drivers_mock.pose import pose_at
 from drivers_mock.render import CameraModel, Renderer, RenderOptions, ZED_HD720
-from drivers_mock.trouble import EFFECTS, TroubleError, add_trouble_arg, device_effects, of_device, run_effects
+from drivers_mock.trouble import EFFECTS, add_trouble_arg, device_option_type, of_device, run_effects
 from bus.core import Core, Inputs, Out
 
 
@@ -80,16 +80,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-depth-artifacts", action="store_true", help="no stereo-occlusion or drop-out NaN")
     g.add_argument("--mount-height", type=float, default=ZED_HD720.mount_height_m,
                    help=f"camera height above the ground, m (default {ZED_HD720.mount_height_m})")
-    g.add_argument("--camera-trouble", metavar="EFFECTS", type=_camera_effects, default="",
+    g.add_argument("--camera-trouble", metavar="EFFECTS", type=device_option_type("camera"), default="",
                    help=f"comma-separated: {', '.join(EFFECTS['camera'])} or all (default: none)")
     add_trouble_arg(g)
-
-
-def _camera_effects(text: str) -> frozenset[str]:
-    try:
-        return device_effects("camera", text)
-    except TroubleError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def camera_trouble(effects: frozenset[str], cam: CameraModel, condition: str, seed: int) -> CameraTrouble | None:

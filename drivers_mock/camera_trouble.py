@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivers_mock.trouble import EFFECTS
+from drivers_mock.trouble import check_device_effects
 
 MAX_BLUR_PX = 31
 
@@ -38,10 +38,7 @@ class CameraTroubleOptions:
     drop_probability: float = 0.025
 
     def __post_init__(self) -> None:
-        unknown = set(self.effects) - set(EFFECTS["camera"])
-        if unknown:
-            raise ValueError(f"camera trouble: unknown effect(s) {', '.join(sorted(unknown))}; known: "
-                             f"{', '.join(EFFECTS['camera'])}")
+        check_device_effects("camera", self.effects, "camera")
 
 
 class CameraTrouble:

@@ -39,7 +39,8 @@ from drivers_mock.cli_args import add_world_args, world_from_args
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.pose import pose_at
 from drivers_mock.sky import SkyView
-from drivers_mock.trouble import EFFECTS, TroubleError, add_trouble_arg, device_effects, of_device, run_effects
+from drivers_mock.trouble import (EFFECTS, add_trouble_arg, check_device_effects, device_option_type, of_device,
+                                  run_effects)
 from drivers_mock.world import World
 from bus.core import Core, Inputs, Out
 from units import NS
@@ -67,10 +68,7 @@ class GnssOptions:
     multipath_rate_blocked: float = 2.0
 
     def __post_init__(self) -> None:
-        unknown = set(self.trouble) - set(EFFECTS["gnss"])
-        if unknown:
-            raise ValueError(f"GNSS trouble: unknown effect(s) {', '.join(sorted(unknown))}; known: "
-                             f"{', '.join(EFFECTS['gnss'])}")
+        check_device_effects("gnss", self.trouble, "GNSS")
 
 
 class MockGnss(Core):
@@ -191,17 +189,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dropout-s", type=float, default=3.0, help="length of an outage (default 3 s)")
     g.add_argument("--dropout-silent", action="store_true",
                    help="publish nothing during an outage instead of 'no fix' messages")
-    g.add_argument("--gnss-trouble", metavar="EFFECTS", type=_gnss_effects, default="",
+    g.add_argument("--gnss-trouble", metavar="EFFECTS", type=device_option_type("gnss"), default="",
                    help=f"trouble near buildings, comma-separated: {', '.join(EFFECTS['gnss'])} or all "
                         "(default: none)")
     add_trouble_arg(g)
-
-
-def _gnss_effects(text: str) -> frozenset[str]:
-    try:
-        return device_effects("gnss", text)
-    except TroubleError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def options_from_args(args: argparse.Namespace, world: World) -> GnssOptions:

@@ -68,15 +68,32 @@ def device_effects(device: str, spec: str, where: str | None = None) -> frozense
     return frozenset(PRESETS[device] if "all" in names else (f"{device}.{n}" for n in names))
 
 
-def _spec_type(text: str) -> frozenset[str]:
-    try:
-        return parse_spec(text, None)
-    except TroubleError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+def _option_type(parse):
+    """An argparse ``type`` of ``parse``: its TroubleError becomes the option's error message."""
+    def typed(text: str) -> frozenset[str]:
+        try:
+            return parse(text)
+        except TroubleError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+    return typed
+
+
+def device_option_type(device: str):
+    """The argparse ``type`` of a device's own option (``--gnss-trouble float,multipath``)."""
+    return _option_type(lambda text: device_effects(device, text))
+
+
+def check_device_effects(device: str, effects: Iterable[str], label: str) -> None:
+    """A device's options name only its own effects (``label`` names the device in the error)."""
+    unknown = set(effects) - set(EFFECTS[device])
+    if unknown:
+        raise ValueError(f"{label} trouble: unknown effect(s) {', '.join(sorted(unknown))}; known: "
+                         f"{', '.join(EFFECTS[device])}")
 
 
 def add_trouble_arg(g) -> None:
-    g.add_argument("--sensor-trouble", metavar="SPEC", type=_spec_type, default="",
+    g.add_argument("--sensor-trouble", metavar="SPEC", type=_option_type(lambda text: parse_spec(text, None)),
+                   default="",
                    help=f"sensor trouble to simulate: effects ({', '.join(ALL)}) or presets "
                         f"({', '.join(PRESETS)}), comma-separated; this device uses its own (default: none)")
 
