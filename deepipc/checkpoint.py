@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
+from .atomic_file import write_file_atomic
 from .control import PolicyWeights
 from .models import DEFAULT_MODEL, UnknownModelError, config_differences, get_spec, spec_of
 
@@ -110,18 +110,7 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, metadata: T
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "metadata": metadata.to_dict(),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_file_atomic(path, lambda f: torch.save(payload, f), binary=True)
 
 
 def read_checkpoint_file(path: str | os.PathLike) -> dict[str, Any]:

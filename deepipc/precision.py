@@ -60,7 +60,6 @@ import logging
 import math
 import os
 import statistics
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from importlib import metadata as importlib_metadata
@@ -69,6 +68,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from .atomic_file import write_file_atomic
 from .config import DeepIPCConfig
 from .cpu import CpuInfo
 from .runtime import ExportedGraphs, OpenVinoBackend, OpenVinoCompiled, _import_openvino
@@ -253,17 +253,7 @@ def load_verdict(path: Path, key: str, cpu: CpuInfo) -> Verdict | None:
 def save_verdict(path: Path, verdict: Verdict) -> bool:
     """Writes the verdict atomically; False (logged) when it cannot: the next start then measures again."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(verdict.to_json())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        write_file_atomic(path, lambda f: f.write(verdict.to_json()))
     except OSError as e:
         log.warning("could not write the precision verdict %s (%s): the next start measures again", path, e)
         return False

@@ -24,12 +24,12 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
+from .atomic_file import write_file_atomic
 from .config import DeepIPCConfig
 from .control import PolicyWeights
 from .runtime import EXPORT_VERSION, ONNX_OPSET, CacheEntryError, ExportedGraphs, default_cache_dir, file_sha256
@@ -102,17 +102,7 @@ def save(checkpoint: str | os.PathLike, checkpoint_sha256: str, config: DeepIPCC
     try:
         if graphs.directory.parent != entry.parent.parent / "onnx":
             raise CacheEntryError(f"the export {graphs.directory} is not in this cache ({entry.parent.parent})")
-        entry.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=entry.name + ".", dir=entry.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(data, f, indent=1, sort_keys=True)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, entry)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        write_file_atomic(entry, lambda f: json.dump(data, f, indent=1, sort_keys=True))
     except (OSError, ValueError, TypeError) as e:
         log.warning("could not write the prepared entry %s (%s): the next start loads with torch again", entry, e)
         return None

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .atomic_file import write_file_atomic
 from .checkpoint import TrainingMetadata, save_checkpoint
 from .dataset import START_S
 from .losses import DrivingTargets
@@ -258,9 +259,7 @@ class Trainer:
             "history": self.history, "train_time_s": self.train_time_s,
             "torch_rng": torch.get_rng_state(), "val_samples": len(self.val_set),
         }
-        tmp = self.state_path.with_suffix(".pt.tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, self.state_path)
+        write_file_atomic(self.state_path, lambda f: torch.save(state, f), binary=True)
 
     def load_state(self) -> bool:
         if not self.state_path.is_file():
