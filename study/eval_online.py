@@ -212,14 +212,15 @@ def run(args: argparse.Namespace) -> int:
     if several:
         write_towns(out, records, name, predictor.model_name)
     if args.json:
-        line = {c: {"interventions_mean": d["interventions_mean"], "intervention_s_mean": d["intervention_s_mean"],
-                    "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"],
-                    "runs": d["runs"], "interventions_per_route_drive": d["interventions_per_route_drive"]}
-                for c, d in summaries[seeds[0]].items()}
         if several:
             line = {str(ws): {c: {"interventions_mean": d["interventions_mean"],
                                   "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"]}
                               for c, d in summ.items()} for ws, summ in summaries.items()}
+        else:
+            line = {c: {"interventions_mean": d["interventions_mean"], "intervention_s_mean": d["intervention_s_mean"],
+                        "completed_fraction": d["completed_fraction"], "collisions": d["collisions_total"],
+                        "runs": d["runs"], "interventions_per_route_drive": d["interventions_per_route_drive"]}
+                    for c, d in summaries[seeds[0]].items()}
         print(json.dumps(line))
     return 0
 
