@@ -55,6 +55,10 @@ class WhillCore(BridgeCore):
     # between plan and wheels, as the actuator's own wake on a plan removed on its side). The tick stays: it
     # repeats the command, drops a stale one and reads the chair's frames.
     wake_on = ("cmd", "manual")
+    # ... but at most one write per WAKE_WRITE_GAP_S between ticks: a flood of commands (a publisher gone wrong)
+    # must not queue joystick frames faster than the 38400-baud line carries them (~3.5 kB/s; a frame is 7 bytes),
+    # or every later command, a stop included, would wait behind the backlog. 100 Hz at most, ticks included.
+    WAKE_WRITE_GAP_S = 0.01
 
     def __init__(self, link, *, model: str = "cr2", interval_ms: int = 50, codec=None,
                  mapping: W.DriveMapping | None = None, power_on: str = "at-start", silent_s: float = 1.0,
@@ -83,6 +87,7 @@ class WhillCore(BridgeCore):
         self.applied = (0.0, 0.0, "none")
         self._opens = 0
         self._power = False
+        self._last_drive_write_ns: int | None = None  # the last joystick frame written (WAKE_WRITE_GAP_S)
 
     # -- start-up ----------------------------------------------------------------------------------------------
     def _startup(self, now_ns: int, opened: bool, writes: list[bytes]) -> None:
@@ -120,12 +125,17 @@ class WhillCore(BridgeCore):
         self._startup(now_ns, self.check_link(st, now_ns), writes)
 
         steering, throttle, source = self.choose(inp)
-        if source == "none" and self.idle == "release":
-            writes.append(self.codec.joystick(0, 0, user_control=True))  # the chair's own joystick drives
-            self.counters["tx.release"] += 1
+        if not inp.tick and self._last_drive_write_ns is not None and \
+                now_ns - self._last_drive_write_ns < int(self.WAKE_WRITE_GAP_S * NS):
+            self.counters["tx.wake_skipped"] += 1  # the next wake or tick writes the newest command
         else:
-            writes.append(self.mapping.encode(self.codec, steering, throttle))
-            self.counters[f"tx.{self.mapping.mode}"] += 1
+            self._last_drive_write_ns = now_ns
+            if source == "none" and self.idle == "release":
+                writes.append(self.codec.joystick(0, 0, user_control=True))  # the chair's own joystick drives
+                self.counters["tx.release"] += 1
+            else:
+                writes.append(self.mapping.encode(self.codec, steering, throttle))
+                self.counters[f"tx.{self.mapping.mode}"] += 1
         front, side = self.mapping.values(steering, throttle)
         # What the WHILL applies is the clamped command (the mapping clamps and rounds).
         applied_st = max(-1.0, min(1.0, steering))

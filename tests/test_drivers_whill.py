@@ -307,6 +307,24 @@ def test_a_new_command_goes_to_the_chair_when_it_arrives_not_on_the_next_tick():
     assert not outs  # no chair frame came in: nothing to publish, and no extra "no chair" state on a wake
 
 
+
+def test_a_flood_of_commands_is_written_at_most_every_10_ms_between_ticks():
+    # a publisher gone wrong must not queue joystick frames faster than 38400 baud carries them
+    r = _Rig()
+    for _ in range(30):
+        r.cmd(0.3, 0.6)
+        r.step()
+    n = len(r.joysticks())
+    for i in range(10):  # 10 commands 2 ms apart, each waking the bridge
+        r.cmd(-0.5, 0.1 * (i + 1))
+        r.step(2, tick=False)
+    wrote = r.joysticks()[n:]
+    assert [t - wrote[0][0] for t, _, _ in wrote] == [0, 10 * MS]  # 10 and 20 ms after the tick; those between skipped
+    assert r.core.counters["tx.wake_skipped"] == 8
+    r.step(30)  # the tick writes the newest command whatever the gap
+    assert r.joysticks()[-1][1:] == (100, -50)
+
+
 def test_core_publishes_state_per_frame_and_goes_degraded_when_silent():
     from bus.lockstep import decoded
 
