@@ -106,14 +106,24 @@ def test_secure_pipeline_drives_and_tools_work(tmp_path, children):
 
     # The operator engages (the actuator starts disengaged), with its own certificate.
     op = secure_session(certs, "operator", ep)
-    applied = []
+    # The WHILL applies the actuator's commands (zeros) while it is disengaged too, so what says the request
+    # got through is the actuator's own state: no longer "disengaged" (engaged, or held for another reason such
+    # as a stale plan). A first request can be lost while the new session's routes are still being set up, so
+    # it is re-sent until then.
+    applied, states = [], []
     wsub = op.declare_subscriber(K.key("whill.state"), lambda s: applied.append(decode(s.payload.to_bytes())))
+    asub = op.declare_subscriber(K.key("control.actuator"), lambda s: states.append(decode(s.payload.to_bytes())))
     pub = op.declare_publisher(K.key("control.engage"))
     t_end = time.monotonic() + 60
-    while time.monotonic() < t_end and not any(m["applied_source"] == "cmd" for m in applied[-5:]):
+
+    def accepted() -> bool:
+        return any(m["reason"] != "disengaged" for m in states[-5:])
+
+    while time.monotonic() < t_end and not accepted():
         pub.put(encode("EngageRequest", {"engage": True, "requester": "test-operator"}, seq=0,
                        stamp_ns=time.time_ns(), source="operator-console", gen=7)[0])
-        time.sleep(0.5)  # re-send the request until the WHILL applies the actuator's commands (deadline 60 s)
+        time.sleep(0.5)  # re-send the request until the actuator has taken it (deadline 60 s)
+    assert accepted(), f"the actuator never took the engage request: {states[-1:] or 'no state'}"
     assert any(m["applied_source"] == "cmd" for m in applied), "the WHILL never applied an actuator command"
     line = _wait_file(run_dir / "actuator.log", r"ENGAGE request .*", 10).group(0)
     assert "source 'operator-console'" in line and "requester 'test-operator'" in line
@@ -146,6 +156,7 @@ def test_secure_pipeline_drives_and_tools_work(tmp_path, children):
     assert sw2.popen.wait(120) != 0
     print("observer swap:", sw2.lines[-1:])
     wsub.undeclare()
+    asub.undeclare()
     pub.undeclare()
     op.close()
     launch.stop(timeout=30)
