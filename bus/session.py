@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import threading
 from dataclasses import dataclass, field
 
@@ -246,6 +247,18 @@ def open_session(a: BusArgs | None = None):
         raise BusError(f"cannot open a zenoh session (connect endpoints {eps}): {e}. "
                        f"Is the router running? Start it with `deepipc router`.") from None
 
+
+
+def open_tool_session(args: argparse.Namespace):
+    """For a command-line tool (view, swap, replay, inspect, record): a session from its bus flags, or ``None``
+    after one ``error: ...`` line on stderr, on which the tool exits 2. Zenoh's own log stays at errors only, so
+    the tool's output is its own."""
+    init_logging("error")
+    try:
+        return open_session(BusArgs.from_namespace(args))
+    except BusError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return None
 
 _CONGESTION = {"block": "BLOCK", "drop": "DROP"}
 _PRIORITY = {"real_time": "REAL_TIME", "interactive_high": "INTERACTIVE_HIGH", "interactive_low": "INTERACTIVE_LOW",

@@ -490,11 +490,10 @@ def output_path(arg: str | None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bus.session import BusArgs, BusError, init_logging, open_session, publisher_options
+    from bus.session import open_tool_session, publisher_options
 
     logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(asctime)s recorder %(levelname)s "
                                                                         "%(message)s")
-    init_logging("error")
     try:
         keys = resolve_keys(args.keys, args.vehicle, args.prefix, include_sim=not args.no_sim)
         # Its own heartbeat is not recorded (its counters are in the file already).
@@ -518,10 +517,8 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    try:
-        session = open_session(BusArgs.from_namespace(args))
-    except BusError as e:
-        print(f"error: {e}", file=sys.stderr)
+    session = open_tool_session(args)
+    if session is None:
         return 2
 
     def on_sample(sample) -> None:

@@ -315,11 +315,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bus.session import BusArgs, BusError, init_logging, open_session, publisher_options
+    from bus.session import open_tool_session, publisher_options
 
     logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(asctime)s replay %(levelname)s "
                                                                         "%(message)s")
-    init_logging("error")
     paths = [Path(f) for f in args.files]
     for pth in paths:
         problem = mcap_problem(pth)
@@ -350,10 +349,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     stop = threading.Event()
     install_stop_handlers(stop)
-    try:
-        session = open_session(BusArgs.from_namespace(args))
-    except BusError as e:
-        print(f"error: {e}", file=sys.stderr)
+    session = open_tool_session(args)
+    if session is None:
         return 2
     pubs = {}
     try:

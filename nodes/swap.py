@@ -26,7 +26,7 @@ from pathlib import Path
 
 from bus import keys as K
 from bus import messages as M
-from bus.session import BusArgs, BusError, init_logging, open_session
+from bus.session import open_tool_session
 from bus.codec import MessageError, decode, encode
 
 
@@ -177,11 +177,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    init_logging("error")
-    try:
-        session = open_session(BusArgs.from_namespace(args))
-    except BusError as e:
-        print(f"error: {e}", file=sys.stderr)
+    session = open_tool_session(args)
+    if session is None:
         return 2
     try:
         rep = swap(session, args.device, args.to, vehicle=args.vehicle, prefix=args.prefix, replay_file=args.file,

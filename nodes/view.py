@@ -298,13 +298,10 @@ def run(args: argparse.Namespace) -> int:
                                             name="view-player", daemon=True))
             source = f"files={len(files)}"
         else:
-            from bus.session import BusArgs, BusError, init_logging, open_session
+            from bus.session import open_tool_session
 
-            init_logging("error")
-            try:
-                session = open_session(BusArgs.from_namespace(args))
-            except BusError as e:
-                print(f"error: {e}", file=sys.stderr)
+            session = open_tool_session(args)
+            if session is None:
                 return 2
 
             def on_sample(sample) -> None:
