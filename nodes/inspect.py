@@ -9,24 +9,30 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import threading
 import time
 from collections import defaultdict, deque
+from contextlib import contextmanager
 
 from bus import keys as K
-from bus.session import BusArgs, BusError, init_logging, open_session
+from bus.session import open_tool_session
 from bus.codec import MessageError, decode
 from units import NS
 
 
-def _session(args):
-    init_logging("error")
+@contextmanager
+def _subscribed(session, args: argparse.Namespace, on_sample):
+    """``hz`` and ``echo``: ``on_sample`` on every key of ``--keys`` while the block runs, which Ctrl-C ends as
+    the block's end does; then the subscribers are undeclared and the session is closed."""
+    subs = [session.declare_subscriber(K.resolve(k, args.vehicle, args.prefix), on_sample) for k in args.keys]
     try:
-        return open_session(BusArgs.from_namespace(args))
-    except BusError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return None
+        yield
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        session.close()
 
 
 # -- deepipc nodes -----------------------------------------------------------------------------------------------
@@ -42,7 +48,7 @@ def live_nodes(session, vehicle: str | None, prefix: str, timeout_s: float = 2.0
 
 
 def run_nodes(args: argparse.Namespace) -> int:
-    session = _session(args)
+    session = open_tool_session(args)
     if session is None:
         return 2
     statuses: dict[tuple[str, str], dict] = {}
@@ -195,7 +201,7 @@ class PublishedRates:
 
 
 def run_hz(args: argparse.Namespace) -> int:
-    session = _session(args)
+    session = open_tool_session(args)
     if session is None:
         return 2
     meter = RateMeter(args.window)
@@ -217,9 +223,8 @@ def run_hz(args: argparse.Namespace) -> int:
                     meter.rejected[key] += 1
                     meter.last_reject[key] = e.reason
 
-    subs = [session.declare_subscriber(K.resolve(k, args.vehicle, args.prefix), on_sample) for k in args.keys]
-    t_end = time.monotonic() + args.duration if args.duration else None
-    try:
+    with _subscribed(session, args, on_sample):
+        t_end = time.monotonic() + args.duration if args.duration else None
         while t_end is None or time.monotonic() < t_end:
             time.sleep(min(1.0, max(0.0, (t_end - time.monotonic()) if t_end else 1.0)))
             with lock:
@@ -233,12 +238,6 @@ def run_hz(args: argparse.Namespace) -> int:
                 rej = f" rejected {r['rejected']}" if r["rejected"] else ""
                 print(f"{key}: {r['hz']:.2f} Hz{exp}  max gap {r['max_gap_ms']} ms  {r['kib_per_s']} KiB/s{rej}",
                       flush=True)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        for s in subs:
-            s.undeclare()
-        session.close()
     if args.json:
         with lock:
             print(json.dumps(meter.report(time.monotonic_ns())))
@@ -247,7 +246,7 @@ def run_hz(args: argparse.Namespace) -> int:
 
 # -- deepipc echo ------------------------------------------------------------------------------------------------
 def run_echo(args: argparse.Namespace) -> int:
-    session = _session(args)
+    session = open_tool_session(args)
     if session is None:
         return 2
     done = threading.Event()
@@ -275,13 +274,6 @@ def run_echo(args: argparse.Namespace) -> int:
             if args.count and count[0] >= args.count:
                 done.set()
 
-    subs = [session.declare_subscriber(K.resolve(k, args.vehicle, args.prefix), on_sample) for k in args.keys]
-    try:
+    with _subscribed(session, args, on_sample):
         done.wait(args.duration if args.duration else None)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        for s in subs:
-            s.undeclare()
-        session.close()
     return 0 if (not args.count or count[0] >= args.count) else 1
