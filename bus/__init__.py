@@ -10,6 +10,6 @@ simulator and no device (``tests/test_import_rules.py`` checks it).
   (large payloads through one reused shared-memory provider), ``router``
   (``deepipc router``), ``security`` (certificates, TLS settings, the real-devices-need-TLS rule), ``acl`` (roles
   and the router's access control built from the process list);
-- files: ``mcap_io`` (the recording format), ``recording_check`` (is this a recording?), ``files`` (atomic writes,
+- files: ``mcap_io`` (the recording format), ``recording_check`` (is this a recording?), ``files`` (atomic JSON writes,
   a node's restart state in the run folder).
 """

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
+
+from atomic_file import write_text_atomic
 
 # Set by the launcher for every process it starts: the run's folder (logs, summaries, the nodes' RunState files).
 RUN_DIR_ENV = "DEEPIPC_RUN_DIR"
@@ -30,26 +31,8 @@ def new_run_dir(parent: str | Path, prefix: str = "") -> Path:
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    """Writes JSON via a temporary file in the same folder and a rename."""
+    """Writes JSON via a temporary file in the same folder and a rename: a reader sees the old file or the new."""
     write_text_atomic(path, json.dumps(obj, indent=1))
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Writes text via a temporary file in the same folder and a rename: a reader sees the old file or the new."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a summary is for everyone to read
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 class RunState:

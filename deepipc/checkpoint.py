@@ -27,7 +27,8 @@ from typing import Any, Mapping
 
 import torch
 
-from .atomic_file import write_file_atomic
+from atomic_file import write_file_atomic
+
 from .control import PolicyWeights
 from .models import DEFAULT_MODEL, UnknownModelError, config_differences, get_spec, spec_of
 

@@ -68,7 +68,8 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from .atomic_file import write_file_atomic
+from atomic_file import write_file_atomic
+
 from .config import DeepIPCConfig
 from .cpu import CpuInfo
 from .runtime import ExportedGraphs, OpenVinoBackend, OpenVinoCompiled, _import_openvino

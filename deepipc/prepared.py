@@ -29,7 +29,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
-from .atomic_file import write_file_atomic
+from atomic_file import write_file_atomic
+
 from .config import DeepIPCConfig
 from .control import PolicyWeights
 from .runtime import EXPORT_VERSION, ONNX_OPSET, CacheEntryError, ExportedGraphs, default_cache_dir, file_sha256

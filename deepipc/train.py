@@ -41,7 +41,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic_file import write_file_atomic
+from atomic_file import write_file_atomic
+
 from .checkpoint import TrainingMetadata, save_checkpoint
 from .dataset import START_S
 from .losses import DrivingTargets

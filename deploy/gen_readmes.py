@@ -24,7 +24,6 @@ import importlib
 import inspect
 import os
 import sys
-import tempfile
 import tomllib
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # run as a script, sys.path[0] is deploy/, not the repository
     sys.path.insert(0, str(REPO))
 
+from atomic_file import write_text_atomic  # noqa: E402
 from bus import keys as K  # noqa: E402
 from bus import messages as M  # noqa: E402
 from bus.core import Core  # noqa: E402
@@ -364,18 +364,6 @@ def updated(text: str, new_region: str, path: Path) -> str:
     return head + new_region + rest.split(END, 1)[1]
 
 
-def write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def stale(root: Path = REPO) -> dict[Path, str]:
     """README -> its up-to-date text, for every README under ``root`` whose generated region is out of date."""
     out = {}
@@ -408,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.check:
             print(f"stale: {_shown(path, args.root)} (run: .venv/bin/python {COMMAND})")
         else:
-            write_atomic(path, text)
+            write_text_atomic(path, text)
             print(f"wrote {_shown(path, args.root)}")
     return 1 if args.check and todo else 0
 

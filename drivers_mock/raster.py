@@ -22,7 +22,8 @@ import numpy as np
 from drivers_mock import classes as C
 from drivers_mock import materials as MAT
 from drivers_mock.lighting import Lighting
-from drivers_mock.world import Shape, World, _atomic_write, default_cache_dir
+from atomic_file import write_bytes_atomic
+from drivers_mock.world import Shape, World, default_cache_dir
 
 SHIFT = 3  # fixed-point bits for sub-cell polygon precision in cv2 drawing
 # Part of the cache path: bump it when rasterising or baking changes its output for the same world file.
@@ -108,7 +109,7 @@ def _save(path: Path, a: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     np.save(buf, a, allow_pickle=False)
-    _atomic_write(path, buf.getvalue())
+    write_bytes_atomic(path, buf.getvalue())
 
 
 # ---------------------------------------------------------------------------------------------------------------

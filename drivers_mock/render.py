@@ -47,7 +47,8 @@ from drivers_mock.lighting import lighting as lighting_of
 from drivers_mock.primitives import Primitives, compile_objects
 from drivers_mock.raycast import View, paint, visible_pieces
 from drivers_mock.scene import Scene
-from drivers_mock.world import _atomic_write, default_cache_dir
+from atomic_file import write_bytes_atomic
+from drivers_mock.world import default_cache_dir
 
 
 @dataclass(frozen=True)
@@ -171,7 +172,7 @@ def _save_fixed(path: Path, images: dict[str, np.ndarray]) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
         np.savez(buf, **images)
-        _atomic_write(path, buf.getvalue())
+        write_bytes_atomic(path, buf.getvalue())
     except OSError:
         pass  # a read-only cache only costs the next start its speed
 

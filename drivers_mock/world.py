@@ -31,13 +31,13 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from atomic_file import write_bytes_atomic
 from drivers_mock import classes as C
 from drivers_mock.agents import Agent, AgentError, read_agent
 from drivers_mock.geo import GeoOrigin
@@ -291,10 +291,8 @@ class World:
         return self.raw
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write(path, json.dumps(self.raw, indent=1).encode())
-        return path
+        # Atomic: processes starting together never read a half written world (each may generate the same one).
+        return write_bytes_atomic(path, json.dumps(self.raw, indent=1).encode())
 
     # -- parsing -----------------------------------------------------------------------------------------------
     @classmethod
@@ -459,20 +457,6 @@ def _densify(xy: np.ndarray, step: float) -> np.ndarray:
         n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
         out.extend(a + (b - a) * (k / n) for k in range(1, n + 1))
     return np.array(out)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Writes through a temporary file and a rename, so that processes starting together never read a half
-    written file (each may generate the same world; the contents are identical)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache and world files are for reading
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -397,15 +397,10 @@ def plot(report: dict, online_runs: dict[str, list[dict]], path: Path) -> Path:
     return path
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 # --- the command ---------------------------------------------------------------------------------------------------
 
 def run(args: argparse.Namespace) -> int:
+    from atomic_file import write_text_atomic
     from bus.files import write_json_atomic
     from deepipc.checkpoint import load_checkpoint
     from deepipc.model import count_parameters
@@ -464,8 +459,8 @@ def run(args: argparse.Namespace) -> int:
               "drives": {k: len(v) for k, v in drives_used.items()}, "test_drives": drives_used}
     md = markdown(report)
     print(md)
-    _write_text_atomic(out / "comparison.md", md)
-    _write_text_atomic(out / "comparison.csv", csv_text(report))
+    write_text_atomic(out / "comparison.md", md)
+    write_text_atomic(out / "comparison.csv", csv_text(report))
     write_json_atomic(out / "comparison.json", report)
     png = plot(report, online_runs, out / "comparison.png")
     print(f"wrote {out / 'comparison.md'}, .csv, .json, {png}", file=sys.stderr)

@@ -301,7 +301,8 @@ def write_towns(out: Path, records: list[dict], name: str, architecture: str) ->
     import csv
     import io
 
-    from bus.files import write_json_atomic, write_text_atomic
+    from atomic_file import write_text_atomic
+    from bus.files import write_json_atomic
     from study.towns import TRAINING_WORLD_SEEDS, towns_markdown, towns_table
 
     rows = towns_table(records)

@@ -13,7 +13,8 @@
   it (their bytes are made independently of the parsers they are tested against), a pipeline process or the study;
 - the study (``study``) is the only layer that joins the model, the cores and the simulator; it never needs a real
   bridge;
-- the homes of shared facts (``vehicle``, ``sensing``, ``units``) import nothing of the project's other packages.
+- the homes of shared facts and code (``vehicle``, ``sensing``, ``units``, ``atomic_file``) import nothing of
+  the project's other packages.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-PROJECT = ("deepipc", "bus", "nodes", "study", "drivers", "drivers_mock", "emulators", "vehicle", "sensing", "units")
-HOMES = ("vehicle", "sensing", "units")
+PROJECT = ("deepipc", "bus", "nodes", "study", "drivers", "drivers_mock", "emulators", "vehicle", "sensing", "units",
+           "atomic_file")
+HOMES = ("vehicle", "sensing", "units", "atomic_file")
 
 
 def _modules(package: str) -> list[Path]:
@@ -112,11 +114,11 @@ def test_homes_of_shared_facts_import_nothing_of_the_project(home):
     assert _violations(home, others + ("zenoh",)) == []
 
 
-def test_vehicle_and_units_need_only_the_standard_library():
+def test_vehicle_units_and_atomic_file_need_only_the_standard_library():
     """Every layer imports them, the model's numpy-only control and the bus's key table included."""
     import sys
 
-    for home in ("vehicle", "units"):
+    for home in ("vehicle", "units", "atomic_file"):
         for path in _modules(home):
             extern = {_top(n) for n in _imports(path)} - {home, "__future__"}
             assert extern <= set(sys.stdlib_module_names), f"{path.relative_to(REPO)} imports {extern}"

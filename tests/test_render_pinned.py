@@ -83,11 +83,11 @@ def test_a_changed_pixel_changes_the_digest(rendered):
 
 
 def write() -> None:
-    from drivers_mock.world import _atomic_write
+    from atomic_file import write_bytes_atomic
 
     out = {"about": "sha256 of each array of Renderer.render for tests/test_render_pinned.py's CASES",
            "frames": {name: digests(f) for name, f in frames()}}
-    _atomic_write(PINNED, (json.dumps(out, indent=1, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(PINNED, (json.dumps(out, indent=1, sort_keys=True) + "\n").encode())
 
 
 if __name__ == "__main__":
