@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass
 from typing import Mapping
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -45,7 +44,7 @@ from .baseline_common import MAX_DEPTH_M, authors_unet_rules, resnet_unet_decode
 from .baseline_common import convert_authors_state_dict as _convert
 from .classes import NUM_CLASSES
 from .config import CROP_HW, RGB_NORMALIZATIONS
-from .control import ControlConfig, PIDController, aim_point, desired_speed, heading_angle_deg, measured_speed
+from .control import PIDAgents
 from .losses import l1_loss, one_hot_target
 from .model import RGBNormalization, count_parameters
 from .resnet import RESNET18, RESNET34, ResNetFeatures, ResNetSpec, load_torchvision_resnet
@@ -284,34 +283,15 @@ class PIDDecision:
     measured_speed_mps: float
 
 
-class AIMMTController:
+class AIMMTController(PIDAgents):
     """PID only: DeepIPC's lateral and longitudinal PIDs (same gains and windows) on the first two waypoints; a
     PID throttle below ``config.agent_threshold`` (0.1) stops the vehicle. Stateful like DeepIPC's controller."""
 
-    def __init__(self, config: ControlConfig | None = None) -> None:
-        self.config = config or ControlConfig()
-        self.lateral_pid = PIDController(self.config.lateral, self.config.integral_window)
-        self.longitudinal_pid = PIDController(self.config.longitudinal, self.config.integral_window)
-
-    def reset(self) -> None:
-        self.lateral_pid.reset()
-        self.longitudinal_pid.reset()
-
     def step(self, waypoints, wheel_speeds) -> PIDDecision:
-        cfg = self.config
-        aim = aim_point(waypoints)
-        heading = heading_angle_deg(aim)
-        lateral_error = (heading - 90.0) * cfg.lateral_error_per_deg
-        pid_st = float(np.clip(self.lateral_pid.step(lateral_error), -1.0, 1.0))
-        target_speed = desired_speed(waypoints, cfg.desired_speed_gain)
-        speed = measured_speed(wheel_speeds, cfg.wheel_radius_m)
-        pid_th = float(np.clip(self.longitudinal_pid.step(target_speed - speed), 0.0, 1.0))
-        stopped = pid_th < cfg.agent_threshold
-        return PIDDecision(
-            steering=0.0 if stopped else pid_st, throttle=0.0 if stopped else pid_th, stopped=stopped,
-            pid_steering=pid_st, pid_throttle=pid_th, aim_point=(float(aim[0]), float(aim[1])),
-            heading_deg=heading, lateral_error=lateral_error, desired_speed_mps=target_speed,
-            measured_speed_mps=speed)
+        pid = self.pid_step(waypoints, wheel_speeds)
+        stopped = pid.pid_throttle < self.config.agent_threshold
+        return PIDDecision(steering=0.0 if stopped else pid.pid_steering,
+                           throttle=0.0 if stopped else pid.pid_throttle, stopped=stopped, **vars(pid))
 
 
 # --- the authors' parameter names ----------------------------------------------------------------------------------

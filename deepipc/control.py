@@ -247,21 +247,59 @@ class ControlDecision:
     measured_speed_mps: float
 
 
-class DeepIPCController:
-    """Algorithm 1: two PID agents on the waypoints plus the MLP agent's commands -> final steering and throttle.
+@dataclass(frozen=True)
+class PIDAgentsStep:
+    """What the two PID agents make of one step's waypoints and wheel speeds (the names of the decisions' fields)."""
+
+    pid_steering: float  # [-1, 1]
+    pid_throttle: float  # [0, 1]
+    aim_point: tuple[float, float]
+    heading_deg: float
+    lateral_error: float
+    desired_speed_mps: float
+    measured_speed_mps: float
+
+
+class PIDAgents:
+    """The two PID agents on the waypoints: lateral (the aim point's heading -> steering) and longitudinal (desired
+    minus measured speed -> throttle). DeepIPC's controller and the AIM-MT baseline's (PID only) are both built on
+    it, so the baseline drives with DeepIPC's very gains, windows and clipping.
 
     Stateful (the PIDs' histories); call :meth:`reset` when the vehicle stops being driven by this controller or an
     input source is swapped."""
 
-    def __init__(self, config: ControlConfig | None = None, weights: PolicyWeights | None = None) -> None:
+    def __init__(self, config: ControlConfig | None = None) -> None:
         self.config = config or ControlConfig()
-        self.weights = weights or PolicyWeights()
         self.lateral_pid = PIDController(self.config.lateral, self.config.integral_window)
         self.longitudinal_pid = PIDController(self.config.longitudinal, self.config.integral_window)
 
     def reset(self) -> None:
         self.lateral_pid.reset()
         self.longitudinal_pid.reset()
+
+    def pid_step(self, waypoints, wheel_speeds) -> PIDAgentsStep:
+        cfg = self.config
+        aim = aim_point(waypoints)
+        heading = heading_angle_deg(aim)
+        lateral_error = (heading - 90.0) * cfg.lateral_error_per_deg
+        pid_st = float(np.clip(self.lateral_pid.step(lateral_error), -1.0, 1.0))
+        target_speed = desired_speed(waypoints, cfg.desired_speed_gain)
+        speed = measured_speed(wheel_speeds, cfg.wheel_radius_m)
+        pid_th = float(np.clip(self.longitudinal_pid.step(target_speed - speed), 0.0, 1.0))
+        return PIDAgentsStep(pid_steering=pid_st, pid_throttle=pid_th, aim_point=(float(aim[0]), float(aim[1])),
+                             heading_deg=heading, lateral_error=lateral_error, desired_speed_mps=target_speed,
+                             measured_speed_mps=speed)
+
+
+class DeepIPCController(PIDAgents):
+    """Algorithm 1: two PID agents on the waypoints plus the MLP agent's commands -> final steering and throttle.
+
+    Stateful (the PIDs' histories); call :meth:`reset` when the vehicle stops being driven by this controller or an
+    input source is swapped."""
+
+    def __init__(self, config: ControlConfig | None = None, weights: PolicyWeights | None = None) -> None:
+        super().__init__(config)
+        self.weights = weights or PolicyWeights()
 
     def step(self, waypoints, mlp_steering: float, mlp_throttle: float, wheel_speeds) -> ControlDecision:
         """``waypoints`` (N >= 2, 2) local metres; MLP commands (clipped to [-1, 1] / [0, 1] here); wheel speeds
@@ -273,24 +311,11 @@ class DeepIPCController:
             raise ValueError(f"MLP commands must be finite, got steering={mlp_steering}, throttle={mlp_throttle}")
         mlp_st = float(np.clip(mlp_steering, -1.0, 1.0))
         mlp_th = float(np.clip(mlp_throttle, 0.0, 1.0))
-
-        aim = aim_point(wp)
-        heading = heading_angle_deg(aim)
-        lateral_error = (heading - 90.0) * cfg.lateral_error_per_deg
-        pid_st = float(np.clip(self.lateral_pid.step(lateral_error), -1.0, 1.0))
-
-        target_speed = desired_speed(wp, cfg.desired_speed_gain)
-        speed = measured_speed(ws, cfg.wheel_radius_m)
-        pid_th = float(np.clip(self.longitudinal_pid.step(target_speed - speed), 0.0, 1.0))
-
-        steering, throttle, branch = combine_agents(mlp_st, mlp_th, pid_st, pid_th, self.weights,
-                                                    cfg.agent_threshold)
-        return ControlDecision(
-            steering=steering, throttle=throttle, branch=branch,
-            mlp_steering=mlp_st, mlp_throttle=mlp_th, pid_steering=pid_st, pid_throttle=pid_th,
-            aim_point=(float(aim[0]), float(aim[1])), heading_deg=heading, lateral_error=lateral_error,
-            desired_speed_mps=target_speed, measured_speed_mps=speed,
-        )
+        pid = self.pid_step(wp, ws)
+        steering, throttle, branch = combine_agents(mlp_st, mlp_th, pid.pid_steering, pid.pid_throttle,
+                                                    self.weights, cfg.agent_threshold)
+        return ControlDecision(steering=steering, throttle=throttle, branch=branch, mlp_steering=mlp_st,
+                               mlp_throttle=mlp_th, **vars(pid))
 
 
 class RouteCommand(str, Enum):
