@@ -42,8 +42,7 @@ from torch import Tensor, nn
 
 from .baseline_common import MAX_DEPTH_M, authors_unet_rules, resnet_unet_decoder, unit_depth
 from .baseline_common import convert_authors_state_dict as _convert
-from .classes import NUM_CLASSES
-from .config import CROP_HW, RGB_NORMALIZATIONS
+from .config import RGB_NORMALIZATIONS, CameraInputConfig
 from .control import PIDAgents
 from .losses import l1_loss, one_hot_target
 from .model import RGBNormalization, count_parameters
@@ -51,16 +50,10 @@ from .resnet import RESNET18, RESNET34, ResNetFeatures, ResNetSpec, load_torchvi
 
 
 @dataclass(frozen=True)
-class AIMMTConfig:
+class AIMMTConfig(CameraInputConfig):
     """Every size of an AIM-MT network. The decoder widths, the neck (f4 -> f3 -> f2 -> f1 widths) and the GRU hidden
     size (the f1 width) follow the encoder's stage widths, as in the authors' code."""
 
-    name: str
-    input_height: int = 256
-    input_width: int = 512
-    crop_height: int = CROP_HW[0]
-    crop_width: int = CROP_HW[1]
-    num_classes: int = NUM_CLASSES
     encoder: ResNetSpec = RESNET34
     num_waypoints: int = 4
     rgb_normalization: str = "imagenet_rgb"
@@ -69,16 +62,7 @@ class AIMMTConfig:
     decoder_channels: tuple[int, int, int, int] | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"AIMMTConfig.name must be a non-empty string, got {self.name!r}")
-        for fname in ("input_height", "input_width"):
-            value = getattr(self, fname)
-            if not isinstance(value, int) or value <= 0 or value % 32:
-                raise ValueError(f"AIMMTConfig.{fname} must be a positive multiple of 32, got {value!r}")
-        for fname in ("crop_height", "crop_width", "num_classes", "num_waypoints"):
-            value = getattr(self, fname)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"AIMMTConfig.{fname} must be a positive integer, got {value!r}")
+        self._check_camera_input(positive=("num_waypoints",))
         if self.num_waypoints < 2:
             raise ValueError("AIMMTConfig.num_waypoints must be >= 2 (the PIDs use wp1 and wp2)")
         if self.rgb_normalization not in RGB_NORMALIZATIONS:

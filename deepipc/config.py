@@ -85,8 +85,9 @@ _TORCHVISION_NAMES = {
 
 
 @dataclass(frozen=True)
-class DeepIPCConfig:
-    """Every size of a DeepIPC network. Build one with :func:`get_config` or ``dataclasses.replace`` on a preset."""
+class CameraInputConfig:
+    """The first fields of every model's configuration (DeepIPC's, AIM-MT's and Huang et al.'s, in this order):
+    the preset's name and the camera input the model takes, with their checks."""
 
     name: str
     input_height: int = 256
@@ -95,6 +96,28 @@ class DeepIPCConfig:
     crop_height: int = CROP_HW[0]
     crop_width: int = CROP_HW[1]
     num_classes: int = NUM_CLASSES
+
+    def _check_camera_input(self, multiples_of_32: tuple[str, ...] = (), positive: tuple[str, ...] = ()) -> None:
+        """The name, the input sizes (and ``multiples_of_32``: the encoders downsample by 32), the crop, the class
+        count (and ``positive``, more integer sizes): each error names the class and the field."""
+        cls = type(self).__name__
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"{cls}.name must be a non-empty string, got {self.name!r}")
+        for fname in ("input_height", "input_width") + multiples_of_32:
+            value = getattr(self, fname)
+            if not isinstance(value, int) or value <= 0 or value % 32:
+                raise ValueError(
+                    f"{cls}.{fname} must be a positive multiple of 32 (the encoders downsample by 32), got {value!r}")
+        for fname in ("crop_height", "crop_width", "num_classes") + positive:
+            value = getattr(self, fname)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{cls}.{fname} must be a positive integer, got {value!r}")
+
+
+@dataclass(frozen=True)
+class DeepIPCConfig(CameraInputConfig):
+    """Every size of a DeepIPC network. Build one with :func:`get_config` or ``dataclasses.replace`` on a preset."""
+
     rgb_encoder: EfficientNetSpec = EFFICIENTNET_B3
     bev_encoder: EfficientNetSpec = EFFICIENTNET_B1
     # BEV grid: bev_height rows over Z in [0, bev_forward_range_m], bev_width columns over
@@ -110,20 +133,8 @@ class DeepIPCConfig:
     rgb_normalization: str = "imagenet_rgb"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"DeepIPCConfig.name must be a non-empty string, got {self.name!r}")
-        for fname in ("input_height", "input_width", "bev_height", "bev_width"):
-            value = getattr(self, fname)
-            if not isinstance(value, int) or value <= 0 or value % 32:
-                raise ValueError(
-                    f"DeepIPCConfig.{fname} must be a positive multiple of 32 (the encoders downsample by 32), "
-                    f"got {value!r}"
-                )
-        for fname in ("crop_height", "crop_width", "num_classes", "fusion_channels", "gru_hidden", "mlp_hidden",
-                      "num_waypoints"):
-            value = getattr(self, fname)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"DeepIPCConfig.{fname} must be a positive integer, got {value!r}")
+        self._check_camera_input(multiples_of_32=("bev_height", "bev_width"),
+                                 positive=("fusion_channels", "gru_hidden", "mlp_hidden", "num_waypoints"))
         if self.crop_height < self.input_height or self.crop_width < self.input_width:
             raise ValueError(
                 f"crop {self.crop_height}x{self.crop_width} is smaller than the input "

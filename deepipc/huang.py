@@ -41,8 +41,7 @@ from torch import Tensor, nn
 
 from .baseline_common import MAX_DEPTH_M, authors_unet_rules, resnet_unet_decoder, unit_depth
 from .baseline_common import convert_authors_state_dict as _convert
-from .classes import NUM_CLASSES
-from .config import CROP_HW
+from .config import CameraInputConfig
 from .control import RouteCommand, route_command
 from .losses import one_hot_target
 from .model import count_parameters
@@ -57,13 +56,7 @@ LOSS_WEIGHTS = {"seg": 2.0, "st": 10.0, "th": 1.0}
 
 
 @dataclass(frozen=True)
-class HuangConfig:
-    name: str
-    input_height: int = 256
-    input_width: int = 512
-    crop_height: int = CROP_HW[0]
-    crop_width: int = CROP_HW[1]
-    num_classes: int = NUM_CLASSES
+class HuangConfig(CameraInputConfig):
     encoder: ResNetSpec = RESNET50
     branch_hidden: tuple[int, ...] = (256, 64, 16)
     max_throttle: float = 1.0
@@ -71,16 +64,7 @@ class HuangConfig:
     input_channel_order: str = "rgb"  # "bgr" for weights trained by the authors' code
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"HuangConfig.name must be a non-empty string, got {self.name!r}")
-        for fname in ("input_height", "input_width"):
-            value = getattr(self, fname)
-            if not isinstance(value, int) or value <= 0 or value % 32:
-                raise ValueError(f"HuangConfig.{fname} must be a positive multiple of 32, got {value!r}")
-        for fname in ("crop_height", "crop_width", "num_classes"):
-            value = getattr(self, fname)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"HuangConfig.{fname} must be a positive integer, got {value!r}")
+        self._check_camera_input()
         if not isinstance(self.encoder, ResNetSpec):
             raise ValueError("HuangConfig.encoder must be a ResNetSpec")
         if (not isinstance(self.branch_hidden, tuple)
