@@ -148,29 +148,28 @@ def _check_vec(name: str, v: Any, f: M.Field) -> list:
     return a.tolist()
 
 
+def _check_type(name: str, v: Any, types: type | tuple[type, ...], what: str) -> Any:
+    if not isinstance(v, types):
+        raise MessageError(f"field {name!r}: expected {what}, got {type(v).__name__}")
+    return v
+
+
 def _check_field(name: str, v: Any, f: M.Field) -> Any:
     if f.kind in ("float", "int"):
         return _check_number(name, v, f)
     if f.kind == "bool":
-        if not isinstance(v, bool):
-            raise MessageError(f"field {name!r}: expected true/false, got {type(v).__name__}")
-        return v
+        return _check_type(name, v, bool, "true/false")
     if f.kind == "str":
-        if not isinstance(v, str):
-            raise MessageError(f"field {name!r}: expected a string, got {type(v).__name__}")
+        _check_type(name, v, str, "a string")
         if f.choices is not None and v not in f.choices:
             raise MessageError(f"field {name!r}: {v!r} is not one of {', '.join(map(repr, f.choices))}")
         return v
     if f.kind == "vec":
         return _check_vec(name, v, f)
     if f.kind == "map":
-        if not isinstance(v, dict):
-            raise MessageError(f"field {name!r}: expected a map, got {type(v).__name__}")
-        return v
+        return _check_type(name, v, dict, "a map")
     if f.kind == "list":
-        if not isinstance(v, (list, tuple)):
-            raise MessageError(f"field {name!r}: expected a list, got {type(v).__name__}")
-        return list(v)
+        return list(_check_type(name, v, (list, tuple), "a list"))
     raise AssertionError(f"schema kind {f.kind!r}")
 
 
