@@ -212,3 +212,15 @@ def test_export_foxglove_refuses_a_file_that_is_not_mcap(tmp_path, capsys):
     assert capsys.readouterr().err.strip() == f"error: {empty}: empty file (0 bytes)"
     assert main(["export-foxglove", str(garbage), str(out)]) == 2
     assert "not an MCAP file" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize("argv", [["nodes"], ["echo", "node.status"], ["swap", "camera", "--to", "mock"]])
+def test_a_tool_that_finds_no_router_says_so_in_one_line_and_exits_2(argv, capsys):
+    """The tools open their session through bus.session.open_tool_session: no traceback, one line naming the
+    endpoint tried."""
+    from conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    assert main(argv + ["-e", endpoint, "--connect-timeout", "0.2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: cannot open a zenoh session") and endpoint in err and "\n" not in err
