@@ -1,7 +1,8 @@
 """``deepipc view``: a replay on a router plus the view, and Foxglove WebSocket clients (subprotocol
 ``foxglove.sdk.v1``): the advertised channels and schemas, a camera image, a segmentation image, BEV annotations
 and a location fix that arrive and decode with the advertised schemas; a client that reads nothing does not slow
-the camera key; the feed's drop rules on a given clock; the same channels from a recording file."""
+the camera key (it stays at the key table's rate); the feed's drop rules on a given clock; the same channels from
+a recording file."""
 
 from __future__ import annotations
 
@@ -175,8 +176,11 @@ def test_live_view_of_a_replay_and_a_stalled_client(tmp_path, children, router, 
         n = sum(1 for t in stamps if t_start <= t < t_start + window)
     finally:
         sub.undeclare()
+    # At the key table's rate, not only above the freshness floor (min_rate_hz, 60 % of it): the replay publishes
+    # at 10 Hz, so 30 frames are due in the window; 27 leave room for the window's edges and a late frame.
     spec = K.spec("camera.rgbd")
-    assert n / window >= spec.min_rate_hz, f"camera at {n / window:.1f} Hz with a stalled viewer"
+    assert n / window >= 0.9 * spec.rate_hz, \
+        f"camera at {n / window:.1f} Hz with a stalled viewer, the key table's rate is {spec.rate_hz} Hz"
     assert n_color / window >= 3, f"the reading client got {n_color} frames in {window} s"
     assert view.popen.poll() is None
     stalled.close()
