@@ -4,7 +4,9 @@ What the shell does, and nothing more:
 
 * declares a liveliness token ``alive/<node>/<generation>`` (the generation is the wall-clock ns at start, so
   a restarted process is told apart from its previous life), and a 1 Hz ``node/<node>/status`` heartbeat from
-  its own thread, so a main loop that hangs shows as ``stalled`` with a growing ``loop_age_s``;
+  its own thread, so a main loop that hangs shows as ``stalled`` with a growing ``loop_age_s``; a core that turns
+  ``degraded`` or back sends its heartbeat at once (a bridge whose device went silent says so when it knows,
+  not up to a second later);
 * subscribes to the core's inputs with callbacks that only copy the bytes into a bounded latest-value queue and
   set an event: the session's receive path is never blocked by decoding or by the core's work (a slow callback
   would stall every subscriber of the session);
@@ -77,6 +79,9 @@ class NodeShell:
         self._status_pub = None
         self._status_seq = 0
         self._hb_thread: threading.Thread | None = None
+        self.status_period_s = 1.0 / K.spec("node.status").rate_hz
+        self._status_now = threading.Event()  # the core's state changed: the heartbeat goes out now
+        self._reported_degraded = False
         self.loop_mono: int | None = None
         self.steps = 0
         self.step_errors = 0  # consecutive failures of the node's own logic
@@ -154,6 +159,10 @@ class NodeShell:
                     return 3
             self.loop_mono = now
             self._snapshot = self.runner.status_fields(now)
+            degraded = core.degraded()
+            if degraded != self._reported_degraded:  # after the snapshot: the heartbeat carries the new note
+                self._reported_degraded = degraded
+                self._status_now.set()
         return 0
 
     def _drain(self) -> bool:
@@ -214,8 +223,11 @@ class NodeShell:
 
     # -- heartbeat ---------------------------------------------------------------------------------------------
     def _heartbeat_loop(self) -> None:
-        period = 1.0 / K.spec("node.status").rate_hz
-        while not self.stop_event.wait(period):
+        while True:
+            self._status_now.wait(self.status_period_s)  # a period, or until the core's state changes
+            self._status_now.clear()
+            if self.stop_event.is_set():
+                break
             try:
                 self.publish_status()
             except Exception as e:  # the heartbeat must never take the node down
@@ -255,6 +267,7 @@ class NodeShell:
     def close(self) -> None:
         self.stop_event.set()
         self.state = "stopping"
+        self._status_now.set()  # the heartbeat thread ends now, not after its period
         if self._hb_thread is not None:
             self._hb_thread.join(timeout=2)
         try:
