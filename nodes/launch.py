@@ -1,5 +1,9 @@
 """``deepipc launch``: the supervisor with a bus watcher for its summary (what ``deploy/run_all.sh`` calls).
 
+The summary is printed at the end and kept in the run folder: ``summary.txt`` as printed, ``rates.json`` the key
+rates it shows (each key's rate over the run's last ``RATE_WINDOW_S``, its message count and expected rate), for
+scripts that compare runs (``bench/emulated_drive.py``), and the monitor's ``summary.json`` of the drive.
+
 Exit status: 0 when the run ended by ``--duration`` or a signal; 2 for a bad command line or process list; 1 when a
 process of the list kept dying before its ``READY`` line (the last line printed says which and its last error).
 """
@@ -31,6 +35,7 @@ from nodes.supervisor import ProcessListError, Supervisor, load_process_list
 # in their publishers' heartbeats instead. plan.prediction's small pictures (bounded at 1 MiB) are received.
 FRAME_BYTES = 2 * 1024 * 1024
 FRAME_KEYS = tuple(s.name for s in K.TABLE if s.max_array_bytes > FRAME_BYTES)
+RATE_WINDOW_S = 3.0  # the summary's rates: over the last seconds of the run
 
 
 class BusWatch:
@@ -38,8 +43,8 @@ class BusWatch:
     every key but the frames is received and counted; the frames are counted from their publishers' heartbeats."""
 
     def __init__(self, session, vehicle: str | None, prefix: str = K.PREFIX, supervisor: Supervisor | None = None):
-        self.meter = RateMeter(window_s=3.0)
-        self.published = PublishedRates(FRAME_KEYS, window_s=3.0)
+        self.meter = RateMeter(window_s=RATE_WINDOW_S)
+        self.published = PublishedRates(FRAME_KEYS, window_s=RATE_WINDOW_S)
         self.statuses: dict[str, dict] = {}
         self.lock = threading.Lock()
         self.session = session
@@ -189,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
             watch.close()
         sup.stop_all()
     text = sup.summary(rates, statuses)
+    if rates:
+        write_json_atomic(run_dir / "rates.json", {"window_s": RATE_WINDOW_S, "keys": rates})
     drive = _drive_summary(run_dir)
     if drive is not None:
         text += "\n\n" + format_drive(drive)

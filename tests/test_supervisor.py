@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import sys
@@ -126,6 +127,9 @@ def test_launch_duration_runs_and_summarises(tmp_path, children):
     run_dir = next((tmp_path / "runs").iterdir())
     assert (run_dir / "summary.txt").is_file() and (run_dir / "toyplant.log").is_file()
     assert "READY toyplant" in (run_dir / "toyplant.log").read_text()
+    rates = json.loads((run_dir / "rates.json").read_text())  # the summary's rates, for scripts
+    state = rates["keys"]["ipc/v1/whill0/sensor/whill/state"]
+    assert 19 <= state["hz"] < 22 and state["expected_hz"] == 20 and state["count"] > 0, rates
     # Nothing the launcher started is left behind.
     leftovers = [q for q in psutil.process_iter(["cmdline"]) if str(p) in " ".join(q.info["cmdline"] or [])
                  or f"127.0.0.1:{port}" in " ".join(q.info["cmdline"] or [])]
