@@ -95,8 +95,8 @@ class KillDrill:
 
     def __init__(self, run_dir: Path, *, port: int | None = None, route: str | None = None,
                  extra_args: tuple[str, ...] = (), settle_s: float = 1.5, rate_keys: tuple[str, ...] = RATE_KEYS,
-                 out=sys.stdout):
-        self.port = port or _free_port()
+                 env: dict[str, str] | None = None, out=sys.stdout):
+        self.port = port or free_port()
         self.root = Path(run_dir)
         self.root.mkdir(parents=True, exist_ok=True)
         self.settle_ns = int(settle_s * NS)
@@ -108,7 +108,8 @@ class KillDrill:
         argv += list(extra_args)
         self._launch_log = open(self.root / "launch.out", "ab")
         self.launch = subprocess.Popen(argv, cwd=REPO, stdout=self._launch_log, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, start_new_session=True)
+                                       stdin=subprocess.DEVNULL, start_new_session=True,
+                                       env=None if env is None else {**os.environ, **env})
         self.samples: list[Sample] = []
         self.arrivals: dict[str, list[int]] = {}
         self.lock = threading.Lock()
@@ -147,6 +148,8 @@ class KillDrill:
             if key == "whill":
                 th, src = float(m["applied_throttle"]), m["applied_source"]
                 what = STOPPED if th <= 0.0 else DRIVING if src == "cmd" else OTHER
+                if not m.valid:  # the WHILL bridge without its chair: what it sends, not what the chair applies
+                    what = OTHER
             else:  # the actuator's command: only its stops count (driving is what the WHILL applies)
                 what = STOPPED if float(m["throttle"]) <= 0.0 else OTHER
             with self.lock:
@@ -298,17 +301,17 @@ class KillDrill:
         self._launch_log.close()
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _fmt(v: float | None) -> str:
+def fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
-def _median(v: list[float | None]) -> float | None:
+def median(v: list[float | None]) -> float | None:
     v = [x for x in v if x is not None]
     return statistics.median(v) if v else None
 
@@ -325,11 +328,11 @@ def table(kills: list[Kill], order: tuple[str, ...]) -> tuple[str, dict]:
         failed = sum(d is None for d in drives)
         worst = None if failed else max(drives)
         n_standby = sum(k.standby for k in ks)
-        res[name] = {"kills": len(ks), "stop_s_median": _median(stops), "driving_s_median": _median(drives),
+        res[name] = {"kills": len(ks), "stop_s_median": median(stops), "driving_s_median": median(drives),
                      "driving_s_max": worst, "not_recovered": failed, "by_standby": n_standby,
                      "each": [asdict(k) for k in ks]}
-        rows.append(f"{name:<13} {len(ks):>5}  {_fmt(_median(stops)):>21}  "
-                    f"{_fmt(_median(drives)):>15}, {_fmt(worst):>6}         {failed:>13}  {n_standby:>4}/{len(ks)}")
+        rows.append(f"{name:<13} {len(ks):>5}  {fmt(median(stops)):>21}  "
+                    f"{fmt(median(drives)):>15}, {fmt(worst):>6}         {failed:>13}  {n_standby:>4}/{len(ks)}")
     return "\n".join(rows), res
 
 
@@ -370,7 +373,7 @@ def main() -> int:
                     continue
                 k = drill.kill(name, args.timeout)
                 kills.append(k)
-                print(f"kill -9 {name:<13} stop {_fmt(k.stop_s):>5} s  driving {_fmt(k.driving_s):>5} s  Hz "
+                print(f"kill -9 {name:<13} stop {fmt(k.stop_s):>5} s  driving {fmt(k.driving_s):>5} s  Hz "
                       f"before/after: " + ", ".join(f"{n} {v:g}/{k.rates_after[n]:g}"
                                                     for n, v in k.rates_before.items())
                       + (f"  ({k.note})" if k.note else ""), flush=True)
