@@ -21,7 +21,8 @@ tests and lockstep runs hand the core a ``ScriptedLink`` instead:
   code 2 with the message naming the port.
 * Reads block for at most ``read_timeout_s`` so the thread notices ``close()``; each read is one ``Chunk``.
 * A read or write error (the USB adapter was unplugged, the pty's other side closed) closes the port and the
-  thread re-opens it with back-off (0.5 s doubling to 5 s), counting ``reopen_attempts``.
+  thread re-opens it with back-off (``REOPEN_FIRST_S`` doubling to ``REOPEN_MAX_S``: 0.25 s to 1 s), counting
+  ``reopen_attempts``.
 * A port that stays open but goes silent for ``reopen_after_s`` is closed and re-opened too (cheap, and it clears
   a wedged USB-serial adapter); the core decides separately when silence makes the device ``degraded``. Once the
   core reports frames (``note_frames``), silence means *no valid frame*, not no byte: bytes that never parse (a
@@ -46,6 +47,13 @@ from typing import Callable, Iterable, Sequence
 from units import NS
 
 log = logging.getLogger(__name__)
+
+# Re-opening a port that went away: trying a missing device path costs one failed open(), so the wait between tries
+# only bounds the log and the CPU, not the device. It is kept short because it is what the vehicle waits for after
+# a cable is plugged back in: a 4 s unplug with 0.5 s doubling to 5 s had the bridge back 3.5 s after the port
+# returned (bench/wire_faults.py); with 0.25 s doubling to 1 s it is back within 1 s.
+REOPEN_FIRST_S = 0.25
+REOPEN_MAX_S = 1.0
 
 
 class PortError(ValueError):
@@ -281,21 +289,21 @@ class SerialLink:
     def _run(self) -> None:
         import serial
 
-        backoff = 0.5
+        backoff = REOPEN_FIRST_S
         quiet = False  # after the first complaint, repeats of the same trouble are logged at DEBUG
         while not self._stop.is_set():
             ser = self._ser
             if ser is None:
                 self._update(reopen_attempts=self._status.reopen_attempts + 1)
                 if self._open():
-                    backoff = 0.5
+                    backoff = REOPEN_FIRST_S
                     log.log(logging.DEBUG if quiet else logging.INFO, "%s: %s re-opened", self.name, self.port)
                 else:
                     log.log(logging.DEBUG if quiet else logging.WARNING, "%s: cannot re-open %s (%s); retrying "
-                            "with back-off up to 5 s", self.name, self.port, self._status.error)
+                            f"with back-off up to {REOPEN_MAX_S:g} s", self.name, self.port, self._status.error)
                     quiet = True
                     self._stop.wait(backoff)
-                    backoff = min(5.0, backoff * 2)
+                    backoff = min(REOPEN_MAX_S, backoff * 2)
                 continue
             try:
                 data = ser.read(max(1, ser.in_waiting))
