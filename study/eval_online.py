@@ -164,6 +164,14 @@ def plot_run(rec: dict, sim, path: Path) -> Path | None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p)
     p.add_argument("--backend", default="eager", help="inference backend: eager | onnxruntime | openvino | fast")
+    # The precisions the inference node runs (nodes/inference.py), so the closed loop can judge them: int8's or
+    # bf16's interventions against fp32's on the same drives. Default: the backend's own (eager and ONNX Runtime
+    # fp32; OpenVINO bf16 where the CPU has it natively).
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "int8"), default=None,
+                   help="with --backend openvino or fast: OpenVINO's precision (auto: deepipc.precision's choice for "
+                        "this CPU; int8 needs --calibration); default the backend's own")
+    p.add_argument("--calibration", default=None,
+                   help="int8: data-set caches of trainval recordings to calibrate on (quantized once, then cached)")
     p.add_argument("--untrained", default=None, metavar="CONFIG", help="drive an untrained model (smoke tests)")
     p.add_argument("--model", default="deepipc", help="registry model of --untrained (a checkpoint names its own)")
     p.add_argument("--max-s", type=float, default=None,
@@ -194,12 +202,17 @@ def run(args: argparse.Namespace) -> int:
     if args.expert_check is None:
         args.expert_check = len(seeds) > 1 or bool(args.towns)
     conds = [c for c in args.conditions.split(",") if c]
+    if args.calibration and args.precision not in ("int8", "auto"):
+        raise SystemExit("eval-online: --calibration is for --precision int8 (or auto, where int8 is a candidate)")
+    kw = {"num_threads": args.threads, "precision": args.precision}
+    if args.calibration:
+        kw["calibration"] = args.calibration
     if args.untrained:
-        predictor, name = Predictor.untrained(args.untrained, backend=args.backend, num_threads=args.threads,
-                                              model=args.model), f"untrained-{args.model}-{args.untrained}"
+        predictor, name = Predictor.untrained(args.untrained, backend=args.backend, model=args.model, **kw), \
+            f"untrained-{args.model}-{args.untrained}"
     else:
-        predictor, name = Predictor.load(args.checkpoint, backend=args.backend, num_threads=args.threads), \
-            Path(args.checkpoint).stem
+        predictor, name = Predictor.load(args.checkpoint, backend=args.backend, **kw), Path(args.checkpoint).stem
+    print(f"model {name} on {predictor.backend.name}, precision {predictor.backend.precision}", file=sys.stderr)
     out = out_dir(args, "eval-online")
     print(f"tables and plots will go to {out}/", file=sys.stderr)
     several = len(seeds) > 1
@@ -291,6 +304,8 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
     slim = [{k: v for k, v in r.items() if k != "path"} for r in records]
     paths = write_results(out, "online", slim, summary, md, {"note": note, "per_run": run_rows, "model": name,
                                                             "architecture": predictor.model_name,
+                                                            "backend": predictor.backend.name,
+                                                            "precision": predictor.backend.precision,
                                                             "world_seed": world_seed, "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     return records, summary

@@ -228,9 +228,23 @@ def test_eval_online_end_to_end(checkpoint, tmp_path, capsys):
     d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["evening"]
     assert set(d) >= {"interventions_mean", "intervention_s_mean", "completed_fraction", "collisions"}
     assert d["completed_fraction"] == 0.0  # 3 s is not enough to finish a route
-    rec = json.loads((tmp_path / "res" / "online.json").read_text())["runs"][0]
+    res = json.loads((tmp_path / "res" / "online.json").read_text())
+    assert (res["backend"], res["precision"]) == ("eager", "fp32")  # the table says what ran it
+    rec = res["runs"][0]
     assert rec["plans"] >= 4  # the model drove (4 Hz) after its startup grace
     assert (tmp_path / "res" / "online" / "test_02_evening_r1.png").is_file()
+
+
+def test_eval_online_refuses_calibration_without_int8(checkpoint, tmp_path):
+    from study import eval_online
+
+    p = argparse.ArgumentParser()
+    eval_online.add_arguments(p)
+    args = p.parse_args(["--checkpoint", str(checkpoint), "--backend", "openvino", "--precision", "fp32",
+                         "--calibration", str(tmp_path), "--out", str(tmp_path / "res")])
+    with pytest.raises(SystemExit, match="--calibration is for --precision int8"):
+        eval_online.run(args)
+    assert not (tmp_path / "res").exists()  # refused before a model or a run folder was made
 
 
 def test_eval_online_over_two_towns_writes_each_towns_table_and_one_over_both(checkpoint, tmp_path, capsys):
