@@ -185,6 +185,18 @@ class KillDrill:
             time.sleep(0.02)
         return None
 
+    def each_while_driving(self, items, timeout_s: float, before: str):
+        """The drills' loop: once DeepIPC first drives (within 300 s; ``RuntimeError`` if it never does), each of
+        ``items`` in turn as soon as the vehicle drives again (within ``timeout_s``); an item it is not driving
+        before is skipped with a line (``before`` names it: ``before.format(item)``)."""
+        if self.wait_driving(300) is None:
+            raise RuntimeError(f"the vehicle did not start driving within 300 s; see {self.root}")
+        for item in items:
+            if self.wait_driving(timeout_s) is None:
+                print(f"not driving before {before.format(item)}; skipped", flush=True)
+                continue
+            yield item
+
     # -- the supervisor's log ------------------------------------------------------------------------------------
     def _supervisor_log(self) -> _Log:
         logs = sorted(self.root.glob("*/supervisor.log"))
@@ -364,13 +376,7 @@ def main() -> int:
             drill.connect()
             print(f"round {r + 1}: pipeline on port {drill.port}, logs in {drill.root}; waiting for DeepIPC to "
                   f"drive", flush=True)
-            if drill.wait_driving(300) is None:
-                print("the vehicle did not start driving within 300 s", file=sys.stderr)
-                return 1
-            for name in order:
-                if drill.wait_driving(args.timeout) is None:
-                    print(f"not driving before killing {name}; skipped", flush=True)
-                    continue
+            for name in drill.each_while_driving(order, args.timeout, "killing {}"):
                 k = drill.kill(name, args.timeout)
                 kills.append(k)
                 print(f"kill -9 {name:<13} stop {fmt(k.stop_s):>5} s  driving {fmt(k.driving_s):>5} s  Hz "
@@ -380,6 +386,9 @@ def main() -> int:
         except KeyboardInterrupt:
             print("interrupted", flush=True)
             break
+        except RuntimeError as e:  # never drove, or the launcher exited: nothing more to measure
+            print(e, file=sys.stderr)
+            return 1
         finally:
             drill.close()
     text, res = table(kills, order)

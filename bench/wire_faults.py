@@ -249,13 +249,7 @@ def main() -> int:
                     drill.connect()
                     print(f"round {r + 1}, {device}: pipeline on port {drill.port}; waiting for DeepIPC to drive",
                           flush=True)
-                    if drill.wait_driving(300) is None:
-                        print(f"the vehicle did not start driving within 300 s; see {drill.root}", file=sys.stderr)
-                        return 1
-                    for kind in kinds:
-                        if drill.wait_driving(args.timeout) is None:
-                            print(f"not driving before the {device} {kind} fault; skipped", flush=True)
-                            continue
+                    for kind in drill.each_while_driving(kinds, args.timeout, f"the {device} {{}} fault"):
                         f = drill.inject(kind, args.timeout)
                         faults.append(f)
                         print(f"{device:<5} {kind:<7} degraded {fmt(f.degraded_s):>5} s  stop {fmt(f.stop_s):>5} s  "
@@ -263,6 +257,9 @@ def main() -> int:
                               f"{fmt(f.ok_after_end_s):>5} s  driving after end {fmt(f.driving_after_end_s):>5} s  "
                               f"{verdict(f)}" + (f"  ({f.reason})" if f.reason else "")
                               + (f"  [{f.note}]" if f.note else ""), flush=True)
+                except RuntimeError as e:  # never drove, or the launcher exited: nothing more to measure
+                    print(e, file=sys.stderr)
+                    return 1
                 finally:
                     drill.close()
     except KeyboardInterrupt:

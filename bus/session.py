@@ -248,7 +248,6 @@ def open_session(a: BusArgs | None = None):
                        f"Is the router running? Start it with `deepipc router`.") from None
 
 
-
 def open_tool_session(args: argparse.Namespace):
     """For a command-line tool (view, swap, replay, inspect, record): a session from its bus flags, or ``None``
     after one ``error: ...`` line on stderr, on which the tool exits 2. Zenoh's own log stays at errors only, so
@@ -259,6 +258,7 @@ def open_tool_session(args: argparse.Namespace):
     except BusError as e:
         print(f"error: {e}", file=sys.stderr)
         return None
+
 
 _CONGESTION = {"block": "BLOCK", "drop": "DROP"}
 _PRIORITY = {"real_time": "REAL_TIME", "interactive_high": "INTERACTIVE_HIGH", "interactive_low": "INTERACTIVE_LOW",

@@ -204,9 +204,7 @@ def run(args: argparse.Namespace) -> int:
     conds = [c for c in args.conditions.split(",") if c]
     if args.calibration and args.precision not in ("int8", "auto"):
         raise SystemExit("eval-online: --calibration is for --precision int8 (or auto, where int8 is a candidate)")
-    kw = {"num_threads": args.threads, "precision": args.precision}
-    if args.calibration:
-        kw["calibration"] = args.calibration
+    kw = {"num_threads": args.threads, "precision": args.precision, "calibration": args.calibration}
     if args.untrained:
         predictor, name = Predictor.untrained(args.untrained, backend=args.backend, model=args.model, **kw), \
             f"untrained-{args.model}-{args.untrained}"
