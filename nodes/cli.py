@@ -137,6 +137,8 @@ PLUGINS: dict[str, tuple[str, str]] = {
     "eval-online": ("the paper's online test (Table 4): closed-loop drives with the safety driver",
                     "study.eval_online"),
     "compare": ("models side by side: Tables 2, 3 and 4 on the same test drives", "study.compare"),
+    "authors-parity": ("our paper-size baselines against the DeepIPC authors' model code, same weights and input",
+                       "study.authors_parity"),
 }
 
 
