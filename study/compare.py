@@ -72,6 +72,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps-per-epoch", type=int, default=500,
                    help="--train-first: steps between validations (default 500; fewer where the data set is smaller)")
     p.add_argument("--seed", type=int, default=None, help="--train-first: the one seed of every training")
+    p.add_argument("--val-every", type=int, default=1,
+                   help="--train-first: validate on every k-th validation sample (default 1, all)")
     p.add_argument("--test-recordings", nargs="*", default=["runs/recordings/test"],
                    help="test MCAP files or folders of the offline test")
     p.add_argument("--cache", default="runs/cache")
@@ -142,6 +144,7 @@ def _train_first(args, out: Path) -> list[str]:
         folder = out / f"train-{name}"
         budget = {"model": name, "config": args.train_first, "steps": args.steps, "seed": args.seed,
                   "steps_per_epoch": args.steps_per_epoch, "recordings": [str(r) for r in args.recordings]}
+        budget |= {"val_every": args.val_every} if args.val_every != 1 else {}  # earlier markers stay valid
         marker = folder / TRAIN_DONE
         if marker.is_file() and _budget_of(marker) == budget and (folder / "best.pt").is_file():
             print(f"{name}: trained already in {folder}", file=sys.stderr)
@@ -152,7 +155,7 @@ def _train_first(args, out: Path) -> list[str]:
         per_epoch = min(args.steps, args.steps_per_epoch)
         argv = ["--model", name, "--config", args.train_first, "--recordings", *args.recordings, "--cache", args.cache,
                 "--out", str(folder), "--epochs", str(math.ceil(args.steps / per_epoch)),
-                "--epoch-samples", str(per_epoch * TrainOptions().batch_size)]
+                "--epoch-samples", str(per_epoch * TrainOptions().batch_size), "--val-every", str(args.val_every)]
         argv += ["--seed", str(args.seed)] if args.seed is not None else []
         argv += ["--threads", str(args.threads)] if args.threads else []
         argv += ["--resume"] if (folder / "state.pt").is_file() else []  # an interrupted training goes on

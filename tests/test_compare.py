@@ -169,7 +169,7 @@ def test_train_first_trains_each_model_on_the_same_budget_and_resumes(recording,
                 max_s=SIM_S, cache_dir=testing.cache_dir())
     out = tmp_path / "out"
     argv = ["--train-first", "tiny", "--model", "huang", "--model", "aim-mt", "--recordings", str(rec.parent),
-            "--steps", "3", "--steps-per-epoch", "2", "--seed", "3", "--out", str(out)]
+            "--steps", "3", "--steps-per-epoch", "2", "--seed", "3", "--val-every", "2", "--out", str(out)]
     argv += _common(recording[0], tmp_path)
     monkeypatch.setattr("sys.argv", ["deepipc", "compare"])
     assert compare.run(_args(argv)) == 0
@@ -180,6 +180,7 @@ def test_train_first_trains_each_model_on_the_same_budget_and_resumes(recording,
         assert ck.model_name == name and ck.metadata.extra["options"]["seed"] == 3
         done = json.loads((out / f"train-{name}" / compare.TRAIN_DONE).read_text())
         assert done["steps"] == 3 and done["steps_done"] == 4  # 2 epochs of 2 steps (16 samples, batch 8)
+        assert done["val_every"] == 2 and ck.metadata.extra["options"]["val_every"] == 2
         assert len((out / f"train-{name}" / "log.csv").read_text().splitlines()) == 3  # validated each epoch
     # run again into the same folder: trainings and evaluations are found there, nothing is trained or driven again
     before = {n: (out / f"train-{n}" / "best.pt").stat().st_mtime_ns for n in ("huang", "aim-mt")}
