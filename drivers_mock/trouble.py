@@ -91,8 +91,23 @@ def check_device_effects(device: str, effects: Iterable[str], label: str) -> Non
                          f"{', '.join(EFFECTS[device])}")
 
 
+def spec_option_type():
+    """The argparse ``type`` of a ``--sensor-trouble SPEC`` option: the spec's effect names (a frozenset)."""
+    return _option_type(lambda text: parse_spec(text, None))
+
+
+def tag(effects: Iterable[str]) -> str:
+    """A short name of a set of effects for file names: ``all``, a device preset's name, or the effects joined by
+    ``+`` (``camera.blur+gnss.float``); ``""`` for none."""
+    effects = frozenset(effects)
+    for name, members in PRESETS.items():
+        if effects == frozenset(members):
+            return name
+    return "+".join(sorted(effects))
+
+
 def add_trouble_arg(g) -> None:
-    g.add_argument("--sensor-trouble", metavar="SPEC", type=_option_type(lambda text: parse_spec(text, None)),
+    g.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(),
                    default="",
                    help=f"sensor trouble to simulate: effects ({', '.join(ALL)}) or presets "
                         f"({', '.join(PRESETS)}), comma-separated; this device uses its own (default: none)")

@@ -115,13 +115,18 @@ class RunSpec:
     run_seed: int
     section: tuple[int, int] | None = None  # drive only route points first..last, from standstill at the first
     agents: str = "static"  # drivers_mock.agents.MODES
+    trouble: tuple[str, ...] = ()  # sensor trouble (drivers_mock.trouble effect names), sorted; () for none
 
     @property
     def stem(self) -> str:
+        from drivers_mock.trouble import tag
+
         stem = f"{self.route}_{self.condition}_r{self.run_seed}"
         stem = stem if self.section is None else f"{stem}_p{self.section[0]:02d}-{self.section[1]:02d}"
-        # a drive among moving agents is another recording than today's static one: it never skips for it
-        return stem + ("_moving" if self.agents == "moving" else "")
+        # a drive among moving agents, or with sensor trouble, is another recording than today's: it never skips
+        # for one of them
+        stem += "_moving" if self.agents == "moving" else ""
+        return stem + (f"_trouble-{tag(self.trouble)}" if self.trouble else "")
 
 
 # `--starts obstacles`: where a drive may start at standstill behind something in the lane
@@ -249,14 +254,15 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
 
 
 def _run_sim(world, spec: RunSpec, cache_dir):
-    """The simulated devices of one run: its route (or section), condition, run seed and agents."""
+    """The simulated devices of one run: its route (or section), condition, run seed, agents and sensor trouble
+    (the world file's scenario adds its own)."""
     from drivers_mock.sim import build_sim
 
     route = world.route(spec.route)
     if spec.section is not None:
         route = route.section(*spec.section)
     return build_sim(world, route=route, condition=spec.condition, run_seed=spec.run_seed, cache_dir=cache_dir,
-                     agents=spec.agents)
+                     agents=spec.agents, trouble=spec.trouble)
 
 
 def _add_plant(ls, sim, *, camera) -> None:
@@ -321,7 +327,8 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
             "crop": f"{CROP_HW[0]}x{CROP_HW[1]}", "camera_hz": camera_hz, "completed": done,
             "sim_s": ls.now_ns / NS, "driver": "expert",
             "route_length_m": sim.route.length_m,
-            "section": None if spec.section is None else list(spec.section), "agents": spec.agents}
+            "section": None if spec.section is None else list(spec.section), "agents": spec.agents,
+            "sensor_trouble": sorted(set(spec.trouble) | world.sensor_trouble)}
     w.add_metadata(METADATA_NAME, meta)
     w.close()
     os.replace(tmp, path)
@@ -342,6 +349,7 @@ def _rate(core: Core, hz: float) -> Core:
 # -- CLI -------------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from drivers_mock.agents import MODES as AGENT_MODES
+    from drivers_mock.trouble import spec_option_type
     from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--out", default="data/recordings", help="folder for the MCAP files (default data/recordings)")
@@ -360,6 +368,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", choices=AGENT_MODES, default="static",
                    help="moving: pedestrians, cyclists and cars walk and drive (files end in _moving); static: the "
                         "world's agents stand still (default static, today's recordings)")
+    p.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(), default=frozenset(),
+                   help="sensor trouble in every run (drivers_mock.trouble: effects such as gnss.float, "
+                        "camera.blur, or the presets all, gnss, mag, camera; files end in _trouble-<spec>); "
+                        "default none, today's recordings")
     p.add_argument("--store", type=parse_store, default=(128, 256),
                    help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
     p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")
@@ -378,7 +390,7 @@ def run(args: argparse.Namespace) -> int:
     world = resolve_world(None, args.world_seed, args.world_cache)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    specs = [replace(s, agents=args.agents)
+    specs = [replace(s, agents=args.agents, trouble=tuple(sorted(args.sensor_trouble)))
              for s in protocol(world, splits, args.routes, conds, args.runs, args.seeds, args.starts)]
     out = Path(args.out)
     summaries = []

@@ -53,6 +53,8 @@ class CompareError(ValueError):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deepipc.models import MODEL_NAMES
+    from drivers_mock.agents import MODES as AGENT_MODES
+    from drivers_mock.trouble import spec_option_type
     from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--checkpoint", action="append", default=[], help="a checkpoint to compare (repeat the option)")
@@ -86,6 +88,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=1, help="offline: every k-th sample")
     p.add_argument("--max-s", type=float, default=None, help="online: simulated seconds per run at most")
     p.add_argument("--stall-s", type=float, default=60.0)
+    p.add_argument("--agents", choices=AGENT_MODES, default="static",
+                   help="online: moving (pedestrians, cyclists and cars walk and drive) or static (default)")
+    p.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(), default=frozenset(),
+                   help="online: sensor trouble in every drive (drivers_mock.trouble effects or presets)")
     p.add_argument("--camera-hz", type=float, default=None)
     p.add_argument("--plots", action="store_true", help="online: also each run's trajectory plot")
     p.add_argument("--backend", default="eager", help="backend of every model, online and in Table 2")
@@ -246,7 +252,9 @@ def run_offline(args, checkpoint: str, out: Path) -> dict:
 def run_online(args, checkpoint: str, out: Path) -> dict:
     from study import eval_online
 
-    argv = _common_argv(args, checkpoint, out) + ["--backend", args.backend, "--stall-s", str(args.stall_s)]
+    argv = _common_argv(args, checkpoint, out) + ["--backend", args.backend, "--stall-s", str(args.stall_s),
+                                                  "--agents", args.agents]
+    argv += ["--sensor-trouble", ",".join(sorted(args.sensor_trouble))] if args.sensor_trouble else []
     argv += ["--max-s", str(args.max_s)] if args.max_s is not None else []
     argv += ["--camera-hz", str(args.camera_hz)] if args.camera_hz else []
     argv += [] if args.plots else ["--no-plots"]
@@ -268,6 +276,12 @@ def world_seed_of(result: dict) -> int:
         if w.startswith("--world-seed="):
             return int(w.split("=", 1)[1])
     return DEFAULT_WORLD_SEED
+
+
+def scenarios_of(result: dict) -> set[tuple[str, tuple[str, ...]]]:
+    """The (agents, sensor trouble) of an online evaluation's drives; records from before either existed were
+    static and without trouble."""
+    return {(r.get("agents", "static"), tuple(sorted(r.get("sensor_trouble", ())))) for r in result["runs"]}
 
 
 def drives(result: dict) -> list[tuple]:
@@ -341,7 +355,8 @@ def markdown(report: dict) -> str:
                  for m in models for c, d in m["online"].items()])
     return (f"## Model comparison\n\n{t2}\n{t3}\n{t4}\nSame test drives for every model: world seed "
             f"{report['world_seed']}, {report['drives']['online']} online and {report['drives']['offline']} offline "
-            f"drives each.\n\nCommand: `{report['command']}`\n")
+            f"drives each; online with {report.get('agents', 'static')} agents and sensor trouble "
+            f"{', '.join(report.get('sensor_trouble', [])) or 'none'}.\n\nCommand: `{report['command']}`\n")
 
 
 def csv_text(report: dict) -> str:
@@ -444,6 +459,11 @@ def run(args: argparse.Namespace) -> int:
             if arch is not None and arch != ck.model_name:
                 raise CompareError(f"{label}: its {kind} results are of model {arch!r}, the checkpoint holds "
                                    f"{ck.model_name!r}")
+            asked = (args.agents, tuple(sorted(args.sensor_trouble)))
+            if kind == "online" and scenarios_of(res) != {asked}:
+                raise CompareError(f"{label}: its online results drove with (agents, sensor trouble) "
+                                   f"{sorted(scenarios_of(res))}, this comparison's are {asked} (--agents, "
+                                   f"--sensor-trouble)")
             routes = routes if routes is not None else test_routes(args)  # the world only once it is the right one
             check_asked_drives(res, kind, label, routes, conds, args.runs)
         online_runs[label] = online["runs"]
@@ -458,7 +478,8 @@ def run(args: argparse.Namespace) -> int:
     drives_used = {k: [list(d) for d in drives({"runs": models[0][f"{k}_drives"]})] for k in ("offline", "online")}
     for m in models:
         del m["offline_drives"], m["online_drives"]
-    report = {"models": models, "world_seed": args.world_seed, "command": command_line(),
+    report = {"models": models, "world_seed": args.world_seed, "agents": args.agents,
+              "sensor_trouble": sorted(args.sensor_trouble), "command": command_line(),
               "drives": {k: len(v) for k, v in drives_used.items()}, "test_drives": drives_used}
     md = markdown(report)
     print(md)

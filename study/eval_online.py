@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers_mock.agents import MODES as AGENT_MODES
+from drivers_mock.trouble import spec_option_type
 from study.eval_offline import add_common, command_line, out_dir
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
@@ -41,11 +42,13 @@ from vehicle.whill import SPEED_SETTING_MPS
 
 def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, model_name: str = "deepipc",
               max_s: float | None = None, stall_s: float = 60.0, camera_hz: float | None = None,
-              cache_dir=None, log=None, agents: str = "static") -> dict:
-    """One closed-loop drive with the safety driver (``agents``: ``moving`` or ``static``, as ``--agents``).
-    Returns the run's record (with the driven path)."""
+              cache_dir=None, log=None, agents: str = "static", trouble=()) -> dict:
+    """One closed-loop drive with the safety driver (``agents``: ``moving`` or ``static``, as ``--agents``;
+    ``trouble``: sensor trouble, a ``drivers_mock.trouble`` spec, as ``--sensor-trouble``). Returns the run's
+    record (with the driven path)."""
     from drivers_mock.safety import SafetyDriverCore
     from drivers_mock.sim import build_sim
+    from drivers_mock.trouble import parse_spec
     from nodes.actuator import ActuatorConfig, ActuatorCore
     from nodes.inference import InferenceCore
     from deepipc.route import GeoRoute
@@ -53,7 +56,8 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     from bus.lockstep import Lockstep, decoded
 
     t0 = time.perf_counter()
-    sim = build_sim(world, route=route, condition=condition, run_seed=run_seed, cache_dir=cache_dir, agents=agents)
+    sim = build_sim(world, route=route, condition=condition, run_seed=run_seed, cache_dir=cache_dir, agents=agents,
+                    trouble=trouble)
     if camera_hz:
         sim.camera.rate_hz = float(camera_hz)
     ls = Lockstep()
@@ -108,7 +112,9 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
         ls.run_for(0.2)  # let the safety driver publish its final counts
     interventions, inter_s = st["safety"] if st["safety"] else (0, 0.0)
     interventions, inter_s = max(interventions, safety.interventions), max(inter_s, safety.total_ns / NS)
-    rec = {"route": route, "condition": condition, "run_seed": run_seed, "agents": agents, "completed": bool(st["arrived"]),
+    rec = {"route": route, "condition": condition, "run_seed": run_seed, "agents": agents,
+           "sensor_trouble": sorted(parse_spec(trouble, "trouble") | world.sensor_trouble),
+           "completed": bool(st["arrived"]),
            "progress": 1.0 if st["arrived"] else st["progress"], "interventions": interventions,
            "intervention_s": inter_s, "collisions": st["collisions"], "off_road_events": st["off_road"],
            "drive_s": st["t"], "plans": st["plans"], "route_length_m": length,
@@ -183,6 +189,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", choices=AGENT_MODES, default="static",
                    help="moving: pedestrians, cyclists and cars walk and drive; static: the world's agents stand "
                         "still (default static, today's runs)")
+    p.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(), default=frozenset(),
+                   help="sensor trouble in every drive (drivers_mock.trouble: effects such as gnss.float, "
+                        "camera.blur, or the presets all, gnss, mag, camera); default none, today's runs")
     g = p.add_argument_group("unseen towns (study.towns)")
     g.add_argument("--towns", type=int, default=None, metavar="N",
                    help="drive the test routes of towns 1..N (world seeds no training data came from) and write one "
@@ -251,12 +260,14 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
             for seed in range(1, args.runs + 1):
                 rec, sim = drive_run(world, route, cond, seed, predictor, model_name=name, max_s=args.max_s,
                                      stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache,
-                                     agents=args.agents)
+                                     agents=args.agents, trouble=args.sensor_trouble)
                 rec["world_seed"] = world_seed
                 if args.expert_check:
                     limit = args.max_s if args.max_s is not None else \
                         max(120.0, 3.0 * world.route(route).length_m / SPEED_SETTING_MPS)
-                    ex = expert_drive(world, RunSpec(route, "test", cond, seed, agents=args.agents), max_s=limit,
+                    spec = RunSpec(route, "test", cond, seed, agents=args.agents,
+                                   trouble=tuple(sorted(args.sensor_trouble)))
+                    ex = expert_drive(world, spec, max_s=limit,
                                       cache_dir=args.world_cache)
                     rec["expert_completed"] = ex["completed"]
                     if not ex["completed"]:
@@ -292,7 +303,9 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
         d["interventions_per_route_drive"] = sum(r["interventions"] for r in rs) / len(rs)
         d["collisions_total"] = sum(r["collisions"] for r in rs)
     md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), town {world_seed}", name)
-    note = (f"World seed {world_seed}. A run = one drive of each selected route ({', '.join(routes)}) with one run "
+    trouble = sorted(args.sensor_trouble | world.sensor_trouble)
+    note = (f"World seed {world_seed}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
+            f"A run = one drive of each selected route ({', '.join(routes)}) with one run "
             f"seed; interventions and their time are summed over the run's routes (the paper's per-run score), then "
             f"mean +- std over the runs. Per route drive: " + "; ".join(
                 f"{c}: {d['interventions_per_route_drive']:.2f} interventions, "

@@ -208,6 +208,16 @@ def test_results_from_another_town_are_refused(compared, tmp_path):
         compare.run(_args(argv))
 
 
+def test_results_of_another_scenario_are_refused(compared, tmp_path):
+    _, ckpts, out = compared
+    argv = [a for c in ckpts for a in ("--checkpoint", c)] + ["--from", str(out), "--out", str(tmp_path / "x")]
+    with pytest.raises(CompareError, match=r"deepipc_tiny: its online results drove with \(agents, sensor trouble\) "
+                                           r"\[\('static', \(\)\)\], this comparison's are \('moving', \(\)\)"):
+        compare.run(_args(argv + ["--agents", "moving"]))
+    with pytest.raises(CompareError, match=r"this comparison's are \('static', \('gnss.float',\)\)"):
+        compare.run(_args(argv + ["--sensor-trouble", "gnss.float"]))
+
+
 def test_the_command_line_names_a_refused_checkpoint_in_one_line(tmp_path, capsys):
     from nodes.cli import main
 

@@ -370,3 +370,34 @@ def test_a_gnss_outage_longer_than_its_budget_stops_the_vehicle_and_recovery_res
     assert held[-20:] == [0.0] * 20
     assert ("route" in s.actuator.reason), s.actuator.reason
     assert s.until(8.0)[-20:] == [0.6] * 20
+
+
+def test_the_study_commands_take_sensor_trouble_and_keep_their_recordings_apart(tmp_path):
+    from drivers_mock.trouble import tag
+    from study import collect, compare, eval_online
+
+    assert tag(ALL) == "all" and tag(parse_spec("gnss")) == "gnss" and tag(()) == ""
+    assert tag(parse_spec("gnss.float,camera.blur")) == "camera.blur+gnss.float"
+    spec = collect.RunSpec("test_01", "test", "noon", 1, trouble=tuple(sorted(parse_spec("gnss"))))
+    assert spec.stem == "test_01_noon_r1_trouble-gnss"
+    assert collect.RunSpec("test_01", "test", "noon", 1).stem == "test_01_noon_r1"  # today's names unchanged
+    for module in (collect, eval_online, compare):
+        p = argparse.ArgumentParser()
+        module.add_arguments(p)
+        assert p.parse_args(["--sensor-trouble", "camera,gnss.float"]).sensor_trouble == parse_spec(
+            "camera.exposure,camera.blur,camera.drops,gnss.float")
+        assert p.parse_args([]).sensor_trouble == frozenset()
+        with pytest.raises(SystemExit):
+            p.parse_args(["--sensor-trouble", "gps"])
+    p = argparse.ArgumentParser()
+    eval_online.add_arguments(p)
+    args = p.parse_args(["--untrained", "tiny", "--backend", "eager", "--routes", "test_01", "--conditions", "noon",
+                         "--runs", "1", "--max-s", "2", "--out", str(tmp_path / "res"), "--threads", "1",
+                         "--no-plots", "--sensor-trouble", "gnss.float,camera.drops"])
+    args.world_cache = str(testing.cache_dir())
+    assert eval_online.run(args) == 0
+    result = json.loads((tmp_path / "res" / "online.json").read_text())
+    assert result["runs"][0]["sensor_trouble"] == ["camera.drops", "gnss.float"]
+    assert compare.scenarios_of(result) == {("static", ("camera.drops", "gnss.float"))}
+    assert compare.scenarios_of({"runs": [{"route": "test_01"}]}) == {("static", ())}  # records of before
+    assert "sensor trouble camera.drops, gnss.float" in (tmp_path / "res" / "online.md").read_text()
