@@ -6,8 +6,8 @@
 
 Every checkpoint (any model of :mod:`deepipc.models`; the checkpoint names it) runs the same offline test
 (``deepipc eval-offline``'s function, on ``--test-recordings``) and the same online test (``deepipc eval-online``'s:
-same routes, conditions, run seeds and ``--world-seed``, so the comparison can be rerun in a town none of them was
-trained in). The records of every model are then checked to cover the same test drives. Table 2 gives the
+same routes, conditions, run seeds, ``--world-seed``, ``--agents`` and ``--sensor-trouble``, so the comparison can be
+rerun in a town none of them was trained in, or among moving agents). The records of every model are then checked to cover the same test drives. Table 2 gives the
 parameters and the latency: median of ``--latency-repeats`` predictor calls on a synthetic 720x1280 observation (as
 ``bench/inference.py`` times them), the same ``--backend`` for every model (``fast``: OpenVINO for all three, each
 in the default precision, bf16 where the CPU has it), the CPU named.
