@@ -43,6 +43,7 @@ class Sim:
     gnss: MockGnss | None = None
     imu: MockImu | None = None
     cores: list[Core] = field(default_factory=list)
+    sensor_trouble: frozenset[str] = frozenset()  # the run's effects: those asked for and the world's scenario
 
     @property
     def world(self) -> World:
@@ -74,7 +75,7 @@ def build_sim(world: World | None = None, route: str | WorldRoute | None = None,
     world = world or resolve_world(world_file, world_seed, cache_dir)
     effects = parse_spec(trouble, "trouble") | world.sensor_trouble
     place = place_from(world, route, run_seed, start_pose, cache_dir, agents)
-    sim = Sim(place, condition, run_seed)
+    sim = Sim(place, condition, run_seed, sensor_trouble=effects)
     if "whill" in devices:
         sim.whill = MockWhill(place.scene, place.start_pose, seed=run_seed)
     if "camera" in devices:

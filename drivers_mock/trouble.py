@@ -91,11 +91,6 @@ def check_device_effects(device: str, effects: Iterable[str], label: str) -> Non
                          f"{', '.join(EFFECTS[device])}")
 
 
-def spec_option_type():
-    """The argparse ``type`` of a ``--sensor-trouble SPEC`` option: the spec's effect names (a frozenset)."""
-    return _option_type(lambda text: parse_spec(text, None))
-
-
 def tag(effects: Iterable[str]) -> str:
     """A short name of a set of effects for file names: ``all``, a device preset's name, or the effects joined by
     ``+`` (``camera.blur+gnss.float``); ``""`` for none."""
@@ -106,11 +101,14 @@ def tag(effects: Iterable[str]) -> str:
     return "+".join(sorted(effects))
 
 
-def add_trouble_arg(g) -> None:
-    g.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(),
+def add_trouble_arg(g, applies: str | None = None) -> None:
+    """``--sensor-trouble SPEC`` (its value: the spec's effect names, a frozenset). ``applies`` says what the effects
+    apply to in a study command (``"every drive"``); None for a device mock, which uses its own device's."""
+    tail = "this device uses its own" if applies is None else f"in {applies}"
+    g.add_argument("--sensor-trouble", metavar="SPEC", type=_option_type(lambda text: parse_spec(text, None)),
                    default="",
                    help=f"sensor trouble to simulate: effects ({', '.join(ALL)}) or presets "
-                        f"({', '.join(PRESETS)}), comma-separated; this device uses its own (default: none)")
+                        f"({', '.join(PRESETS)}), comma-separated; {tail} (default: none)")
 
 
 def run_effects(args: argparse.Namespace, world, device_option: frozenset[str] = frozenset()) -> frozenset[str]:

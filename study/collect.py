@@ -328,7 +328,7 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
             "sim_s": ls.now_ns / NS, "driver": "expert",
             "route_length_m": sim.route.length_m,
             "section": None if spec.section is None else list(spec.section), "agents": spec.agents,
-            "sensor_trouble": sorted(set(spec.trouble) | world.sensor_trouble)}
+            "sensor_trouble": sorted(sim.sensor_trouble)}
     w.add_metadata(METADATA_NAME, meta)
     w.close()
     os.replace(tmp, path)
@@ -349,7 +349,7 @@ def _rate(core: Core, hz: float) -> Core:
 # -- CLI -------------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from drivers_mock.agents import MODES as AGENT_MODES
-    from drivers_mock.trouble import spec_option_type
+    from drivers_mock.trouble import add_trouble_arg
     from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--out", default="data/recordings", help="folder for the MCAP files (default data/recordings)")
@@ -368,10 +368,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", choices=AGENT_MODES, default="static",
                    help="moving: pedestrians, cyclists and cars walk and drive (files end in _moving); static: the "
                         "world's agents stand still (default static, today's recordings)")
-    p.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(), default=frozenset(),
-                   help="sensor trouble in every run (drivers_mock.trouble: effects such as gnss.float, "
-                        "camera.blur, or the presets all, gnss, mag, camera; files end in _trouble-<spec>); "
-                        "default none, today's recordings")
+    add_trouble_arg(p, "every run (files end in _trouble-<spec>)")
     p.add_argument("--store", type=parse_store, default=(128, 256),
                    help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
     p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")

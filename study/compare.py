@@ -7,7 +7,8 @@
 Every checkpoint (any model of :mod:`deepipc.models`; the checkpoint names it) runs the same offline test
 (``deepipc eval-offline``'s function, on ``--test-recordings``) and the same online test (``deepipc eval-online``'s:
 same routes, conditions, run seeds, ``--world-seed``, ``--agents`` and ``--sensor-trouble``, so the comparison can be
-rerun in a town none of them was trained in, or among moving agents). The records of every model are then checked to cover the same test drives. Table 2 gives the
+rerun in a town none of them was trained in, or among moving agents). The records of every model are then checked
+to cover the same test drives. Table 2 gives the
 parameters and the latency: median of ``--latency-repeats`` predictor calls on a synthetic 720x1280 observation (as
 ``bench/inference.py`` times them), the same ``--backend`` for every model (``fast``: OpenVINO for all three, each
 in the default precision, bf16 where the CPU has it), the CPU named.
@@ -54,7 +55,7 @@ class CompareError(ValueError):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deepipc.models import MODEL_NAMES
     from drivers_mock.agents import MODES as AGENT_MODES
-    from drivers_mock.trouble import spec_option_type
+    from drivers_mock.trouble import add_trouble_arg
     from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--checkpoint", action="append", default=[], help="a checkpoint to compare (repeat the option)")
@@ -90,8 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-s", type=float, default=60.0)
     p.add_argument("--agents", choices=AGENT_MODES, default="static",
                    help="online: moving (pedestrians, cyclists and cars walk and drive) or static (default)")
-    p.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(), default=frozenset(),
-                   help="online: sensor trouble in every drive (drivers_mock.trouble effects or presets)")
+    add_trouble_arg(p, "every online drive")
     p.add_argument("--camera-hz", type=float, default=None)
     p.add_argument("--plots", action="store_true", help="online: also each run's trajectory plot")
     p.add_argument("--backend", default="eager", help="backend of every model, online and in Table 2")

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers_mock.agents import MODES as AGENT_MODES
-from drivers_mock.trouble import spec_option_type
+from drivers_mock.trouble import add_trouble_arg
 from study.eval_offline import add_common, command_line, out_dir
 from units import NS
 from vehicle.whill import SPEED_SETTING_MPS
@@ -48,7 +48,6 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     record (with the driven path)."""
     from drivers_mock.safety import SafetyDriverCore
     from drivers_mock.sim import build_sim
-    from drivers_mock.trouble import parse_spec
     from nodes.actuator import ActuatorConfig, ActuatorCore
     from nodes.inference import InferenceCore
     from deepipc.route import GeoRoute
@@ -113,7 +112,7 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
     interventions, inter_s = st["safety"] if st["safety"] else (0, 0.0)
     interventions, inter_s = max(interventions, safety.interventions), max(inter_s, safety.total_ns / NS)
     rec = {"route": route, "condition": condition, "run_seed": run_seed, "agents": agents,
-           "sensor_trouble": sorted(parse_spec(trouble, "trouble") | world.sensor_trouble),
+           "sensor_trouble": sorted(sim.sensor_trouble),
            "completed": bool(st["arrived"]),
            "progress": 1.0 if st["arrived"] else st["progress"], "interventions": interventions,
            "intervention_s": inter_s, "collisions": st["collisions"], "off_road_events": st["off_road"],
@@ -189,9 +188,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", choices=AGENT_MODES, default="static",
                    help="moving: pedestrians, cyclists and cars walk and drive; static: the world's agents stand "
                         "still (default static, today's runs)")
-    p.add_argument("--sensor-trouble", metavar="SPEC", type=spec_option_type(), default=frozenset(),
-                   help="sensor trouble in every drive (drivers_mock.trouble: effects such as gnss.float, "
-                        "camera.blur, or the presets all, gnss, mag, camera); default none, today's runs")
+    add_trouble_arg(p, "every drive")
     g = p.add_argument_group("unseen towns (study.towns)")
     g.add_argument("--towns", type=int, default=None, metavar="N",
                    help="drive the test routes of towns 1..N (world seeds no training data came from) and write one "
@@ -303,7 +300,7 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
         d["interventions_per_route_drive"] = sum(r["interventions"] for r in rs) / len(rs)
         d["collisions_total"] = sum(r["collisions"] for r in rs)
     md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), town {world_seed}", name)
-    trouble = sorted(args.sensor_trouble | world.sensor_trouble)
+    trouble = sorted({e for r in records for e in r["sensor_trouble"]})
     note = (f"World seed {world_seed}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
             f"A run = one drive of each selected route ({', '.join(routes)}) with one run "
             f"seed; interventions and their time are summed over the run's routes (the paper's per-run score), then "
