@@ -5,7 +5,8 @@
 
 For each model, the authors' class (``aim_mt/model.py`` ``aim_mt``, ``huang/model.py`` ``huang``) is built with their
 ``config.GlobalConfig`` and random weights: their ``pretrained=True`` is turned into ``weights=None``, so nothing
-downloads, and the BatchNorm statistics are taken from one pass of the test input so the activations stay of order 1. Its state dict is renamed by our ``convert_authors_state_dict`` and loaded into our ``paper`` config with
+downloads, and the BatchNorm statistics are taken from one pass of the test input so the activations stay of order 1.
+Its state dict is renamed by our ``convert_authors_state_dict`` and loaded into our ``paper`` config with
 ``strict=True``: every one of their tensors has exactly one place in ours, with the same shape. Both then run in
 eval mode on the same input, and every output is compared:
 
@@ -18,8 +19,9 @@ eval mode on the same input, and every output is compared:
   replacement of invalid values is checked too; one sample per command (straight, left, right): segmentation
   probabilities, steering and throttle.
 
-Prints the largest absolute difference of each output and exits 1 when one exceeds ``--tol`` (relative to the output's largest value where that is above 1), 2 when the
-comparison cannot be made (the folder, a file or torchvision missing), with the reason in one line.
+Prints the largest absolute difference of each output and exits 1 when one exceeds ``--tol`` (relative to the
+output's largest value where that is above 1), 2 when the comparison cannot be made (the folder, a file or
+torchvision missing), with the reason in one line.
 
 Their code imports torchvision (its ResNets and ``Normalize``); this project does not depend on it (see
 :mod:`deepipc.resnet`). Install the build made for the installed torch. A wheel built for another torch fails in its
@@ -31,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
 import importlib.util
 import json
 import sys
@@ -118,7 +119,6 @@ def _load_module(path: Path, name: str) -> types.ModuleType:
 def authors_model(root: Path, model: str, seed: int):
     """(their nn.Module in eval mode with random weights and BatchNorm statistics, their GlobalConfig)."""
     import torch
-    from torch import nn
 
     folder, cls = AUTHORS_CLASS[model]
     tv_models, _ = import_torchvision()
