@@ -348,25 +348,37 @@ def table(kills: list[Kill], order: tuple[str, ...]) -> tuple[str, dict]:
     return "\n".join(rows), res
 
 
+def add_drill_options(ap: argparse.ArgumentParser, *, timeout_help: str, run_dir_help: str) -> None:
+    """The options of every drill over a launched pipeline (this one and ``wire_faults.py``), after its own."""
+    ap.add_argument("--route", default=None, help="route to drive (default: the process list's)")
+    ap.add_argument("--timeout", type=float, default=30.0, help=timeout_help)
+    ap.add_argument("--settle", type=float, default=1.5, help="seconds of driving that count as driving again")
+    ap.add_argument("--run-dir", default=None, help=run_dir_help)
+    ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="passed to deepipc launch")
+    ap.add_argument("--json", action="store_true")
+
+
+def start_drill(args: argparse.Namespace, prefix: str) -> tuple[Path, tuple[str, ...]]:
+    """The drill's run folder (``--run-dir``, else a new temporary one named ``prefix``...) and the launcher's extra
+    arguments (``--set``); from here a TERM raises KeyboardInterrupt like Ctrl-C, so the drill still stops the
+    pipeline and prints what it measured."""
+    def stop(signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    return Path(args.run_dir or tempfile.mkdtemp(prefix=prefix)), tuple(x for s in args.set for x in ("--set", s))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--processes", default=",".join(PROCESSES), help="comma-separated, killed in this order")
     ap.add_argument("--kills", type=int, default=1,
                     help="kills per process: rounds over the list, each round a new launch (default 1)")
-    ap.add_argument("--route", default=None, help="route to drive (default: the process list's)")
-    ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for driving after a kill")
-    ap.add_argument("--settle", type=float, default=1.5, help="seconds of driving that count as driving again")
-    ap.add_argument("--run-dir", default=None, help="launcher run folder (default: a new temporary one)")
-    ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="passed to deepipc launch")
-    ap.add_argument("--json", action="store_true")
+    add_drill_options(ap, timeout_help="seconds to wait for driving after a kill",
+                      run_dir_help="launcher run folder (default: a new temporary one)")
     args = ap.parse_args()
     order = tuple(p.strip() for p in args.processes.split(",") if p.strip())
-    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="kill-recovery-"))
-    extra = tuple(x for s in args.set for x in ("--set", s))
-    def stop(signum, _frame):  # Ctrl-C or a TERM: still stop the pipeline and print what was measured
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop)
+    run_dir, extra = start_drill(args, "kill-recovery-")
     kills: list[Kill] = []
     # One launch per round: a route is driven in ~90 s, and a drive that reached its goal (or a second round's
     # kill of a process whose standby is still loading) would measure something else than one death.

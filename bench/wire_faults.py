@@ -30,9 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -45,7 +43,7 @@ from bus.codec import MessageError, decode  # noqa: E402
 from emulators.device import FAULTS_ENV  # noqa: E402
 from emulators.faults import KINDS  # noqa: E402
 from emulated_drive import cpu_name  # noqa: E402
-from kill_recovery import NS, STOPPED, KillDrill, fmt, median  # noqa: E402
+from kill_recovery import NS, STOPPED, KillDrill, add_drill_options, fmt, median, start_drill  # noqa: E402
 
 DEVICES = ("gnss", "imu", "whill")
 # The key of each device the pipeline reads and goes by (localization: the fix and the heading; the actuator:
@@ -213,13 +211,9 @@ def main() -> int:
     ap.add_argument("--faults", default=",".join(KINDS), help="comma-separated kinds, injected in this order")
     ap.add_argument("--fault-s", type=float, default=4.0, help="how long each fault lasts (default 4 s)")
     ap.add_argument("--repeats", type=int, default=1, help="rounds, each a new launch per device (default 1)")
-    ap.add_argument("--route", default=None, help="route to drive (default: the process list's)")
-    ap.add_argument("--timeout", type=float, default=30.0,
-                    help="seconds after a fault's end to wait for the bridge and the vehicle (default 30)")
-    ap.add_argument("--settle", type=float, default=1.5, help="seconds of driving that count as driving again")
-    ap.add_argument("--run-dir", default=None, help="launcher run folders (default: a new temporary one)")
-    ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="passed to deepipc launch")
-    ap.add_argument("--json", action="store_true")
+    add_drill_options(ap, timeout_help="seconds after a fault's end to wait for the bridge and the vehicle "
+                                       "(default 30)",
+                      run_dir_help="launcher run folders (default: a new temporary one)")
     args = ap.parse_args()
     devices = tuple(d.strip() for d in args.devices.split(",") if d.strip())
     kinds = tuple(k.strip() for k in args.faults.split(",") if k.strip())
@@ -231,13 +225,7 @@ def main() -> int:
             ap.error(f"--faults: unknown kind {k!r} (kinds: {', '.join(KINDS)})")
     if not args.fault_s > 0 or args.repeats < 1:
         ap.error("--fault-s must be > 0 and --repeats >= 1")
-    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="wire-faults-"))
-    extra = tuple(x for s in args.set for x in ("--set", s))
-
-    def stop(signum, _frame):  # Ctrl-C or a TERM: still stop the pipeline and print what was measured
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop)
+    run_dir, extra = start_drill(args, "wire-faults-")
     cpu, faults = cpu_name(), []
     print(f"{cpu}; faults of {args.fault_s:g} s; logs in {run_dir}", flush=True)
     try:
