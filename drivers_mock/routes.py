@@ -79,17 +79,25 @@ def lane_polyline(net, nodes: list, f0: float, f_end: float) -> tuple[np.ndarray
 
 def round_corners(corners: np.ndarray, turn_kinds: list[str], step: float = PATH_STEP_M) -> np.ndarray:
     """A polyline of right-angle corners with each corner replaced by an arc, sampled about ``step`` apart."""
+    radii = [LEFT_TURN_RADIUS_M if k == "L" else RIGHT_TURN_RADIUS_M for k in turn_kinds]
+    return fillet(corners, radii, step)
+
+
+def fillet(corners: np.ndarray, radii: list[float], step: float = PATH_STEP_M) -> np.ndarray:
+    """A polyline with each interior corner ``k`` replaced by an arc of radius ``radii[k - 1]`` tangent to both of
+    its segments (turning left or right as the corner does), sampled about ``step`` apart. The caller keeps each
+    arc's tangent length ``R tan(theta / 2)`` within its segments."""
     out = [corners[0]]
     prev = corners[0]
     for k in range(1, len(corners) - 1):
         c = corners[k]
         d_in, d_out = _unit(c - corners[k - 1]), _unit(corners[k + 1] - c)
-        R = LEFT_TURN_RADIUS_M if turn_kinds[k - 1] == "L" else RIGHT_TURN_RADIUS_M
+        R = radii[k - 1]
         theta = math.acos(float(np.clip(np.dot(d_in, d_out), -1, 1)))
         T = R * math.tan(theta / 2)
         a, b = c - d_in * T, c + d_out * T
         out.extend(_line(prev, a, step)[1:])
-        sign = 1 if turn_kinds[k - 1] == "L" else -1
+        sign = 1 if d_in[0] * d_out[1] - d_in[1] * d_out[0] > 0 else -1
         centre = a + _left(d_in) * sign * R
         a0 = math.atan2(*(a - centre)[::-1])
         n = max(2, int(math.ceil(R * theta / step)))
@@ -125,7 +133,7 @@ def _walk(net, rng, target_len):
     nodes = [a, b]
     used = {(a, b) if a <= b else (b, a)}
     f0 = float(rng.uniform(0.25, 0.55))
-    length = (1 - f0) * float(np.linalg.norm(net.node_xy(b) - net.node_xy(a)))
+    length = (1 - f0) * net.edge_length(a, b)
     while True:
         cur, prev = nodes[-1], nodes[-2]
         options = []
@@ -137,7 +145,7 @@ def _walk(net, rng, target_len):
         if not options:
             return None
         nb = options[int(rng.integers(len(options)))]
-        L = float(np.linalg.norm(net.node_xy(nb) - net.node_xy(cur)))
+        L = net.edge_length(cur, nb)
         used.add((cur, nb) if cur <= nb else (nb, cur))
         nodes.append(nb)
         if length + L >= target_len:
@@ -160,11 +168,9 @@ def plan_routes(net, count: int, rng: np.random.Generator, max_tries: int = 5000
         if w is None:
             continue
         nodes, f0, f_end = w
-        corners, turns = lane_polyline(net, nodes, f0, f_end)
-        real_turns = [t for t in turns if t != "S"]
-        if "L" not in real_turns or "R" not in real_turns:
+        path, turns = net.lane_path(nodes, f0, f_end)  # None: the walk's corners do not fit its streets
+        if path is None or "L" not in turns or "R" not in turns:
             continue
-        path = round_corners(corners, real_turns)
         length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
         if not lo <= length <= hi:
             continue

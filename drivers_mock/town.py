@@ -10,6 +10,9 @@ three test runs meet different obstacles, as the paper's three test days did.
 Routes are walks through the region's street graph along the left lane (traffic keeps left in Japan), with
 rounded corners and both left and right turns, resampled to route points 12 m apart.
 
+This grid is world seed 0's, the training town's; every other seed's streets come from ``drivers_mock.town_varied``
+(``layout_for_seed``), and ``generate(seed, layout)`` makes either for any seed.
+
 Everything comes from one ``numpy.random.Generator`` seeded with the world seed, so a seed always gives the same
 file. ``GENERATOR_VERSION`` names the algorithm in the cache path: change it when the output of a seed changes.
 """
@@ -24,7 +27,7 @@ import numpy as np
 from drivers_mock import materials as MAT
 from drivers_mock.geo import GeoOrigin
 from drivers_mock.primitives import compile_objects
-from drivers_mock.routes import LENGTH_RANGE_M, TEST_LENGTH_RANGE_M, plan_routes
+from drivers_mock.routes import LENGTH_RANGE_M, TEST_LENGTH_RANGE_M, lane_polyline, plan_routes, round_corners
 from drivers_mock.world import FORMAT, VERSION
 
 GENERATOR_VERSION = "t3"  # t3: shorter test routes
@@ -95,12 +98,22 @@ class Network:
     def degree(self, n) -> int:
         return sum(1 for e in self.edges if n in e)
 
+    def edge_length(self, a, b) -> float:
+        return float(np.linalg.norm(self.node_xy(b) - self.node_xy(a)))
+
+    def lane_path(self, nodes: list, f0: float, f_end: float) -> tuple[np.ndarray, list[str]]:
+        """The left-lane line of a walk (``drivers_mock.routes``) and its turn at each junction passed."""
+        corners, turns = lane_polyline(self, nodes, f0, f_end)
+        return round_corners(corners, [t for t in turns if t != "S"]), turns
+
 
 def _edge(a, b):
     return (a, b) if a <= b else (b, a)
 
 
 class TownBuilder:
+    GENERATOR = f"drivers_mock.town {GENERATOR_VERSION}"  # the world file's "generator"
+
     def __init__(self, seed: int):
         self.seed = seed
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0x70E1]))
@@ -170,8 +183,7 @@ class TownBuilder:
         routes = []
         origin = GeoOrigin(**ORIGIN)
         for net in self.networks:
-            lengths = TEST_LENGTH_RANGE_M if net.name == "test" else LENGTH_RANGE_M
-            for r in plan_routes(net, ROUTES_PER_REGION[net.name], self.rng, length_range_m=lengths):
+            for r in self._routes(net):
                 latlon = origin.to_latlon(r.points)
                 routes.append({
                     "name": r.name, "region": net.name,
@@ -181,7 +193,7 @@ class TownBuilder:
                 })
         return {
             "format": FORMAT, "version": VERSION, "seed": self.seed,
-            "generator": f"drivers_mock.town {GENERATOR_VERSION}",
+            "generator": self.GENERATOR,
             "origin": ORIGIN, "magnetic": MAGNETIC,
             "extent_m": _rect(0, 0, W, H), "cell_m": CELL_M,
             "regions": {k: _rect(*v) for k, v in regions.items()},
@@ -192,6 +204,11 @@ class TownBuilder:
             },
             "routes": routes,
         }
+
+    def _routes(self, net: Network) -> list:
+        """The region's routes (``drivers_mock.routes.plan_routes``)."""
+        lengths = TEST_LENGTH_RANGE_M if net.name == "test" else LENGTH_RANGE_M
+        return plan_routes(net, ROUTES_PER_REGION[net.name], self.rng, length_range_m=lengths)
 
     # -- outside the regions: a tree line around the map and a park strip between the regions -----------------------
     def _surroundings(self, W, H, regions):
@@ -692,9 +709,31 @@ def _connected(net: Network) -> bool:
     return seen == nodes
 
 
-def generate(seed: int) -> dict:
-    """The world file (as a dict) of a seed."""
-    tb = TownBuilder(seed)
+LAYOUTS = ("grid", "varied")
+
+
+def layout_for_seed(seed: int) -> str:
+    """Seed 0, the training town, is the regular grid; every other seed's streets are varied
+    (``drivers_mock.town_varied``)."""
+    return "grid" if seed == 0 else "varied"
+
+
+def generator_version(seed: int, layout: str | None = None) -> str:
+    """The version of the algorithm that makes a seed's town, as its cache path names it."""
+    from drivers_mock import town_varied
+
+    layout = layout or layout_for_seed(seed)
+    return GENERATOR_VERSION if layout == "grid" else town_varied.GENERATOR_VERSION
+
+
+def generate(seed: int, layout: str | None = None) -> dict:
+    """The world file (as a dict) of a seed, with the seed's own layout unless ``layout`` names one."""
+    from drivers_mock.town_varied import VariedTownBuilder
+
+    layout = layout or layout_for_seed(seed)
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown town layout {layout!r}; one of: {', '.join(LAYOUTS)}")
+    tb = TownBuilder(seed) if layout == "grid" else VariedTownBuilder(seed)
     d = tb.build()
     tb.remove_conflicts(d)
     return d

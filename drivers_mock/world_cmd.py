@@ -1,6 +1,7 @@
 """``deepipc world``: pictures of a simulated world for a person to look at, and its routes as a file.
 
-    deepipc world --out DIR [--world-seed N | --world FILE] [--route NAME] [--at-m M] [--run-seed N]
+    deepipc world --out DIR [--world-seed N [--layout grid|varied] | --world FILE] [--route NAME] [--at-m M]
+                  [--run-seed N]
     deepipc world --export-routes FILE.geojson [--export-site FILE.json] [--world-seed N | --world FILE]
 
 writes into DIR:
@@ -38,6 +39,7 @@ from drivers_mock.cli_args import place_from, world_from_args
 from drivers_mock.lighting import CONDITIONS, lighting
 from drivers_mock.pictures import frame_row, world_map
 from drivers_mock.render import Renderer
+from drivers_mock.town import LAYOUTS, generate
 from drivers_mock.world import DEFAULT_WORLD_SEED, World, WorldError
 from bus.files import write_json_atomic
 from deepipc.route_file import geojson_routes
@@ -53,6 +55,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED,
                    help=f"procedural town (default {DEFAULT_WORLD_SEED})")
     p.add_argument("--world", metavar="FILE", default=None, help="a world file instead of --world-seed")
+    p.add_argument("--layout", choices=LAYOUTS, default=None,
+                   help="the town's streets: grid (the training town's) or varied (curves, offset crossings, a "
+                        "plaza); default: the seed's own, grid for seed 0 and varied for every other. With --out, "
+                        "world.json drives with --world FILE")
     p.add_argument("--world-cache", metavar="DIR", default=None, help="cache of worlds and their grids")
     p.add_argument("--route", default=None, help="route of the frame (default: the first train-val route)")
     p.add_argument("--at-m", type=float, default=30.0, help="where along the route the frame is taken (m)")
@@ -103,7 +109,10 @@ def run(args: argparse.Namespace) -> int:
               "--export-site FILE (the site's facts)", file=sys.stderr)
         return 2
     try:
-        world = world_from_args(args)
+        if args.layout and args.world:
+            raise WorldError("--layout makes a town from --world-seed; a --world file has its own streets")
+        world = world_from_args(args) if not args.layout else World.from_dict(
+            generate(args.world_seed, args.layout), source=f"world seed {args.world_seed}, {args.layout} layout")
         if args.export_routes:
             print(export_routes(world, args.export_routes, args.world or None))
         if args.export_site:
