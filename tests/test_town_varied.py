@@ -133,3 +133,29 @@ def test_the_expert_drives_a_varied_towns_test_route_to_its_end():
     w = World.from_dict(town.generate(3))
     out = expert_drive(w, RunSpec("test_02", "test", "noon", 1), max_s=200, cache_dir=testing.cache_dir())
     assert out["completed"], out
+
+
+def _graph(points: dict, roads: list[tuple], width: float = 6.0) -> StreetGraph:
+    from drivers_mock.town_varied import Road, Section
+
+    g = StreetGraph("test", (0.0, 0.0, 200.0, 200.0), nodes={k: np.array(v, float) for k, v in points.items()})
+    for a, b in roads:
+        n = int(np.ceil(np.linalg.norm(g.nodes[b] - g.nodes[a])))
+        line = g.nodes[a] + (g.nodes[b] - g.nodes[a]) * np.linspace(0, 1, n + 1)[:, None]
+        g.roads[(a, b)] = Road(a, b, line, Section(width, (2.0, 2.0), (0.0, 0.0)))
+    return g
+
+
+def test_a_lane_path_keeps_left_and_rounds_its_corners_or_says_it_cannot():
+    """East along y = 0, then left (north) at x = 50: the lane runs a quarter of the width left of each centre
+    line, turns on an arc, and is None where a street is too short for the corner."""
+    g = _graph({(0, 0): (0, 0), (1, 0): (50, 0), (1, 1): (50, 50)}, [((0, 0), (1, 0)), ((1, 0), (1, 1))])
+    path, turns = g.lane_path([(0, 0), (1, 0), (1, 1)], 0.2, 0.8)
+    assert turns == ["L"]
+    assert path[0] == pytest.approx([10.0, 1.5], abs=1e-6) and path[-1] == pytest.approx([48.5, 40.0], abs=1e-6)
+    assert np.all(np.linalg.norm(np.diff(path, axis=0), axis=1) < 1.05)
+    corner = path[(path[:, 0] > 45.6) & (path[:, 1] > 1.6) & (path[:, 1] < 4.4)]  # the arc about (45.5, 4.5)
+    assert len(corner) >= 3
+    assert np.hypot(corner[:, 0] - 45.5, corner[:, 1] - 4.5) == pytest.approx(np.full(len(corner), 3.0), abs=0.05)
+    short = _graph({(0, 0): (0, 0), (1, 0): (50, 0), (1, 1): (50, 4)}, [((0, 0), (1, 0)), ((1, 0), (1, 1))])
+    assert short.lane_path([(0, 0), (1, 0), (1, 1)], 0.2, 0.8)[0] is None
