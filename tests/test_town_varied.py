@@ -159,3 +159,21 @@ def test_a_lane_path_keeps_left_and_rounds_its_corners_or_says_it_cannot():
     assert np.hypot(corner[:, 0] - 45.5, corner[:, 1] - 4.5) == pytest.approx(np.full(len(corner), 3.0), abs=0.05)
     short = _graph({(0, 0): (0, 0), (1, 0): (50, 0), (1, 1): (50, 4)}, [((0, 0), (1, 0)), ((1, 0), (1, 1))])
     assert short.lane_path([(0, 0), (1, 0), (1, 1)], 0.2, 0.8)[0] is None
+
+
+def test_a_varied_towns_runs_have_pedestrians_crossing_its_lanes():
+    """The run's own moving agents find the kerbs of a varied town's curved and tilted streets: on most test routes
+    of town 1 a pedestrian crosses from sidewalk to sidewalk."""
+    from drivers_mock import classes as C
+
+    w = World.from_dict(town.generate(1))
+    routes = 0
+    for name in w.route_names("test"):
+        lane = w.route(name).path_xy
+        scene = Scene(w, 1, keep_clear=[tuple(lane[0])], cache_dir=testing.cache_dir(), agents="moving",
+                      lane_xy=lane)
+        crossing = [a for a in scene.agents if a.kind == "person" and len(a.path) == 2]
+        routes += bool(crossing)
+        for a in crossing:
+            assert (scene.class_at(a.path) == C.ID["sidewalk"]).all(), (name, a.to_dict())
+    assert routes >= 4, routes
