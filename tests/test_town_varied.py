@@ -13,8 +13,9 @@ import pytest
 from drivers_mock import testing, town
 from drivers_mock.routes import TEST_LENGTH_RANGE_M, LENGTH_RANGE_M
 from drivers_mock.scene import Scene
-from drivers_mock.town_varied import StreetGraph, VariedTownBuilder
+from drivers_mock.town_varied import StreetGraph, VariedTownBuilder, _bend_m
 from drivers_mock.world import World, world_file_for_seed
+from tests.test_world import assert_stands_clear_along
 
 SEEDS = (1, 2, 3, 4, 5, 6)
 # sha256 of seed 0's world file (json.dumps, sorted keys): the training town, on which the shipped checkpoints were
@@ -30,13 +31,6 @@ def builders() -> dict[int, VariedTownBuilder]:
         b.world = b.build()
         out[seed] = b
     return out
-
-
-def _bend_m(line: np.ndarray) -> float:
-    """How far a street's centre line leaves the chord between its ends."""
-    a, b = line[0], line[-1]
-    d = (b - a) / np.linalg.norm(b - a)
-    return float(np.max(np.abs((line - a) @ np.array([-d[1], d[0]]))))
 
 
 def _angle_off_axis_deg(line: np.ndarray) -> float:
@@ -117,14 +111,7 @@ def test_a_varied_towns_routes_are_drivable_by_the_wheelchair():
     w = World.from_dict(town.generate(1))
     static_only = Scene(w, run_seed=0, cache_dir=testing.cache_dir(), variation=False)
     for name, r in w.routes.items():
-        p = r.path_xy
-        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-        for t in np.arange(0, s[-1] - 0.5, 0.5):
-            x, y = np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])
-            x2, y2 = np.interp(t + 0.5, s, p[:, 0]), np.interp(t + 0.5, s, p[:, 1])
-            yaw = math.atan2(y2 - y, x2 - x)
-            assert not static_only.off_road(x, y, yaw), (name, t)
-            assert not static_only.collides(x, y, yaw, margin=0.3), (name, t)
+        assert_stands_clear_along(static_only, name, r.path_xy)
 
 
 def test_the_expert_drives_a_varied_towns_test_route_to_its_end():

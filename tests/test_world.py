@@ -80,20 +80,25 @@ def test_routes_are_drivable_by_the_wheelchair(world, scene):
     static_only = Scene(world, run_seed=0, cache_dir=testing.cache_dir(), variation=False)
     for name, r in world.routes.items():
         p = r.path_xy
-        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        s = np.concatenate([[0], np.cumsum(seg)])
-        for t in np.arange(0, s[-1] - 0.5, 0.5):
-            x, y = np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])
-            x2, y2 = np.interp(t + 0.5, s, p[:, 0]), np.interp(t + 0.5, s, p[:, 1])
-            yaw = math.atan2(y2 - y, x2 - x)
-            assert not static_only.off_road(x, y, yaw), (name, t)
-            assert not static_only.collides(x, y, yaw, margin=0.3), (name, t)
+        assert_stands_clear_along(static_only, name, p)
         # curvature from three points 1 m apart: radius at least 2.5 m (the base's tightest is 2 m)
         a, b, c = p[:-2], p[1:-1], p[2:]
         cross = np.abs((b - a)[:, 0] * (c - b)[:, 1] - (b - a)[:, 1] * (c - b)[:, 0])
         chord = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - b, axis=1) * np.linalg.norm(c - a, axis=1)
         radius = chord / np.maximum(2 * cross, 1e-12)
         assert radius.min() > 2.5, (name, radius.min())
+
+
+def assert_stands_clear_along(static_only: Scene, name: str, p: np.ndarray) -> None:
+    """Every 0.5 m along the path ``p`` the WHILL's outline stands on road or sidewalk and keeps 0.3 m from every
+    static object."""
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    for t in np.arange(0, s[-1] - 0.5, 0.5):
+        x, y = np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])
+        x2, y2 = np.interp(t + 0.5, s, p[:, 0]), np.interp(t + 0.5, s, p[:, 1])
+        yaw = math.atan2(y2 - y, x2 - x)
+        assert not static_only.off_road(x, y, yaw), (name, t)
+        assert not static_only.collides(x, y, yaw, margin=0.3), (name, t)
 
 
 def test_start_pose_is_the_first_route_point_facing_the_second(world):
