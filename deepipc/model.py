@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from .baseline_common import authors_unet_rules
+from .baseline_common import convert_authors_state_dict as _convert
 from .bev import BEVProjection, class_map_from_logits
 from .config import IMAGENET_MEAN, IMAGENET_STD, RGB_NORMALIZATIONS, DeepIPCConfig
 from .efficientnet import EfficientNetFeatures, load_torchvision_efficientnet
@@ -224,6 +226,26 @@ class DeepIPC(nn.Module):
             bev = self.bev_projection(class_map, point_cloud)
         waypoints, control_raw = self.drive(rgb_features, bev, route_points, wheel_speeds)
         return DeepIPCOutput(seg_logits, class_map, bev, waypoints, control_raw)
+
+
+# The authors' xr14 (github.com/oskarnatan/DeepIPC, xr14/model.py) names -> ours: their torchvision EfficientNets
+# keep the ``features`` layout (deepipc.efficientnet matches it), the rest is a rename.
+AUTHORS_RULES = [
+    (r"RGB_encoder\.features\.", "rgb_encoder.features."),
+    (r"SC_encoder\.features\.", "bev_encoder.features."),
+    *authors_unet_rules("ss_f", "seg_decoder"),
+    (r"necks_net\.0\.", "fusion.conv."),
+    (r"necks_net\.3\.", "fusion.linear."),
+    (r"gru\.", "waypoint_decoder.gru."),
+    (r"pred_dwp\.", "waypoint_decoder.offset."),
+    (r"controller\.0\.", "control_head.fc1."),
+    (r"controller\.1\.", "control_head.fc2."),
+]
+
+
+def convert_authors_state_dict(state) -> dict[str, Tensor]:
+    """The state dict of the authors' ``xr14`` renamed to this model's (a pure rename: every key must match)."""
+    return _convert(state, AUTHORS_RULES)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -1,15 +1,25 @@
-"""``deepipc authors-parity``: our ``paper`` AIM-MT and Huang et al. against the DeepIPC authors' own model code.
+"""``deepipc authors-parity``: our ``paper`` DeepIPC, AIM-MT and Huang et al. against the authors' own model code.
 
     git clone https://github.com/oskarnatan/DeepIPC /path/DeepIPC      # their repository (nothing here fetches it)
-    deepipc authors-parity --authors /path/DeepIPC [--models aim-mt,huang] [--seed 0] [--json]
+    deepipc authors-parity --authors /path/DeepIPC [--models deepipc,aim-mt,huang] [--seed 0] [--json]
 
-For each model, the authors' class (``aim_mt/model.py`` ``aim_mt``, ``huang/model.py`` ``huang``) is built with their
-``config.GlobalConfig`` and random weights: their ``pretrained=True`` is turned into ``weights=None``, so nothing
-downloads, and the BatchNorm statistics are taken from one pass of the test input so the activations stay of order 1.
+For each model, the authors' class (``xr14/model.py`` ``xr14``, ``aim_mt/model.py`` ``aim_mt``, ``huang/model.py``
+``huang``) is built with their ``config.GlobalConfig`` and random weights: their ``pretrained=True`` is turned into
+``weights=None``, so nothing downloads, and the BatchNorm statistics are taken from one pass of the test input so the
+activations stay of order 1.
 Its state dict is renamed by our ``convert_authors_state_dict`` and loaded into our ``paper`` config with
 ``strict=True``: every one of their tensors has exactly one place in ours, with the same shape. Both then run in
 eval mode on the same input, and every output is compared:
 
+- DeepIPC (their ``xr14``, with their config's frame buffer and waypoint count set to the paper's one frame and 3
+  waypoints), 256x512 RGB 0..255 (``rgb_normalization="deepipc_code_bgr255"``), a point cloud with NaN/+inf/-inf
+  codes (theirs as their loader makes it, ``nan_to_num(nan=0, posinf=39.99999, neginf=0.2)``, ours raw), two route
+  points and wheel speeds (theirs as magnitudes, as their loader stores them): segmentation logits and
+  probabilities, the BEV semantic map, the waypoints, the MLP's steering and throttle; then their
+  ``mlp_pid_control`` and our :class:`~deepipc.control.DeepIPCController` (Algorithm 1, with their config's policy
+  weights and wheel radius) through the same 30 steps. Their segmentation head is scaled to logits within +-8 first:
+  at random weights' logits in the hundreds, float32's sigmoid ties several classes at exactly 1, and their class
+  map (the argmax of those probabilities) then differs from ours (the argmax of the logits) by tie-breaking alone.
 - AIM-MT, 256x512 RGB 0..255 (their normaliser takes raw values, so ours runs ``rgb_normalization=
   "deepipc_code_bgr255"``) and two route points: segmentation probabilities, depth (0..1 units), the 4 waypoints.
   Then their ``pid_control`` and our :class:`~deepipc.aim_mt.AIMMTController` are stepped through the same
@@ -42,9 +52,9 @@ from pathlib import Path
 
 import numpy as np
 
-MODELS = ("aim-mt", "huang")
+MODELS = ("deepipc", "aim-mt", "huang")
 # Their folder and class name per model.
-AUTHORS_CLASS = {"aim-mt": ("aim_mt", "aim_mt"), "huang": ("huang", "huang")}
+AUTHORS_CLASS = {"deepipc": ("xr14", "xr14"), "aim-mt": ("aim_mt", "aim_mt"), "huang": ("huang", "huang")}
 DEFAULT_TOL = 1e-5  # float32 through ~100 layers: a few 1e-7 relative here; a misplaced tensor is off by far more
 
 
@@ -129,10 +139,11 @@ def authors_model(root: Path, model: str, seed: int):
     return getattr(module, cls)(config, "cpu").eval(), config
 
 
-def settle_batchnorm(net, forward, seed: int) -> None:
+def settle_batchnorm(net, forward, seed: int, spread: float = 1.0) -> None:
     """BatchNorm statistics from one pass of ``forward()`` in train mode, then scales, shifts, means and variances
     moved at random, so eval mode is neither the identity nor the exact batch statistics, and the activations stay
-    of order 1 (random kernels on raw 0..255 inputs otherwise grow to ~1e5, where a sigmoid hides any difference)."""
+    of order 1 (random kernels on raw 0..255 inputs otherwise grow to ~1e5, where a sigmoid hides any difference).
+    ``spread`` scales the moves: a deep EfficientNet compounds them over its ~80 BatchNorms."""
     import torch
     from torch import nn
 
@@ -148,10 +159,10 @@ def settle_batchnorm(net, forward, seed: int) -> None:
     with torch.no_grad():
         for m in norms:
             n = m.num_features
-            m.weight.copy_(0.5 + torch.rand(n, generator=g))
-            m.bias.copy_(0.1 * torch.randn(n, generator=g))
-            m.running_mean.add_(0.1 * m.running_var.sqrt() * torch.randn(n, generator=g))
-            m.running_var.mul_(0.8 + 0.4 * torch.rand(n, generator=g))
+            m.weight.copy_(1.0 + spread * (torch.rand(n, generator=g) - 0.5))
+            m.bias.copy_(spread * 0.1 * torch.randn(n, generator=g))
+            m.running_mean.add_(spread * 0.1 * m.running_var.sqrt() * torch.randn(n, generator=g))
+            m.running_var.mul_(1.0 + spread * 0.4 * (torch.rand(n, generator=g) - 0.5))
             m.momentum = 0.1
 
 
@@ -249,11 +260,84 @@ def compare_huang(root: Path, seed: int) -> list[Difference]:
             _diff("huang", "throttle", throttle, out.throttle)]
 
 
-COMPARISONS = {"aim-mt": compare_aim_mt, "huang": compare_huang}
+def compare_deepipc(root: Path, seed: int) -> list[Difference]:
+    import torch
+
+    from deepipc import config as dc
+    from deepipc import control, model
+
+    theirs, their_config = authors_model(root, "deepipc", seed)
+    ours = model.DeepIPC(replace(dc.PAPER, rgb_normalization="deepipc_code_bgr255"))
+    c = ours.config
+    # their config.py drives with a buffer of 3 frames and 3 waypoints; the paper's model (and ours) takes one frame
+    their_config.seq_len, their_config.pred_len = 1, c.num_waypoints
+    g = torch.Generator().manual_seed(seed + 2)
+    n, h, w = 2, c.input_height, c.input_width
+    rgb = torch.rand(n, 3, h, w, generator=g) * 255.0
+    # a point cloud (X right, Y down, Z forward, metres) reaching past the BEV's 24 m, with the ZED's NaN/inf codes
+    cloud = torch.stack([(torch.rand(n, h, w, generator=g) - 0.5) * 60.0, torch.rand(n, h, w, generator=g),
+                         0.2 + torch.rand(n, h, w, generator=g) * 39.7], dim=1)
+    codes = torch.rand(n, 1, h, w, generator=g).expand(n, 3, h, w)
+    cloud[codes < 0.02] = float("nan")
+    cloud[(codes >= 0.02) & (codes < 0.04)] = float("inf")
+    cloud[(codes >= 0.04) & (codes < 0.05)] = float("-inf")
+    # xr14/data.py's point cloud: nan -> 0, +inf -> 39.99999, -inf -> 0.2; x and z as (B, 1, H, W)
+    their_cloud = torch.from_numpy(np.nan_to_num(cloud.numpy(), nan=0.0, posinf=39.99999, neginf=0.2))
+    xs, zs = their_cloud[:, 0:1], their_cloud[:, 2:3]
+    route = (torch.rand(n, 2, 2, generator=g) - 0.5) * 20.0
+    wheels = (torch.rand(n, 2, generator=g) - 0.3) * 8.0  # some negative: their loader stores magnitudes
+    args = ([rgb], [xs], [zs], route[:, 0], route[:, 1], wheels.abs())
+    settle_batchnorm(theirs, lambda: theirs(*args), seed, spread=0.2)
+    # Random weights give logits in the hundreds, where float32's sigmoid is exactly 1 for several classes at once:
+    # their class map, the argmax of those probabilities, then breaks the ties by class index and ours (the
+    # argmax of the logits) does not (docs/parity.md). A trained network is rarely that sure of two classes, so
+    # the head is scaled to logits within +-8, where the two argmaxes agree unless the network's outputs differ.
+    head = theirs.final_ss_f.conv_block1[0]
+    with torch.no_grad(), _captured(head) as logits:
+        theirs(*args)
+        k = 8.0 / float(logits[0].abs().max())
+        head.weight.mul_(k)
+        head.bias.mul_(k)
+    ours.load_state_dict(model.convert_authors_state_dict(theirs.state_dict()), strict=True)
+    ours.eval()
+    with torch.no_grad(), _captured(theirs.final_ss_f.conv_block1[0]) as logits:
+        segs, wps, steering, throttle, bevs = theirs(*args)
+        out = ours(rgb, cloud, route, wheels)
+    mlp_steering, mlp_throttle = model.mlp_controls(out.control_raw)
+    diffs = [_diff("deepipc", "seg logits", logits[0], out.seg_logits),
+             _diff("deepipc", "seg probs", segs[0], torch.sigmoid(out.seg_logits)),
+             _diff("deepipc", "BEV map", bevs[0], out.bev), _diff("deepipc", "waypoints", wps, out.waypoints),
+             _diff("deepipc", "mlp steering", steering.clamp(-1, 1), mlp_steering),
+             _diff("deepipc", "mlp throttle", throttle.clamp(0, 1), mlp_throttle)]
+
+    # Algorithm 1, stepped through the same 30 waypoint sets, MLP commands and wheel speeds (the PIDs keep a
+    # history), with their config's constants: its policy weights and wheel radius
+    cw_pid, cw_mlp = their_config.cw_pid, their_config.cw_mlp
+    controller = control.DeepIPCController(
+        replace(control.ControlConfig(), wheel_radius_m=their_config.wheel_radius),
+        control.PolicyWeights(mlp_steering=cw_mlp[0], pid_steering=cw_pid[0], mlp_throttle=cw_mlp[1],
+                              pid_throttle=cw_pid[1]))
+    rng = np.random.default_rng(seed + 3)
+    st_theirs, st_ours = [], []
+    for _ in range(30):
+        waypoints = np.cumsum(rng.normal([0.0, 0.8], [0.4, 0.4], size=(3, 2)), axis=0).astype(np.float32)
+        wheels_np = np.abs(rng.uniform(-2.0, 8.0, size=2))
+        mlp = (float(rng.uniform(-1, 1)), float(rng.uniform(0, 1)))
+        s_t, t_t, _ = theirs.mlp_pid_control(torch.from_numpy(waypoints)[None], wheels_np, torch.tensor(mlp[0]),
+                                             torch.tensor(mlp[1]))
+        d = controller.step(waypoints, mlp[0], mlp[1], wheels_np)
+        st_theirs.append((s_t, t_t))
+        st_ours.append((d.steering, d.throttle))
+    st_theirs, st_ours = np.array(st_theirs), np.array(st_ours)
+    return diffs + [_diff("deepipc", "policy steering", st_theirs[:, 0], st_ours[:, 0]),
+                    _diff("deepipc", "policy throttle", st_theirs[:, 1], st_ours[:, 1])]
+
+
+COMPARISONS = {"deepipc": compare_deepipc, "aim-mt": compare_aim_mt, "huang": compare_huang}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--authors", required=True, help="root of the authors' DeepIPC repository (aim_mt/, huang/ in it)")
+    p.add_argument("--authors", required=True, help="root of the authors' DeepIPC repository (xr14/, aim_mt/, huang/ in it)")
     p.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, of {', '.join(MODELS)}")
     p.add_argument("--seed", type=int, default=0, help="seed of the weights and inputs")
     p.add_argument("--tol", type=float, default=DEFAULT_TOL,

@@ -64,8 +64,8 @@ def test_the_captured_outputs_are_the_modules_and_the_hook_is_removed():
 def test_refusals_name_what_is_wrong(tmp_path, capsys):
     assert ap.main(["--authors", str(tmp_path / "nowhere")]) == 2
     assert "not a folder" in capsys.readouterr().err
-    assert ap.main(["--authors", str(tmp_path), "--models", "deepipc"]) == 2
-    assert "not of aim-mt, huang" in capsys.readouterr().err
+    assert ap.main(["--authors", str(tmp_path), "--models", "xr99"]) == 2
+    assert "not of deepipc, aim-mt, huang" in capsys.readouterr().err
     if importlib.util.find_spec("torchvision") is not None:
         with pytest.raises(ap.ParityError, match="aim_mt/config.py: not found"):
             ap.authors_model(tmp_path, "aim-mt", 0)
@@ -93,7 +93,27 @@ def test_paper_configs_load_the_authors_state_dicts_strictly_and_match_their_out
     if importlib.util.find_spec("torchvision") is None:
         pytest.skip("torchvision is not installed (pip install -e .[parity])")
     root = Path(AUTHORS)
-    diffs = ap.compare_aim_mt(root, seed=0) + ap.compare_huang(root, seed=0)
-    assert {d.output for d in diffs} >= {"seg logits", "depth", "waypoints", "pid steering", "steering", "throttle"}
+    diffs = ap.compare_deepipc(root, seed=0) + ap.compare_aim_mt(root, seed=0) + ap.compare_huang(root, seed=0)
+    assert {d.output for d in diffs} >= {"seg logits", "BEV map", "depth", "waypoints", "policy steering",
+                                         "pid steering", "steering", "throttle"}
     bad = [d for d in diffs if not d.within(ap.DEFAULT_TOL)]
     assert not bad, bad
+
+
+def test_the_authors_xr14_names_map_onto_our_deepipc():
+    """Their xr14 parameter names (one of each kind) land on ours; an unknown one is refused by name."""
+    from deepipc import config as dc
+    from deepipc import model
+
+    ours = model.DeepIPC(dc.PAPER).state_dict()
+    theirs = ["RGB_encoder.features.0.0.weight", "RGB_encoder.features.8.1.running_var",
+              "SC_encoder.features.0.0.weight", "SC_encoder.features.4.2.block.1.0.weight",
+              "conv3_ss_f.conv_block0.conv.weight", "conv0_ss_f.conv_block1.bn.running_mean",
+              "final_ss_f.conv_block0.bn.weight", "final_ss_f.conv_block1.0.bias", "necks_net.0.weight",
+              "necks_net.3.bias", "gru.weight_hh", "pred_dwp.weight", "controller.0.bias", "controller.1.weight"]
+    converted = model.convert_authors_state_dict({k: torch.zeros(1) for k in theirs})
+    assert set(converted) <= set(ours), set(converted) - set(ours)
+    assert converted.keys() >= {"seg_decoder.blocks.0.convs.0.0.weight", "seg_decoder.blocks.3.convs.1.1.running_mean",
+                                "seg_decoder.head.1.bias", "fusion.linear.bias", "control_head.fc2.weight"}
+    with pytest.raises(ValueError, match="unknown.weight"):
+        model.convert_authors_state_dict({"unknown.weight": torch.zeros(1)})
