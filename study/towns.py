@@ -2,7 +2,9 @@
 routes of several towns and sums them up in one table, beside each town's own Table 4.
 
 The shipped checkpoints were trained on recordings of world seed 0 only (``checkpoints/README.md``), so ``--towns
-N`` takes world seeds 1..N: towns whose parked cars, people, buildings and objects no training sample came from.
+N`` takes world seeds 1..N: towns whose parked cars, people, buildings and objects no training sample came from,
+and whose streets are laid out otherwise (``drivers_mock.town_varied``: curves, tilted and offset crossings,
+T-junctions, other widths, a plaza).
 Per town and condition, and over all towns per condition: runs, interventions per run (mean +- std over the runs, a
 run being one drive of every selected route, as in Table 4) and per km driven, their causes, collisions, route
 completion.
