@@ -12,7 +12,8 @@ Every consumer keeps one ``InputMonitor`` per input. Times are nanoseconds on th
 * valid    -- the last message decoded, passed validation and carried ``valid = true``;
 
 and ``ok = alive and rate_ok and valid``, with ``reason`` naming what failed. During the startup grace period an
-input that has not arrived yet is reported as ``waiting`` (not ok, but not an error worth logging).
+input that has not arrived yet, or whose publisher has so far only said it is not valid yet (the localization before
+its first fix), is reported as ``waiting`` (not ok, but not an error worth logging).
 A change of the publisher's generation (the driver restarted or was swapped) is reported by ``observe``.
 """
 
@@ -32,7 +33,7 @@ class InputStatus:
     alive: bool
     rate_ok: bool
     valid: bool
-    waiting: bool  # nothing received yet, still inside the startup grace period
+    waiting: bool  # nothing (valid) received yet, still inside the startup grace period
     age_s: float | None
     rate_hz: float | None
     reason: str  # "" when ok
@@ -64,6 +65,7 @@ class InputMonitor:
         self.first_ns: int | None = None
         self.run_ns: int | None = None  # first arrival of the current run (start, restart, after a gap)
         self.valid = False
+        self.ever_valid = False  # a valid message has arrived since the start
         self.invalid_reason = "nothing received"
         self.generation: int | None = None
 
@@ -85,7 +87,8 @@ class InputMonitor:
             self.reject(error)
             return False
         self.valid = bool(valid)
-        self.invalid_reason = "" if valid else "publisher marked it invalid"
+        self.ever_valid = self.ever_valid or self.valid
+        self.invalid_reason = "" if valid else PUBLISHER_INVALID
         if gen is not None:
             self.generation = gen
         return changed
@@ -127,7 +130,14 @@ class InputMonitor:
             reasons.append(f"rate {rate:.1f} Hz < {s.min_rate_hz:.1f} Hz")
         if not self.valid:
             reasons.append(f"invalid ({self.invalid_reason})")
-        return InputStatus(self.name, not reasons, alive, rate_ok, self.valid, False, age, rate, "; ".join(reasons))
+        # a publisher that says "not yet" (localization before its first fix) during the startup grace is still
+        # coming up, as one that has sent nothing is; a rejected message or staleness is never waiting
+        waiting = (reasons == [f"invalid ({PUBLISHER_INVALID})"] and not self.ever_valid
+                   and now_ns - self.start_ns < self.grace_ns)
+        return InputStatus(self.name, not reasons, alive, rate_ok, self.valid, waiting, age, rate, "; ".join(reasons))
+
+
+PUBLISHER_INVALID = "publisher marked it invalid"
 
 
 class FreshnessSet:

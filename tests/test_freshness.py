@@ -102,3 +102,21 @@ def test_restarted_publisher_that_stays_slow_is_caught():
             st = m.status(t)  # right at an arrival, where the estimate is highest
             assert st.alive and not st.rate_ok and "rate" in st.reason, (k, st)
         t += period
+
+
+def test_a_publisher_not_valid_yet_is_waiting_in_the_grace_period_only():
+    """The localization publishes route points marked invalid until its first fix: still coming up during the
+    grace period (not ok, not logged), a failure after it or once it has been valid; a rejected message never waits."""
+    m = InputMonitor(K.spec("gnss.fix"), start_ns=0, grace_s=2.0)
+    m.observe(S // 2, False, gen=1)
+    st = m.status(S)
+    assert st.waiting and not st.ok and "publisher marked it invalid" in st.reason
+    m.observe(2 * S + S // 2, False, gen=1)
+    assert not m.status(2 * S + S // 2).waiting  # the grace is over
+    m = InputMonitor(K.spec("gnss.fix"), start_ns=0, grace_s=2.0)
+    m.observe(S // 10, True, gen=1)
+    m.observe(2 * S // 10, False, gen=1)
+    assert not m.status(3 * S // 10).waiting  # it was valid: invalid now is news
+    m = InputMonitor(K.spec("gnss.fix"), start_ns=0, grace_s=2.0)
+    m.observe(S // 10, False, gen=1, error="bad field")
+    assert not m.status(2 * S // 10).waiting
