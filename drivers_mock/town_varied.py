@@ -3,13 +3,14 @@
 World seed 0 is the training town, the regular grid of ``drivers_mock.town``, and stays as it was. Every other seed
 gets a network built here, on the same two regions and with the same block contents, routes and variation slots:
 
-- a grid *topology* of 4-5 by 3-4 streets at uneven spacing, so blocks range from about 25 to 90 m across;
+- a grid *topology* of 4-5 by 3-4 streets at uneven spacing (30-80 m between streets, plots of 12-84 m a side);
 - junctions moved off the grid lines (up to 6 m), so streets run at an angle and crossings are not square;
 - some streets bent into gentle curves, C- or S-shaped, up to 8 m off the straight line (radius 25 m or more), with
   straight ends at the junctions;
 - one or two crossings staggered into two T-junctions 10-16 m apart (an offset crossing);
 - some interior streets dropped (T-junctions; a footpath where the street was);
-- its own width (5.0-7.5 m), sidewalks and verges for each street, changing part-way along a line now and then;
+- its own width (5.5-7.5 m), sidewalks and verges for each street, changing part-way along a line now and then
+  (a street narrower than 6 m parks on one side only);
 - one block opened into a plaza, blocks too small to build on left as lawns with trees.
 
 Streets are polylines about 1 m apart from junction to junction. The ground, the paint and the furniture follow
