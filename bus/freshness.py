@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from bus.keys import KeySpec
 from units import NS
 
+PUBLISHER_INVALID = "publisher marked it invalid"  # the reason of a message sent with valid = false
+
 
 @dataclass(frozen=True)
 class InputStatus:
@@ -135,9 +137,6 @@ class InputMonitor:
         waiting = (reasons == [f"invalid ({PUBLISHER_INVALID})"] and not self.ever_valid
                    and now_ns - self.start_ns < self.grace_ns)
         return InputStatus(self.name, not reasons, alive, rate_ok, self.valid, waiting, age, rate, "; ".join(reasons))
-
-
-PUBLISHER_INVALID = "publisher marked it invalid"
 
 
 class FreshnessSet:

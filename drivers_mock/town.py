@@ -718,12 +718,11 @@ def layout_for_seed(seed: int) -> str:
     return "grid" if seed == 0 else "varied"
 
 
-def generator_version(seed: int, layout: str | None = None) -> str:
+def generator_version(seed: int) -> str:
     """The version of the algorithm that makes a seed's town, as its cache path names it."""
     from drivers_mock import town_varied
 
-    layout = layout or layout_for_seed(seed)
-    return GENERATOR_VERSION if layout == "grid" else town_varied.GENERATOR_VERSION
+    return GENERATOR_VERSION if layout_for_seed(seed) == "grid" else town_varied.GENERATOR_VERSION
 
 
 def generate(seed: int, layout: str | None = None) -> dict:

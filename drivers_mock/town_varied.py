@@ -29,8 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers_mock.routes import LEFT_TURN_RADIUS_M, PATH_STEP_M, RIGHT_TURN_RADIUS_M, fillet, resample
-from drivers_mock.town import CURB_M, ROUTES_PER_REGION, TownBuilder, _connected, _edge, _r
+from drivers_mock.routes import (LEFT_TURN_RADIUS_M, PATH_STEP_M, RIGHT_TURN_RADIUS_M, _left, _turn, _unit, fillet,
+                                  resample)
+from drivers_mock.town import CURB_M, ROUTES_PER_REGION, TownBuilder, _connected, _edge, _pt, _r
 
 GENERATOR_VERSION = "v1"
 
@@ -57,6 +58,11 @@ class Section:
         """Half width of the corridor on one side (0 left, 1 right): road, curb, verge, sidewalk."""
         return self.width / 2 + CURB_M + self.verge[side] + self.sidewalk[side]
 
+    @property
+    def corridor(self) -> float:
+        """The wider side's :meth:`reserve`: how far from the centre line the street reaches either way."""
+        return max(self.reserve(0), self.reserve(1))
+
 
 @dataclass
 class Road:
@@ -68,7 +74,7 @@ class Road:
     section: Section
 
     def __post_init__(self):
-        self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.line, axis=0), axis=1))])
+        self.s = _arc_length(self.line)
 
     @property
     def length(self) -> float:
@@ -82,7 +88,7 @@ class Road:
         L = float(np.linalg.norm(seg))
         f = (t - self.s[i]) / L if L > 0 else 0.0
         d = seg / L
-        return self.line[i] + seg * f, d, np.array([-d[1], d[0]])
+        return self.line[i] + seg * f, d, _left(d)
 
     def offset(self, off: float, t0: float = 0.0, t1: float | None = None) -> np.ndarray:
         """The centre line offset ``off`` metres to the left (negative: right), between arc lengths t0 and t1."""
@@ -104,11 +110,6 @@ def _sub(line: np.ndarray, s: np.ndarray, t0: float, t1: float) -> np.ndarray:
 
 def _arc_length(line: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
-
-
-def _turn(d_in, d_out) -> str:
-    z = d_in[0] * d_out[1] - d_in[1] * d_out[0]
-    return "L" if z > 0.5 else ("R" if z < -0.5 else "S")
 
 
 @dataclass
@@ -167,7 +168,7 @@ class StreetGraph:
             turns.append(turn)
             z = float(d_in[0] * d_out[1] - d_in[1] * d_out[0])
             if abs(z) < 0.05:  # (nearly) parallel: a straight join of the two lanes
-                c, R = None, 0.0
+                c = None
                 keep_in = l_in[np.dot(l_in - l_in[-1], d_in) < -2.0]
                 keep_out = l_out[np.dot(l_out - l_out[0], d_out) > 2.0]
             else:
@@ -196,12 +197,12 @@ class StreetGraph:
 
 def _bend_m(line: np.ndarray) -> float:
     """How far a centre line leaves the chord between its ends."""
-    d = _unit(line[-1] - line[0])
-    return float(np.max(np.abs((line - line[0]) @ np.array([-d[1], d[0]]))))
+    return float(np.max(np.abs((line - line[0]) @ _left(_unit(line[-1] - line[0])))))
 
 
-def _unit(v):
-    return v / np.linalg.norm(v)
+def _thinned(line: np.ndarray) -> list:
+    """Every other point of a centre line and its end: the ground drawn along it, at half the points."""
+    return line[::2].tolist() + [line[-1]]
 
 
 def _circle(c, r, n=24) -> list:
@@ -333,8 +334,7 @@ class VariedTownBuilder(TownBuilder):
         line = pa + (pb - pa) * u[:, None]
         if L < 2 * STUB_M + 18 or not (bend if bend is not None else rng.random() <= 0.35):
             return line
-        d = (pb - pa) / L
-        left = np.array([-d[1], d[0]])
+        left = _left((pb - pa) / L)
         v = np.clip((u * L - STUB_M) / (L - 2 * STUB_M), 0.0, 1.0)
         if perimeter:  # bend inward only, so the street keeps inside its region
             centre = np.mean([g.bounds[:2], g.bounds[2:]], axis=0)
@@ -348,7 +348,6 @@ class VariedTownBuilder(TownBuilder):
             amp = float(rng.choice([-1, 1]) * rng.uniform(3.0, 6.0))
             profile = np.sin(2 * math.pi * v) * np.sin(math.pi * v) / 0.77
         # a radius of curvature of MIN_BEND_RADIUS_M at least: the profile's sharpest bend, per metre of amplitude
-        span = L - 2 * STUB_M
         k = float(np.max(np.abs(np.gradient(np.gradient(profile, u * L), u * L))))
         amp = float(np.sign(amp) * min(abs(amp), 1.0 / (MIN_BEND_RADIUS_M * max(k, 1e-9))))
         return line + left * (amp * profile)[:, None]
@@ -403,7 +402,7 @@ class VariedTownBuilder(TownBuilder):
                 getattr(self, f"_block_{kind}")(rect)
         for e in sorted(g.footpaths):
             road = g.footpaths[e]
-            self.area("sidewalk", "brick_paving", line=road.line[:: 2].tolist() + [road.line[-1]], width=3.0)
+            self.area("sidewalk", "brick_paving", line=_thinned(road.line), width=3.0)
             for t in np.arange(12, road.length - 10, 11.0):
                 p, _, n = road.at(t)
                 for s in (-1, 1):
@@ -415,7 +414,7 @@ class VariedTownBuilder(TownBuilder):
         pts, res = [], []
         for road in g.roads.values():
             pts.append(road.line)
-            res.append(np.full(len(road.line), max(road.section.reserve(0), road.section.reserve(1)) + 0.6))
+            res.append(np.full(len(road.line), road.section.corridor + 0.6))
         for road in g.footpaths.values():
             pts.append(road.line)
             res.append(np.full(len(road.line), FOOTPATH_RESERVE_M + 0.6))
@@ -448,7 +447,7 @@ class VariedTownBuilder(TownBuilder):
             self.obj("pole", at=q, radius=0.08, height=float(rng.uniform(4.5, 5.5)), style=0)
         for p in self._scatter((x0 + 4, y0 + 4, x1 - 4, y1 - 4), int(rng.integers(6, 14)), 2.5,
                                avoid=[(c[0] - r - 3.5, c[1] - r - 3.5, c[0] + r + 3.5, c[1] + r + 3.5)], margin=0.5):
-            self.person_slots.append({"at": [_r(p[0]), _r(p[1])], "yaw_deg": _r(float(rng.uniform(0, 360)))})
+            self.person_slots.append({"at": _pt(*p), "yaw_deg": _r(float(rng.uniform(0, 360)))})
 
     # -- streets: ground, paint, furniture and variation slots ----------------------------------------------------
     def _streets(self, g: StreetGraph):
@@ -461,12 +460,12 @@ class VariedTownBuilder(TownBuilder):
         for n in nodes:
             secs = [g.roads[_edge(n, m)].section for m in g.neighbours(n)]
             if any(max(s.sidewalk) > 0 for s in secs):
-                rad = max(max(s.reserve(0), s.reserve(1)) for s in secs)
+                rad = max(s.corridor for s in secs)
                 self.area("sidewalk", "tiles", polygon=_circle(g.nodes[n], rad))
             else:
                 self.area("sidewalk", "curb", polygon=_circle(g.nodes[n], max(s.width for s in secs) / 2 + 1.2))
         for road in roads:
-            self.area("road", "asphalt", line=road.line[::2].tolist() + [road.line[-1]], width=road.section.width)
+            self.area("road", "asphalt", line=_thinned(road.line), width=road.section.width)
             if rng.random() < 0.3 and road.length > 30:  # a patch of older, lighter asphalt
                 t = float(rng.uniform(8, road.length - 20))
                 patch = road.offset(-road.section.width * 0.2, t, min(road.length - 8, t + rng.uniform(5, 12)))
@@ -493,7 +492,7 @@ class VariedTownBuilder(TownBuilder):
             if not others:
                 out.append(0.0)
             elif reserve:
-                out.append(max(max(s.reserve(0), s.reserve(1)) for s in others))
+                out.append(max(s.corridor for s in others))
             else:
                 out.append(max(s.width for s in others) / 2)
         return out[0], road.length - out[1]
@@ -547,7 +546,7 @@ class VariedTownBuilder(TownBuilder):
                     self.paint("white", line=[q, q + d * (t1 - t0)], width=0.45)
                 for side in (-1, 1):  # people waiting to cross
                     q = p0 + d * 1.5 + n * side * (sec.width / 2 + CURB_M + 0.8)
-                    self.person_slots.append({"at": [_r(q[0]), _r(q[1])],
+                    self.person_slots.append({"at": _pt(*q),
                                               "yaw_deg": _r(math.degrees(math.atan2(-side * n[1], -side * n[0])))})
             p, d, n = _away_from(road, from_a, jr + 0.7)
             q = p + n * (sec.width / 2 + CURB_M + 0.5)  # the kerb of the lane that leaves the junction here
@@ -590,17 +589,17 @@ class VariedTownBuilder(TownBuilder):
                 t_j = float(np.clip(t + rng.uniform(-3, 3), 0, L))
                 if sw > 0:
                     p, _ = put(t_j, edge_off + vg + sw / 2)
-                    self.person_slots.append({"at": [_r(p[0]), _r(p[1])], "yaw_deg": _r(float(rng.uniform(0, 360)))})
+                    self.person_slots.append({"at": _pt(*p), "yaw_deg": _r(float(rng.uniform(0, 360)))})
                 elif rng.random() < 0.4:
                     p, d = put(t_j, sec.width / 2 - 0.45)
                     along = math.degrees(math.atan2(d[1], d[0])) + (180 if rng.random() < 0.5 else 0)
-                    self.person_slots.append({"at": [_r(p[0]), _r(p[1])], "yaw_deg": _r(along),
+                    self.person_slots.append({"at": _pt(*p), "yaw_deg": _r(along),
                                               "kinds": ["person", "rider"], "jitter_m": 0.15})
             # roadside parking places along the curb, away from junctions, facing the traffic of their lane
             for t in np.arange(ra + 12, rb - 12, 7.5) if side in parking_sides else ():
                 p, d = put(t, sec.width / 2 - 0.2 - 0.9)
                 heading = d if sgn > 0 else -d
-                self.car_slots.append({"center": [_r(p[0]), _r(p[1])],
+                self.car_slots.append({"center": _pt(*p),
                                        "yaw_deg": _r(math.degrees(math.atan2(heading[1], heading[0]))),
                                        "kinds": ["car", "car", "car", "car", "truck", "motorcycle"]})
 

@@ -480,7 +480,8 @@ def load_world(path: str | Path) -> World:
 def world_file_for_seed(seed: int, cache_dir: str | Path | None = None) -> Path:
     from drivers_mock import town
 
-    return Path(cache_dir or default_cache_dir()) / "worlds" / f"seed-{seed}-{town.generator_version(seed)}" / "world.json"
+    folder = f"seed-{seed}-{town.generator_version(seed)}"
+    return Path(cache_dir or default_cache_dir()) / "worlds" / folder / "world.json"
 
 
 def world_for_seed(seed: int = DEFAULT_WORLD_SEED, cache_dir: str | Path | None = None) -> World:

@@ -295,7 +295,8 @@ def compare_deepipc(root: Path, seed: int) -> list[Difference]:
     head = theirs.final_ss_f.conv_block1[0]
     with torch.no_grad(), _captured(head) as logits:
         theirs(*args)
-        k = 8.0 / float(logits[0].abs().max())
+    k = 8.0 / float(logits[0].abs().max())
+    with torch.no_grad():
         head.weight.mul_(k)
         head.bias.mul_(k)
     ours.load_state_dict(model.convert_authors_state_dict(theirs.state_dict()), strict=True)
@@ -337,7 +338,8 @@ COMPARISONS = {"deepipc": compare_deepipc, "aim-mt": compare_aim_mt, "huang": co
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--authors", required=True, help="root of the authors' DeepIPC repository (xr14/, aim_mt/, huang/ in it)")
+    p.add_argument("--authors", required=True,
+                   help="root of the authors' DeepIPC repository (xr14/, aim_mt/, huang/ in it)")
     p.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, of {', '.join(MODELS)}")
     p.add_argument("--seed", type=int, default=0, help="seed of the weights and inputs")
     p.add_argument("--tol", type=float, default=DEFAULT_TOL,
