@@ -86,6 +86,13 @@ MANOEUVRE_STEERING = 0.15
 MANOEUVRE_OFFSET_M = (0.3, 3.0)
 # What counts as a start sample (DrivingDataset.start_mask): this many seconds from the recording's first sample.
 START_S = 5.0
+# What counts as a stop sample (DrivingDataset.stop_mask): after the start, the expert's plan reaches less than this
+# fraction of the recording's median plan length (it brakes for, or stands before, a person crossing, a cyclist, a
+# car pulling out), while the route goes on at least STOP_ROUTE_M ahead; and STOP_MARGIN_S either side of such a
+# sample (the braking's onset, the pulling away after it).
+STOP_FRACTION = 0.5
+STOP_ROUTE_M = 4.0
+STOP_MARGIN_S = 1.0
 
 
 class DatasetError(ValueError):
@@ -234,6 +241,41 @@ class DrivingDataset:
             if len(stamps) == 0:
                 continue
             out[sel] = (stamps[idx[sel, 1]] - stamps.min()) < int(start_s * NS)
+        return out
+
+    def stop_mask(self, fraction: float = STOP_FRACTION, margin_s: float = STOP_MARGIN_S,
+                  after_s: float = START_S, route_m: float = STOP_ROUTE_M) -> np.ndarray:
+        """Which samples show the expert slowing for, standing before or pulling away from something that is not
+        in its plan's way at the drive's start (bool per sample, in index order): later than ``after_s`` into the
+        recording, the last waypoint is nearer than ``fraction`` of the recording's median last-waypoint distance
+        (its cruise) while the farther route point is more than ``route_m`` away (the route goes on: not the
+        goal), together with every sample within ``margin_s`` of one. Among moving agents these are the stops for
+        a person stepping out, a few seconds in a drive of minutes (about 2 % of its samples); the model has to
+        learn from them that a person in the lane means stop (see ``TrainOptions.stop_oversample``). Reads only
+        the small per-sample arrays."""
+        if not 0 < fraction < 1:
+            raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+        if not margin_s >= 0:
+            raise ValueError(f"margin_s must be >= 0, got {margin_s}")
+        idx = np.asarray(self.index, dtype=np.int64).reshape(-1, 2)
+        out = np.zeros(len(idx), dtype=bool)
+        for ri, run in enumerate(self.runs):
+            stamps = np.asarray(run.arrays["stamp_ns"]).astype(np.int64)
+            if len(stamps) == 0:
+                continue
+            reach = np.linalg.norm(np.asarray(run.arrays["waypoints"], dtype=np.float64)[:, -1], axis=1)
+            route = np.linalg.norm(np.asarray(run.arrays["route"], dtype=np.float64)[:, -1], axis=1)
+            t = stamps - stamps.min()
+            slow = (t > int(after_s * NS)) & (reach < fraction * np.median(reach)) & (route > route_m)
+            # dilate by margin_s on the run's own clock (every sample of the run, before striding by ``every``)
+            ts = np.sort(t[slow])
+            near = np.zeros(len(t), dtype=bool)
+            if len(ts):
+                lo = np.searchsorted(ts, t - int(margin_s * NS), side="left")
+                hi = np.searchsorted(ts, t + int(margin_s * NS), side="right")
+                near = hi > lo
+            sel = idx[:, 0] == ri
+            out[sel] = near[idx[sel, 1]]
         return out
 
     def __getitem__(self, i: int) -> dict:

@@ -80,6 +80,10 @@ class TrainOptions:
     # once, from standstill; each recording shows that in a handful of frames only.
     start_oversample: float = 1.0
     start_s: float = START_S
+    # Draw the samples where the expert slows for or stands before something mid-drive (DrivingDataset.stop_mask:
+    # among moving agents, a person stepping out) this many times as often again. They are ~2 % of a drive among
+    # moving agents: drawn uniformly, the model hardly ever sees why it should stop.
+    stop_oversample: float = 1.0
     val_every: int = 1  # use every k-th validation sample
     max_minutes: float | None = None  # stop (saving state) after this much training time
     stop_after_steps: int | None = None  # stop (saving state) after this many steps in this process (tests)
@@ -320,10 +324,11 @@ class Trainer:
         return order[self.rank::self.world]
 
     def sample_weights(self):
-        """Per-sample draw weights for ``manoeuvre_oversample`` and ``start_oversample`` (None: uniform). Cached per
-        training set."""
+        """Per-sample draw weights for ``manoeuvre_oversample``, ``start_oversample`` and ``stop_oversample``
+        (None: uniform); a sample in several masks takes the product of their factors. Cached per training set."""
         factors = {"manoeuvre_oversample": float(self.opt.manoeuvre_oversample),
-                   "start_oversample": float(self.opt.start_oversample)}
+                   "start_oversample": float(self.opt.start_oversample),
+                   "stop_oversample": float(self.opt.stop_oversample)}
         for name, factor in factors.items():
             if not factor > 0:  # also refuses NaN
                 raise ValueError(f"{name} must be > 0, got {factor}")
@@ -335,7 +340,8 @@ class Trainer:
         weights = torch.ones(len(self.train_set), dtype=torch.float64)
         start_s = float(self.opt.start_s)
         masks = (("manoeuvre_oversample", "manoeuvre_mask", (), "manoeuvre"),
-                 ("start_oversample", "start_mask", (start_s,), f"start (first {start_s:g} s)"))
+                 ("start_oversample", "start_mask", (start_s,), f"start (first {start_s:g} s)"),
+                 ("stop_oversample", "stop_mask", (), "stop (slowing for something mid-drive)"))
         for name, mask_name, args, what in masks:
             factor = factors[name]
             if factor == 1.0:

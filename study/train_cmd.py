@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. behind a parked car) K times as often again (default 1)")
     p.add_argument("--start-s", type=float, default=d.start_s, metavar="S",
                    help="how many seconds from a recording's start --start-oversample covers (default %(default)s)")
+    p.add_argument("--stop-oversample", type=float, default=d.stop_oversample, metavar="K",
+                   help="draw the samples where the expert slows for or stands before something mid-drive (a person "
+                        "stepping out, a cyclist; deepipc.dataset.STOP_FRACTION) K times as often again (default 1)")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
@@ -120,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         weight_decay=args.weight_decay, plateau_patience=args.plateau_patience, early_stop=args.early_stop,
         seed=args.seed, mgn_every=args.mgn_every, mgn_lr=args.mgn_lr, epoch_samples=args.epoch_samples,
         manoeuvre_oversample=args.manoeuvre_oversample, start_oversample=args.start_oversample,
-        start_s=args.start_s,
+        start_s=args.start_s, stop_oversample=args.stop_oversample,
         val_every=args.val_every, max_minutes=args.max_minutes, stop_after_steps=args.stop_after_steps,
         save_every_s=args.save_every_s, num_workers=args.num_workers, threads=args.threads,
         imagenet=args.imagenet, init=args.init, device=args.device, resume=args.resume,

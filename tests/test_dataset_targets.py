@@ -108,6 +108,67 @@ def test_start_mask_marks_the_first_seconds_of_each_recording():
         ds.start_mask(0.0)
 
 
+def _recording(reach_m, route_m=20.0, hz=4.0, t0_ns=0):
+    """A cached run's small arrays at ``hz``: the last waypoint ``reach_m[i]`` ahead, the route ``route_m``."""
+    from types import SimpleNamespace
+
+    reach = np.asarray(reach_m, dtype=np.float32)
+    n = len(reach)
+    wp = np.zeros((n, 3, 2), np.float32)
+    wp[:, -1, 1] = reach
+    route = np.zeros((n, 2, 2), np.float32)
+    route[:, 1, 1] = np.broadcast_to(np.asarray(route_m, np.float32), (n,))
+    stamps = (np.arange(n) * (1e9 / hz) + t0_ns).astype(np.int64)
+    return SimpleNamespace(arrays={"stamp_ns": stamps, "waypoints": wp, "route": route}, meta={"samples": n})
+
+
+def test_stop_mask_marks_a_mid_drive_stop_with_its_onset_and_pulling_away():
+    from deepipc.dataset import DrivingDataset
+
+    # 30 s at 4 Hz cruising with a 3.75 m plan; it brakes to a stand for a person at 12-14 s; the start (plan
+    # still short, 0-2 s) and the stop at the goal (route 2 m ahead, last 2 s) are not stops
+    reach = np.full(120, 3.75)
+    reach[:8] = np.linspace(0.2, 3.5, 8)
+    reach[48:56] = 0.3
+    route = np.full(120, 20.0)
+    route[-8:] = 2.0
+    reach[-8:] = 0.1
+    ds = DrivingDataset.__new__(DrivingDataset)
+    ds.runs = [_recording(reach, route), _recording(np.full(40, 3.75), t0_ns=int(9e9))]  # the second never stops
+    ds.index = [(0, j) for j in range(120)] + [(1, j) for j in range(0, 40, 2)]
+    mask = ds.stop_mask(margin_s=1.0)
+    on = np.nonzero(mask[:120])[0]
+    assert on.tolist() == list(range(44, 60))  # 12-14 s and 1 s (4 samples) either side
+    assert not mask[120:].any()
+    assert not ds.stop_mask(margin_s=0.0)[:44].any() and ds.stop_mask(margin_s=0.0).sum() == 8
+    for bad in ({"fraction": 0.0}, {"fraction": 1.5}, {"margin_s": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ds.stop_mask(**bad)
+
+
+def test_stop_oversample_multiplies_the_other_weights():
+    from deepipc.train import Trainer, TrainOptions
+
+    class Data:
+        def __len__(self):
+            return 4
+
+        def manoeuvre_mask(self):
+            return np.array([True, True, False, False])
+
+        def stop_mask(self):
+            return np.array([True, False, True, False])
+
+    t = Trainer.__new__(Trainer)
+    t.train_set, t.main = Data(), False
+    t.opt = TrainOptions(manoeuvre_oversample=3.0, stop_oversample=10.0)
+    assert t.sample_weights().tolist() == [30.0, 3.0, 10.0, 1.0]
+    t._weights = None
+    t.opt = TrainOptions(stop_oversample=0.0)
+    with pytest.raises(ValueError, match="stop_oversample"):
+        t.sample_weights()
+
+
 def test_start_oversample_multiplies_the_manoeuvre_weights():
     from deepipc.train import Trainer, TrainOptions
 
