@@ -258,10 +258,13 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         end = side[0] + int(np.argmax(cls[side[0]:] != SIDEWALK)) if (cls[side[0]:] != SIDEWALK).any() else len(cls)
         return float(offs[side[0]]), float(offs[side[0]] + offs[end - 1]) / 2
 
-    # pedestrians crossing ahead: one per 30 m of route, at least two
+    # pedestrians crossing ahead: one per 30 m of route, at least two (on a short route, e.g. a 24 m section, the
+    # second's window starts past the route's end: it draws its start there, as many numbers as ever, and is
+    # dropped below, so a long route places exactly what it always did)
     n_cross = max(2, int(lane.length // 30))
     for k in range(n_cross):
-        s = rng.uniform(12.0 + k * lane.length / n_cross, max(12.5, (k + 1) * lane.length / n_cross - 8.0))
+        lo = 12.0 + k * lane.length / n_cross
+        s = rng.uniform(lo, max(lo, 12.5, (k + 1) * lane.length / n_cross - 8.0))
         side = 1.0 if rng.random() < 0.5 else -1.0
         speed = rng.uniform(0.9, 1.4)
         ahead = rng.uniform(*STOP_AHEAD_M)

@@ -87,6 +87,31 @@ def test_most_runs_have_pedestrians_crossing_from_sidewalk_to_sidewalk_over_its_
     assert runs >= 4, "most runs have a pedestrian crossing"
 
 
+def test_a_short_section_gets_its_crossing_and_a_long_route_what_it_always_had():
+    """A ~24 m section (``deepipc collect --starts obstacles``) among moving agents: the second crossing's window
+    lies past its end; the section still gets the first one, and a whole route's draws are unchanged."""
+    world = testing.default_world()
+    route = world.route("test_03")
+    crossings = 0
+    for k in range(0, len(route.xy) - 2, 3):
+        sec = route.section(k, k + 2)
+        length = float(np.linalg.norm(np.diff(sec.path_xy, axis=0), axis=1).sum())
+        for seed in (0, 1):
+            scene = Scene(world, seed, keep_clear=[sec.start_pose[:2]], cache_dir=testing.cache_dir(),
+                          agents="moving", lane_xy=sec.path_xy)
+            cross = [a for a in scene.agents if a.kind == "person" and len(a.path) == 2]
+            crossings += len(cross)
+            for a in cross:  # it crosses the section's lane, not past its end
+                d = np.linalg.norm(sec.path_xy - a.path.mean(axis=0), axis=1)
+                assert 10.0 < float(np.cumsum(np.r_[0, np.linalg.norm(np.diff(sec.path_xy, axis=0), axis=1)])
+                                     [int(np.argmin(d))]) < length - 5.0
+    assert crossings >= 2
+    # the whole route: the same agents as before sections could be driven (pinned: the committed results)
+    whole = _agents(world, "test_03", 1)
+    assert [(a.kind, round(float(a.start_s), 3)) for a in whole] == [
+        ("person", 12.058), ("person", 52.92), ("person", 71.56), ("rider", 23.76), ("car", 31.325)]
+
+
 def test_the_plant_collides_with_a_pedestrian_where_it_is_at_that_time():
     moving = Scene(testing.tiny_world(agents=[CROSSING]), agents="moving", cache_dir=testing.cache_dir())
     w = MockWhill(moving, (0.0, 0.0, 0.0))
