@@ -19,15 +19,22 @@ from drivers_mock.scene import Scene
 from drivers_mock.world import DEFAULT_WORLD_SEED, WorldRoute, World, WorldError, resolve_world
 
 
-def add_world_args(p: argparse.ArgumentParser, *, route: bool = True, condition: bool = True) -> None:
-    g = p.add_argument_group("simulated world")
+def add_world_source(g) -> None:
+    """Which world: ``--world-seed`` (a procedural town) or ``--world FILE`` (a world file a person may have
+    edited: its streets, parked cars, agents), and ``--world-cache``. The same three options on every process and
+    study command that uses the world (``world_from_args`` reads them)."""
     g.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED,
                    help=f"procedural town to use (default {DEFAULT_WORLD_SEED})")
     g.add_argument("--world", metavar="FILE", default=None,
-                   help="a world file (JSON) to use instead of the town of --world-seed")
+                   help="a world file (JSON, e.g. from 'deepipc world') to use instead of the town of --world-seed")
     g.add_argument("--world-cache", metavar="DIR", default=None,
                    help="where generated worlds and their grids are cached (default $DEEPIPC_CACHE_DIR or "
                         "~/.cache/deepipc)")
+
+
+def add_world_args(p: argparse.ArgumentParser, *, route: bool = True, condition: bool = True) -> None:
+    g = p.add_argument_group("simulated world")
+    add_world_source(g)
     if route:
         g.add_argument("--route", default=None, help="route to drive (default: the first train-val route)")
         g.add_argument("--start-pose", metavar="X,Y,YAW_DEG", default=None, type=parse_pose,

@@ -502,6 +502,16 @@ def world_for_seed(seed: int = DEFAULT_WORLD_SEED, cache_dir: str | Path | None 
     return world
 
 
+def recorded_in(meta: dict, world: World) -> bool:
+    """Whether a recording (or an evaluation) whose metadata is ``meta`` was made in ``world``: by the world's
+    content hash where it was recorded (a world file and the town of its seed differ in it, and an edited file
+    differs from its original), else by the world seed (older recordings; None there means unknown and matches)."""
+    recorded = meta.get("world_hash")
+    if recorded:
+        return recorded == world.content_hash
+    return meta.get("world_seed") in (None, world.seed)
+
+
 def resolve_world(world_file: str | Path | None = None, world_seed: int | None = None,
                   cache_dir: str | Path | None = None) -> World:
     """A world file when one is named, else the town of ``world_seed`` (default seed when None)."""

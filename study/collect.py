@@ -349,12 +349,11 @@ def _rate(core: Core, hz: float) -> Core:
 # -- CLI -------------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from drivers_mock.agents import MODES as AGENT_MODES
+    from drivers_mock.cli_args import add_world_source
     from drivers_mock.trouble import add_trouble_arg
-    from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--out", default="data/recordings", help="folder for the MCAP files (default data/recordings)")
-    p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
-    p.add_argument("--world-cache", default=None, help="world cache folder (default ~/.cache/deepipc)")
+    add_world_source(p)
     p.add_argument("--split", choices=("trainval", "test", "all"), default="all")
     p.add_argument("--routes", default=None, help="route names or 0-based indices within each split, comma-separated")
     p.add_argument("--conditions", default="noon,evening")
@@ -378,13 +377,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers_mock.world import resolve_world
+    from drivers_mock.cli_args import world_from_args
 
     # its own progress at info; the cores' input-freshness chatter (every run starts with inputs still waiting)
     # only when it is a warning
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     log.setLevel(logging.INFO)
-    world = resolve_world(None, args.world_seed, args.world_cache)
+    world = world_from_args(args)
     splits = ("trainval", "test") if args.split == "all" else (args.split,)
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
     specs = [replace(s, agents=args.agents, trouble=tuple(sorted(args.sensor_trouble)))

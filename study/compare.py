@@ -55,8 +55,8 @@ class CompareError(ValueError):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deepipc.models import MODEL_NAMES
     from drivers_mock.agents import MODES as AGENT_MODES
+    from drivers_mock.cli_args import add_world_source
     from drivers_mock.trouble import add_trouble_arg
-    from drivers_mock.world import DEFAULT_WORLD_SEED
 
     p.add_argument("--checkpoint", action="append", default=[], help="a checkpoint to compare (repeat the option)")
     p.add_argument("--offline-dir", action="append", default=[],
@@ -80,8 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-recordings", nargs="*", default=["runs/recordings/test"],
                    help="test MCAP files or folders of the offline test")
     p.add_argument("--cache", default="runs/cache")
-    p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
-    p.add_argument("--world-cache", default=None)
+    add_world_source(p)
     p.add_argument("--routes", default=None, help="test-route names or 0-based indices, comma-separated (default all)")
     p.add_argument("--conditions", default="noon,evening")
     p.add_argument("--runs", type=int, default=3, help="runs per route and condition (default 3)")
@@ -233,6 +232,7 @@ def _common_argv(args, checkpoint: str, out: Path) -> list[str]:
     argv = ["--checkpoint", checkpoint, "--world-seed", str(args.world_seed), "--conditions", args.conditions,
             "--runs", str(args.runs), "--out", str(out)]
     argv += ["--world-cache", args.world_cache] if args.world_cache else []
+    argv += ["--world", args.world] if args.world else []
     argv += ["--routes", args.routes] if args.routes else []
     argv += ["--threads", str(args.threads)] if args.threads else []
     return argv
@@ -261,6 +261,23 @@ def run_online(args, checkpoint: str, out: Path) -> dict:
     if eval_online.run(_eval_args(eval_online, argv)) != 0:
         raise CompareError(f"{checkpoint}: the online test failed")
     return _read_eval(out, "online", "online test")
+
+
+def other_world(result: dict, args, world) -> str | None:
+    """None when an evaluation ran in this comparison's world (``--world`` or ``--world-seed``), else what it ran
+    in. ``world``: a callable giving this comparison's world (generated only when a result records a hash)."""
+    recorded = result.get("world_hash")
+    if recorded:
+        w = world()
+        if recorded == w.content_hash:
+            return None
+        seed = result.get("world_seed")
+        return f"world seed {seed} ({result.get('world_source')})" if seed is not None else \
+            f"world file {result.get('world_source')}"
+    if args.world:  # an older result names only a seed: it cannot show that it drove this file
+        return f"world seed {world_seed_of(result)} (it records no world hash)"
+    seed = world_seed_of(result)
+    return None if seed == args.world_seed else f"world seed {seed}"
 
 
 def world_seed_of(result: dict) -> int:
@@ -353,8 +370,8 @@ def markdown(report: dict) -> str:
     t4 = _table("Table 4: online test, mean +- std over runs", ["model", "condition", *[h for _, h in ONLINE_COLUMNS]],
                 [[m["label"], c, *[_pm(d, k) for k, _ in ONLINE_COLUMNS]]
                  for m in models for c, d in m["online"].items()])
-    return (f"## Model comparison\n\n{t2}\n{t3}\n{t4}\nSame test drives for every model: world seed "
-            f"{report['world_seed']}, {report['drives']['online']} online and {report['drives']['offline']} offline "
+    return (f"## Model comparison\n\n{t2}\n{t3}\n{t4}\nSame test drives for every model: "
+            f"{report.get('world') or 'world seed ' + str(report['world_seed'])}, {report['drives']['online']} online and {report['drives']['offline']} offline "
             f"drives each; online with {report.get('agents', 'static')} agents and sensor trouble "
             f"{', '.join(report.get('sensor_trouble', [])) or 'none'}.\n\nCommand: `{report['command']}`\n")
 
@@ -407,7 +424,8 @@ def plot(report: dict, online_runs: dict[str, list[dict]], path: Path) -> Path:
     ax2.set_xticks(np.arange(len(conds)), conds)
     ax2.set_ylabel("total metric")
     ax2.set_title("offline: total metric (lower is better)")
-    fig.suptitle(f"model comparison, world seed {report['world_seed']}", fontsize=10)
+    fig.suptitle(f"model comparison, {report.get('world') or 'world seed ' + str(report['world_seed'])}",
+                 fontsize=10)
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=80, bbox_inches="tight")
     plt.close(fig)
@@ -422,6 +440,7 @@ def run(args: argparse.Namespace) -> int:
     from bus.files import write_json_atomic
     from deepipc.checkpoint import load_checkpoint
     from deepipc.model import count_parameters
+    from drivers_mock.cli_args import world_from_args
 
     out = out_dir(args, "compare")
     out.mkdir(parents=True, exist_ok=True)
@@ -442,6 +461,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"comparing {', '.join(f'{lb} ({ck.model_name})' for lb, ck in zip(labels, loaded))} in {out}/",
           file=sys.stderr)
     routes, conds = None, [c for c in args.conditions.split(",") if c]
+    worlds: list = []
+
+    def the_world():  # this comparison's world, made (or read from the cache) once, when first needed
+        if not worlds:
+            worlds.append(world_from_args(args))
+        return worlds[0]
+
+    def the_world_named() -> str:
+        return f"world file {args.world} (--world)" if args.world else f"world seed {args.world_seed} (--world-seed)"
     models, online_runs = [], {}
     for path, label, ck, off_dir, on_dir in zip(checkpoints, labels, loaded, offline_dirs, online_dirs):
         for d in [*args.from_dirs, out]:  # the output folder last: a comparison run again there goes on
@@ -451,10 +479,10 @@ def run(args: argparse.Namespace) -> int:
                    else run_offline(args, path, out / label))
         online = _read_eval(on_dir, "online", "--online-dir") if on_dir else run_online(args, path, out / label)
         for kind, res in (("offline", offline), ("online", online)):
-            seed = world_seed_of(res)
-            if seed != args.world_seed:
-                raise CompareError(f"{label}: its {kind} results are from world seed {seed}, this comparison's is "
-                                   f"{args.world_seed} (--world-seed)")
+            other = other_world(res, args, the_world)
+            if other is not None:
+                raise CompareError(f"{label}: its {kind} results are from {other}, this comparison's is "
+                                   f"{the_world_named()}")
             arch = res.get("architecture", res.get("model")) if kind == "online" else res.get("model")
             if arch is not None and arch != ck.model_name:
                 raise CompareError(f"{label}: its {kind} results are of model {arch!r}, the checkpoint holds "
@@ -464,7 +492,7 @@ def run(args: argparse.Namespace) -> int:
                 raise CompareError(f"{label}: its online results drove with (agents, sensor trouble) "
                                    f"{sorted(scenarios_of(res))}, this comparison's are {asked} (--agents, "
                                    f"--sensor-trouble)")
-            routes = routes if routes is not None else test_routes(args)  # the world only once it is the right one
+            routes = routes if routes is not None else test_routes(args, the_world())
             check_asked_drives(res, kind, label, routes, conds, args.runs)
         online_runs[label] = online["runs"]
         models.append({"label": label, "checkpoint": str(path), "model": ck.model_name, "config": ck.config.name,
@@ -478,7 +506,9 @@ def run(args: argparse.Namespace) -> int:
     drives_used = {k: [list(d) for d in drives({"runs": models[0][f"{k}_drives"]})] for k in ("offline", "online")}
     for m in models:
         del m["offline_drives"], m["online_drives"]
-    report = {"models": models, "world_seed": args.world_seed, "agents": args.agents,
+    report = {"models": models, "world_seed": the_world().seed, "world_hash": the_world().content_hash,
+              "world": f"world file {args.world}" if args.world else f"world seed {args.world_seed}",
+              "agents": args.agents,
               "sensor_trouble": sorted(args.sensor_trouble), "command": command_line(),
               "drives": {k: len(v) for k, v in drives_used.items()}, "test_drives": drives_used}
     md = markdown(report)

@@ -196,6 +196,7 @@ def extract(path: str | Path, *, full_store: tuple[int, int] = (256, 512), sampl
         "name": path.stem, "source": str(path), "route": collect_meta.get("route", path.stem),
         "condition": collect_meta.get("condition", "unknown"), "split": collect_meta.get("split", "unknown"),
         "run_seed": collect_meta.get("run_seed"), "world_seed": collect_meta.get("world_seed"),
+        "world_hash": collect_meta.get("world_hash"),
         "completed": collect_meta.get("completed"),
         "height": int(arrays["rgb"].shape[1]), "width": int(arrays["rgb"].shape[2]),
         "crop_height": CROP_HW[0], "crop_width": CROP_HW[1],

@@ -34,11 +34,10 @@ def out_dir(args: argparse.Namespace, command: str) -> Path:
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
-    from drivers_mock.world import DEFAULT_WORLD_SEED
+    from drivers_mock.cli_args import add_world_source
 
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="model checkpoint (default the shipped one)")
-    p.add_argument("--world-seed", type=int, default=DEFAULT_WORLD_SEED)
-    p.add_argument("--world-cache", default=None)
+    add_world_source(p)
     p.add_argument("--routes", default=None, help="test-route names or 0-based indices, comma-separated (default all)")
     p.add_argument("--conditions", default="noon,evening")
     p.add_argument("--runs", type=int, default=3, help="runs per route and condition (default 3)")
@@ -58,13 +57,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate every k-th sample of each run (default 1 = all; the PID then steps at 4/k Hz)")
 
 
-def test_routes(args) -> list[str]:
-    from drivers_mock.world import resolve_world
+def test_routes(args, world=None) -> list[str]:
+    from drivers_mock.cli_args import world_from_args
     from study.collect import select_routes
 
-    world = resolve_world(None, args.world_seed, args.world_cache)
+    world = world or world_from_args(args)
     names = world.route_names("test")
     return select_routes(names, args.routes) if args.routes else names
+
+
+def world_fields(world) -> dict:
+    """What an evaluation's JSON says of the world it ran in (``drivers_mock.world.recorded_in`` reads it back)."""
+    return {"world_seed": world.seed, "world_hash": world.content_hash, "world_source": str(world.source)}
 
 
 def command_line() -> str:
@@ -90,7 +94,11 @@ def run(args: argparse.Namespace) -> int:
         policy_note = f"policy betas from {origin}: {weights}"
     else:
         weights, policy_note = None, f"{ckpt.model_name} drives with its own controller (deepipc.models)"
-    routes = test_routes(args)
+    from drivers_mock.cli_args import world_from_args
+    from drivers_mock.world import recorded_in
+
+    world = world_from_args(args)
+    routes = test_routes(args, world)
     conds = [c for c in args.conditions.split(",") if c]
     runs = build_cache(args.recordings, args.cache, log=lambda s: print(s, file=sys.stderr))
     chosen = []
@@ -98,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         m = r.meta
         if m.get("route") not in routes or m.get("condition") not in conds:
             continue
-        if m.get("world_seed") not in (None, args.world_seed):
+        if not recorded_in(m, world):  # another town's drive of a route of the same name
             continue
         chosen.append(r)
     # the first --runs run seeds of each route and condition
@@ -152,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     paths = write_results(out, "offline", results, summary, md,
                           {"note": note, "per_run": run_rows, "checkpoint": str(args.checkpoint),
-                           "model": ckpt.model_name,
+                           "model": ckpt.model_name, **world_fields(world),
                            "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     if args.json:

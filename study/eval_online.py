@@ -204,6 +204,9 @@ def run(args: argparse.Namespace) -> int:
     from deepipc.inference import Predictor
     from study.towns import town_seeds
 
+    if args.world and (args.towns is not None or args.world_seeds):
+        raise SystemExit("eval-online: --world FILE drives that one world; --towns and --world-seeds pick towns by "
+                         "seed: give one or the other")
     seeds = town_seeds(args.towns, args.world_seeds, args.world_seed)  # refused before anything is loaded
     if args.expert_check is None:
         args.expert_check = len(seeds) > 1 or bool(args.towns)
@@ -247,8 +250,10 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
     from deepipc.evaluate import ONLINE_COLUMNS, markdown_table, summarize, write_results
     from drivers_mock.world import resolve_world
     from study.collect import RunSpec, expert_drive, select_routes
+    from study.eval_offline import world_fields
 
-    world = resolve_world(None, world_seed, args.world_cache)
+    world = resolve_world(args.world, world_seed, args.world_cache)  # the file when one is named (one town)
+    world_seed = world.seed if args.world else world_seed
     names = world.route_names("test")
     routes = select_routes(names, args.routes) if args.routes else names
     records = []
@@ -258,7 +263,7 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
                 rec, sim = drive_run(world, route, cond, seed, predictor, model_name=name, max_s=args.max_s,
                                      stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache,
                                      agents=args.agents, trouble=args.sensor_trouble)
-                rec["world_seed"] = world_seed
+                rec["world_seed"], rec["world_hash"] = world_seed, world.content_hash
                 if args.expert_check:
                     limit = args.max_s if args.max_s is not None else \
                         max(120.0, 3.0 * world.route(route).length_m / SPEED_SETTING_MPS)
@@ -299,9 +304,10 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
         d["completed_fraction"] = sum(r["completed"] for r in rs) / len(rs)
         d["interventions_per_route_drive"] = sum(r["interventions"] for r in rs) / len(rs)
         d["collisions_total"] = sum(r["collisions"] for r in rs)
-    md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), town {world_seed}", name)
+    town = f"town {world_seed}" if not args.world else f"world {args.world}"
+    md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), {town}", name)
     trouble = sorted({e for r in records for e in r["sensor_trouble"]})
-    note = (f"World seed {world_seed}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
+    note = (f"{f'World file {args.world} (seed {world_seed})' if args.world else f'World seed {world_seed}'}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
             f"A run = one drive of each selected route ({', '.join(routes)}) with one run "
             f"seed; interventions and their time are summed over the run's routes (the paper's per-run score), then "
             f"mean +- std over the runs. Per route drive: " + "; ".join(
@@ -314,7 +320,7 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
                                                             "architecture": predictor.model_name,
                                                             "backend": predictor.backend.name,
                                                             "precision": predictor.backend.precision,
-                                                            "world_seed": world_seed, "command": command_line()})
+                                                            **world_fields(world), "command": command_line()})
     print(f"wrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
     return records, summary
 

@@ -412,3 +412,50 @@ def test_a_rebuilt_cache_replaces_the_stale_one(recording, tmp_path, monkeypatch
     assert new.folder != old.folder and (new.folder / "meta.json").is_file()
     assert not old.folder.exists() and kept.folder.exists() and half.exists()
     assert any("removed the stale cache" in s and str(old.folder) in s for s in said)
+
+
+def test_a_world_file_drives_collect_and_both_evaluations(checkpoint, tmp_path, capsys):
+    """``--world FILE`` (a scenario a person wrote: here a straight test road with a pedestrian crossing it) on
+    collect, eval-offline and eval-online; the recordings and results name the file's content hash, and the
+    offline test takes only the recordings of that world."""
+    from drivers_mock.geo import GeoOrigin
+    from study import collect as C, eval_offline, eval_online
+
+    route = {"name": "test_straight", "region": "test",
+             "points": GeoOrigin(**testing.ORIGIN).to_latlon([[0.0, 0.0], [12.0, 0.0], [24.0, 0.0]]).tolist()}
+    person = {"kind": "person", "path": [[10.0, 4.0], [10.0, -4.0]], "speed_mps": 1.0, "start_s": 0.5}
+    world = testing.tiny_world(routes=[route], agents=[person])
+    path = world.save(tmp_path / "scenario.json")
+    cache = str(testing.cache_dir())
+
+    def parse(module, argv):
+        p = argparse.ArgumentParser()
+        module.add_arguments(p)
+        return p.parse_args(argv)
+
+    rec = tmp_path / "rec"
+    assert C.run(parse(C, ["--out", str(rec), "--world", str(path), "--split", "test", "--conditions", "noon",
+                           "--runs", "1", "--max-s", "40", "--store", "64x128", "--agents", "moving",
+                           "--world-cache", cache])) == 0
+    mcap = rec / "test" / "test_straight_noon_r1_moving.mcap"
+    assert mcap.is_file()
+    base = ["--checkpoint", str(checkpoint), "--world", str(path), "--conditions", "noon", "--runs", "1",
+            "--threads", "1", "--world-cache", cache]
+    assert eval_offline.run(parse(eval_offline, base + ["--recordings", str(rec / "test"), "--cache",
+                                                        str(tmp_path / "cache"), "--out", str(tmp_path / "off")])) == 0
+    off = json.loads((tmp_path / "off" / "offline.json").read_text())
+    assert off["world_hash"] == world.content_hash and off["world_source"] == str(path)
+    assert [r["route"] for r in off["runs"]] == ["test_straight"]
+    assert eval_online.run(parse(eval_online, base + ["--max-s", "3", "--agents", "moving", "--no-plots",
+                                                      "--out", str(tmp_path / "on")])) == 0
+    on = json.loads((tmp_path / "on" / "online.json").read_text())
+    assert on["world_hash"] == world.content_hash and on["runs"][0]["world_hash"] == world.content_hash
+    assert on["runs"][0]["route"] == "test_straight"
+    # an edited copy is another world: the recording is not its drive, and the offline test finds none
+    edited = testing.tiny_world(routes=[route], agents=[{**person, "speed_mps": 0.8}]).save(tmp_path / "edited.json")
+    assert eval_offline.run(parse(eval_offline, [*base[:2], "--world", str(edited), *base[4:], "--recordings",
+                                                 str(rec / "test"), "--cache", str(tmp_path / "cache"),
+                                                 "--out", str(tmp_path / "off2")])) == 2
+    assert "no test recordings" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--world FILE drives that one world"):
+        eval_online.run(parse(eval_online, base + ["--towns", "2", "--out", str(tmp_path / "on2")]))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 
 import pytest
 import torch
@@ -203,9 +204,32 @@ def test_results_from_another_town_are_refused(compared, tmp_path):
     _, ckpts, out = compared
     argv = [a for c in ckpts for a in ("--checkpoint", c)] + ["--from", str(out), "--world-seed", "7",
                                                                "--out", str(tmp_path / "x")]
-    with pytest.raises(CompareError, match="deepipc_tiny: its offline results are from world seed 0, this "
-                                           r"comparison's is 7 \(--world-seed\)"):
+    with pytest.raises(CompareError, match=r"deepipc_tiny: its offline results are from world seed 0 \(.*\), "
+                                           r"this comparison's is world seed 7 \(--world-seed\)"):
         compare.run(_args(argv))
+
+
+def test_a_world_file_is_the_same_world_as_its_seed_until_it_is_edited(compared, tmp_path):
+    """Results name the world by its content hash: the world file of the town they drove is that world (the
+    comparison goes on), an edited copy of it is another (refused)."""
+    from drivers_mock.world import world_for_seed
+
+    _, ckpts, out = compared
+    world = world_for_seed(0, testing.cache_dir())
+    same, edited = tmp_path / "same.json", tmp_path / "edited.json"
+    world.save(same)
+    raw = json.loads(json.dumps(world.to_dict()))
+    raw["variation"]["parked_cars"]["probability"] = 0.0  # a scenario without parked cars
+    edited.write_text(json.dumps(raw))
+    argv = [a for c in ckpts for a in ("--checkpoint", c)] + ["--from", str(out), "--routes", "test_01",
+                                                               "--conditions", "noon", "--runs", "1",
+                                                               "--latency-repeats", "1"]
+    assert compare.run(_args(argv + ["--world", str(same), "--out", str(tmp_path / "a")])) == 0
+    report = json.loads((tmp_path / "a" / "comparison.json").read_text())
+    assert report["world"] == f"world file {same}" and report["world_hash"] == world.content_hash
+    with pytest.raises(CompareError, match=r"deepipc_tiny: its offline results are from world seed 0 \(.*\), "
+                                           rf"this comparison's is world file {re.escape(str(edited))} \(--world\)"):
+        compare.run(_args(argv + ["--world", str(edited), "--out", str(tmp_path / "b")]))
 
 
 def test_results_of_another_scenario_are_refused(compared, tmp_path):
