@@ -47,6 +47,20 @@ class ExpertOptions:
     # checked against where each agent will be then; meeting one within this margin makes it stop and wait
     yield_horizon_s: float = 3.0
     yield_margin_m: float = 0.4
+    # What it yields to. None: every agent, wherever it is (it knows where each will be: the safety driver's and
+    # the expert check's view). A field of view in degrees: only agents it has seen in that cone ahead within
+    # ``yield_view_m`` during the last ``yield_memory_s``, or within ``yield_near_m`` of it (occlusion ignored).
+    # A data collection uses the camera's (CAMERA_VIEW_DEG): an all-knowing expert stops for a person still out of
+    # the camera's sight, and the model, which sees only the camera, learns stops it has no reason for.
+    yield_view_deg: float | None = None
+    yield_view_m: float = 30.0
+    yield_memory_s: float = 2.0
+    yield_near_m: float = 1.5
+
+
+# The horizontal field of view the model sees: the 1024-px-wide centre crop (deepipc.config.CROP_HW) of the mock
+# camera's 700 px focal length (drivers_mock.render.CameraModel.fx): 2 atan(512 / 700).
+CAMERA_VIEW_DEG = 2.0 * math.degrees(math.atan(512.0 / 700.0))
 
 
 @dataclass
@@ -71,6 +85,7 @@ class PathFollower:
         self.scene = scene
         self.opt = options
         self.limits = limits  # the WHILL's: throttle = speed / its top-speed setting
+        self.seen_at: dict[int, float] = {}  # agent index -> when it was last in sight (ExpertOptions.yield_view_deg)
         seg = np.diff(path, axis=0)
         self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
         self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])  # arc length at each path point
@@ -159,10 +174,33 @@ class PathFollower:
         p, yaw = self._point_at(float(self.s[i]) + ahead_m, 0.0)
         return float(p[0]), float(p[1]), yaw
 
-    def _agent_ahead(self, s0: float, offset: float, t_s: float) -> bool:
-        """Would the vehicle, going on along its path at cruise speed, meet a moving agent where that agent will
-        be, within the yield horizon?"""
+    def _in_sight(self, agents, x: float, y: float, yaw: float, t_s: float) -> list:
+        """The agents it takes into account at pose (x, y, yaw) and time ``t_s``: all of them, or with a field of
+        view (``yield_view_deg``) those seen in it lately or standing close."""
+        if self.opt.yield_view_deg is None:
+            return list(agents)
+        half = math.radians(self.opt.yield_view_deg) / 2.0
+        c, s = math.cos(yaw), math.sin(yaw)
+        out = []
+        for k, a in enumerate(agents):
+            ax, ay = a.state_at(t_s)[:2]
+            dx, dy = ax - x, ay - y
+            ahead, left = c * dx + s * dy, -s * dx + c * dy
+            dist = math.hypot(dx, dy)
+            if dist <= self.opt.yield_near_m or (
+                    ahead > 0 and dist <= self.opt.yield_view_m and abs(math.atan2(left, ahead)) <= half):
+                self.seen_at[k] = t_s
+            if t_s - self.seen_at.get(k, -math.inf) <= self.opt.yield_memory_s:
+                out.append(a)
+        return out
+
+    def _agent_ahead(self, s0: float, offset: float, t_s: float, pose: tuple[float, float, float] | None = None
+                     ) -> bool:
+        """Would the vehicle, going on along its path at cruise speed, meet a moving agent (one it takes into
+        account: ``_in_sight`` from ``pose``) where that agent will be, within the yield horizon?"""
         agents = self.scene.agents if self.scene is not None else ()
+        if agents and pose is not None:
+            agents = self._in_sight(agents, *pose, t_s)
         if not agents:
             return False
         # only agents that can come near within the horizon
@@ -209,7 +247,7 @@ class PathFollower:
         v = min(v, max(0.3, (self.length_m - s0) * 0.8))  # ease in at the goal
         if blocked:
             v = 0.0
-        yielding = t_s is not None and self._agent_ahead(s0, offset, t_s)
+        yielding = t_s is not None and self._agent_ahead(s0, offset, t_s, (x, y, yaw))
         if yielding:
             v = 0.0
         return Command(steering, max(0.0, min(1.0, v / self.limits.v_max)), offset, blocked, False, cross,

@@ -129,6 +129,9 @@ class RunSpec:
         return stem + (f"_trouble-{tag(self.trouble)}" if self.trouble else "")
 
 
+# Which moving agents the recording expert yields to (collect_run's expert_sees; drivers_mock.expert.ExpertOptions)
+EXPERT_SEES = ("camera", "all")
+
 # `--starts obstacles`: where a drive may start at standstill behind something in the lane
 OBSTACLE_AHEAD_M = (4.0, 14.0)  # along the lane from the start point (nothing is placed within 4 m of a start)
 OBSTACLE_LATERAL_M = 1.8  # centre within this of the lane centre: the vehicle must go round it
@@ -229,8 +232,11 @@ def select_routes(names: list[str], spec) -> list[str]:
 
 def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | None = (128, 256),
                 camera_hz: float = 4.0, max_s: float = 600.0, tail_s: float = 3.5, cache_dir=None,
-                compression_level: int = 3) -> dict:
-    """Drive one run with the expert and record it to ``path``. Returns a summary dict."""
+                compression_level: int = 3, expert_sees: str = "camera") -> dict:
+    """Drive one run with the expert and record it to ``path``. Returns a summary dict. ``expert_sees``
+    (``EXPERT_SEES``): which moving agents the expert yields to, those the camera has shown it or all of them."""
+    if expert_sees not in EXPERT_SEES:
+        raise ValueError(f"expert_sees must be one of {', '.join(EXPERT_SEES)}, got {expert_sees!r}")
     from bus.lockstep import Lockstep
     from bus.mcap_io import McapWriter
 
@@ -242,7 +248,7 @@ def collect_run(world, spec: RunSpec, path: Path, *, store: tuple[int, int] | No
     w = McapWriter(tmp, level=compression_level)
     try:
         return _drive_and_record(world, spec, sim, ls, w, tmp, path, store=store, camera_hz=camera_hz, max_s=max_s,
-                                 tail_s=tail_s, t0=t0)
+                                 tail_s=tail_s, t0=t0, expert_sees=expert_sees)
     except BaseException:
         # interrupted (Ctrl-C, SIGTERM) or failed: an expert drive cut short is not a run of the protocol, so
         # nothing is left under the run's name; the next `deepipc collect` records it again
@@ -296,8 +302,8 @@ def expert_drive(world, spec: RunSpec, *, max_s: float, cache_dir=None) -> dict:
 
 
 def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, camera_hz, max_s, tail_s,
-                      t0) -> dict:
-    from drivers_mock.expert import ExpertCore
+                      t0, expert_sees) -> dict:
+    from drivers_mock.expert import CAMERA_VIEW_DEG, ExpertCore, ExpertOptions
     from deepipc.route import GeoRoute
     from nodes.localization import LocalizationCore
     from bus.mcap_io import RecordingWriter
@@ -314,7 +320,8 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
     _add_plant(ls, sim, camera=lambda cam: CroppedCamera(cam, stride, camera_hz) if store else _rate(cam, camera_hz))
     loc = LocalizationCore(GeoRoute(spec.route, sim.route.latlon))
     ls.add(loc)
-    expert = ExpertCore(sim.route, sim.scene)
+    view = CAMERA_VIEW_DEG if expert_sees == "camera" else None
+    expert = ExpertCore(sim.route, sim.scene, ExpertOptions(yield_view_deg=view))
     ls.add(expert)
     end_ns = int(max_s * NS)
     ls.run_until(end_ns, stop=lambda: expert.done)
@@ -328,7 +335,7 @@ def _drive_and_record(world, spec, sim, ls, w, tmp: Path, path: Path, *, store, 
             "sim_s": ls.now_ns / NS, "driver": "expert",
             "route_length_m": sim.route.length_m,
             "section": None if spec.section is None else list(spec.section), "agents": spec.agents,
-            "sensor_trouble": sorted(sim.sensor_trouble)}
+            "sensor_trouble": sorted(sim.sensor_trouble), "expert_sees": expert_sees}
     w.add_metadata(METADATA_NAME, meta)
     w.close()
     os.replace(tmp, path)
@@ -368,6 +375,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="moving: pedestrians, cyclists and cars walk and drive (files end in _moving); static: the "
                         "world's agents stand still (default static, today's recordings)")
     add_trouble_arg(p, "every run (files end in _trouble-<spec>)")
+    p.add_argument("--expert-sees", choices=EXPERT_SEES, default="camera",
+                   help="which moving agents the expert yields to: camera (default), those in the model's camera "
+                        "view lately or beside it, so that every stop it records has a reason in the frames; all, "
+                        "every agent wherever it is (the recordings before this option)")
     p.add_argument("--store", type=parse_store, default=(128, 256),
                    help="camera storage: HxW of the strided 512x1024 centre crop (default 128x256) or 'full'")
     p.add_argument("--camera-hz", type=float, default=4.0, help="camera render rate (default 4 = the data set)")
@@ -399,7 +410,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"[{i + 1}/{len(specs)}] {path} exists, skipped", flush=True)
                 continue
             s = collect_run(world, spec, path, store=args.store, camera_hz=args.camera_hz, max_s=args.max_s,
-                            cache_dir=args.world_cache)
+                            cache_dir=args.world_cache, expert_sees=args.expert_sees)
             summaries.append(s)
             print(f"[{i + 1}/{len(specs)}] {spec.stem}: {'completed' if s['completed'] else 'NOT completed'} in "
                   f"{s['sim_s']:.0f} s simulated, {s['wall_s']:.0f} s wall, {s['frames']} frames, "

@@ -85,6 +85,47 @@ def test_the_expert_stops_for_a_pedestrian_crossing_ahead_and_drives_on_after():
     assert expert.done and expert.counters.get("yield_cycles", 0) == 0
 
 
+def test_an_expert_with_the_cameras_view_yields_only_once_the_pedestrian_is_in_sight():
+    """A pedestrian walks in from far to the vehicle's right. The all-knowing expert stops while the person is
+    still out of the camera's field of view; the one that collects data (``yield_view_deg``) stops once it sees
+    them, still in time, and both drive on after."""
+    import math
+
+    from drivers_mock.expert import CAMERA_VIEW_DEG, ExpertCore, ExpertOptions
+
+    walker = {"kind": "person", "path": [[10.0, -10.0], [10.0, 4.0]], "speed_mps": 1.2, "start_s": 0.0}
+    onsets = {}
+    for view in (None, CAMERA_VIEW_DEG):
+        scene = Scene(testing.tiny_world(agents=[walker]), agents="moving", cache_dir=testing.cache_dir())
+        route = scene.world.route("straight")
+        expert = ExpertCore(route, scene, ExpertOptions(yield_view_deg=view))
+        ls = Lockstep()
+        poses, yielding = [], []
+        ls.tap(lambda m, t: poses.append(decoded(m).fields) if m.name == "sim.pose" else None)
+        ls.add(MockWhill(scene, route.start_pose))
+        ls.add(expert)
+
+        def watch():
+            if "yielding" in expert.note and poses:
+                yielding.append(poses[-1])
+            return expert.done
+
+        ls.run_until(int(40 * NS), stop=watch)
+        assert expert.done and not any(p["collision"] for p in poses), view
+        assert yielding, f"view {view}: it stopped for the pedestrian"
+        onsets[view] = yielding[0]
+    first_all, first_cam = onsets[None], onsets[CAMERA_VIEW_DEG]
+    assert first_cam["sim_time_ns"] > first_all["sim_time_ns"] + 0.5 * NS
+
+    def bearing_deg(pose):
+        ax, ay = scene.agents[0].state_at(pose["sim_time_ns"] / NS)[:2]
+        return abs(math.degrees(math.remainder(math.atan2(ay - pose["y_m"], ax - pose["x_m"]) - pose["yaw_rad"],
+                                               math.tau)))
+
+    assert bearing_deg(first_all) > CAMERA_VIEW_DEG / 2, "the all-knowing expert stopped for someone out of sight"
+    assert bearing_deg(first_cam) <= CAMERA_VIEW_DEG / 2 + 1.0
+
+
 def test_in_the_town_the_expert_yields_to_the_runs_crossing_pedestrians_and_completes_the_route():
     from drivers_mock.expert import ExpertCore
     from drivers_mock.sim import build_sim
