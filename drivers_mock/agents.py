@@ -10,7 +10,8 @@ stands at its path's first point, after its path's end at the last.
 Agents come from two places: a world file's ``agents`` list (a scenario a person wrote; fields as
 ``AGENT_FIELDS``) and, with moving agents, ``place_agents``: per run, from the ``run_seed`` and along the route
 driven, pedestrians that cross the road ahead of the vehicle (timed to step off the kerb when a vehicle driving like the
-expert is 2.5-4.5 m short of the crossing: it can stop, it cannot pass first; some wait at the kerb before),
+expert is 0.5-2 m short of the crossing, they are in the middle of its lane: it can stop, it cannot pass first;
+some wait at the kerb before),
 pedestrians walking along the sidewalk and pausing, and a cyclist and a car in the oncoming lane that pass the
 vehicle and drive off (the car stops for a while on the way).
 
@@ -180,9 +181,14 @@ def read_agent(d: Any, where: str) -> Agent:
 # a run's own agents, along the route it drives
 
 ROAD, SIDEWALK = C.ID["road"], C.ID["sidewalk"]
-# A crossing pedestrian steps off the kerb when a vehicle driving like the expert is this far short of the crossing:
-# far enough to stop (~0.7 m from 1.25 m/s at the WHILL's 1.5 m/s^2), too close to pass before it is in the lane
-STOP_AHEAD_M = (2.5, 4.5)
+# A crossing pedestrian reaches the middle of the vehicle's lane when a vehicle driving like the expert is this far
+# short of the crossing: it must stop (~0.5 m from 1.25 m/s at the WHILL's 1.5 m/s^2, once it sees them), it cannot
+# pass first. Timed by the lane's middle, not by the kerb: a person walking across at ~1.1 m/s onto the spot a
+# vehicle at 1.25 m/s will reach keeps a constant bearing of ~41 degrees, outside the model's 72-degree view.
+# Stepping off the kerb when the vehicle was 2.5-4.5 m short, someone from the far side was on that course and out
+# of sight until 1.2 s before the collision (an expert that sees what the camera sees was taken over 4 times in 12
+# test drives of towns 2 and 3); meeting it 0.5-2 m short of the spot, they come at 25-35 degrees, in view.
+STOP_AHEAD_M = (0.5, 2.0)
 ACCEL_LAG_S = 1.0  # the vehicle starts from standstill: it arrives about this much later than at cruise
 TURN_LATERAL_ACCEL = 0.5  # m/s^2: the expert's in turns (drivers_mock.expert.ExpertOptions.lateral_accel)
 MAX_CROSSING_SIDE_M = 7.0  # from the lane centre to either sidewalk, at most
@@ -281,7 +287,8 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         p, n = lane.path[i], lane.normal[i]
         pts = np.array([p + side * near[1] * n, p - side * far[1] * n])
         kerb = near[1] - near[0]  # the road begins this far along its path: it waits there
-        t_off = float(lane.arrival_s[lane.index(s - ahead)])  # when the vehicle is ``ahead`` metres away
+        t_mid = float(lane.arrival_s[lane.index(s - ahead)])  # when the vehicle is ``ahead`` metres away
+        t_off = t_mid - near[0] / speed  # it steps off the kerb, to be in the lane's middle then
         start = t_off - kerb_wait - kerb / speed
         if start < 0 or not path_ok(np.linspace(pts[0], pts[1], 8), "person", (ROAD, SIDEWALK)):
             continue

@@ -162,3 +162,35 @@ def test_the_study_commands_take_agents_and_keep_their_recordings_apart(tmp_path
     assert rec["agents"] == "moving"
     with pytest.raises(SystemExit):
         p.parse_args(["--agents", "flying"])
+
+
+def test_a_driver_that_sees_only_the_cameras_view_can_stop_for_every_crossing():
+    """The crossings are timed so that a camera-limited driver can see the person in time: the expert that yields
+    only to what the model's view has shown it, driving as the autonomy, is never taken over by the safety driver
+    (town 3's routes where people stepping off the far kerb used to walk in from outside the view)."""
+    from bus.core import Out
+    from drivers_mock.expert import CAMERA_VIEW_DEG, ExpertCore, ExpertOptions
+    from drivers_mock.sim import build_sim
+    from drivers_mock.world import world_for_seed
+
+    class AutonomyExpert(ExpertCore):  # its commands as autonomy's, which the safety driver watches
+        name = "autonomy_expert"
+        outputs = ("control.cmd",)
+
+        def step(self, inp, now_ns):
+            return [Out("control.cmd", o.fields) for o in super().step(inp, now_ns)]
+
+    cache = testing.cache_dir()
+    world = world_for_seed(3, cache)
+    yields = 0
+    for route in ("test_01", "test_03", "test_05"):
+        sim = build_sim(world, route=route, run_seed=1, devices=("whill",), agents="moving", cache_dir=cache)
+        expert = AutonomyExpert(sim.route, sim.scene, ExpertOptions(yield_view_deg=CAMERA_VIEW_DEG))
+        safety = SafetyDriverCore(sim.route, sim.scene)
+        ls = Lockstep()
+        for core in (sim.whill, expert, safety):
+            ls.add(core)
+        ls.run_until(int(3 * sim.route.length_m / 1.25 * NS), stop=lambda: expert.done)
+        assert expert.done and safety.events == [], (route, safety.events)
+        yields += expert.counters.get("yield_cycles", 0)
+    assert yields > 0, "people crossed its way: it stopped for them"
