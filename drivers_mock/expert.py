@@ -194,12 +194,11 @@ class PathFollower:
                 out.append(a)
         return out
 
-    def _agent_ahead(self, s0: float, offset: float, t_s: float, pose: tuple[float, float, float] | None = None
-                     ) -> bool:
+    def _agent_ahead(self, s0: float, offset: float, t_s: float, pose: tuple[float, float, float]) -> bool:
         """Would the vehicle, going on along its path at cruise speed, meet a moving agent (one it takes into
         account: ``_in_sight`` from ``pose``) where that agent will be, within the yield horizon?"""
         agents = self.scene.agents if self.scene is not None else ()
-        if agents and pose is not None:
+        if agents:
             agents = self._in_sight(agents, *pose, t_s)
         if not agents:
             return False

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import io
 import json
 import math
@@ -43,7 +44,7 @@ from pathlib import Path
 # model's calls on a shared machine. Must be set before torch is imported (the command line imports this first).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from study.eval_offline import RUNS, command_line, out_dir, test_routes  # noqa: E402
+from study.eval_offline import RUNS, command_line, out_dir, test_routes, world_named  # noqa: E402
 
 TRAIN_DONE = "compare_train.json"  # written when a --train-first training has used its budget
 
@@ -280,6 +281,11 @@ def other_world(result: dict, args, world) -> str | None:
     return None if seed == args.world_seed else f"world seed {seed}"
 
 
+def _world_of(report: dict) -> str:
+    """The world a comparison report names (one from before ``--world`` names only its seed)."""
+    return report.get("world") or f"world seed {report['world_seed']}"
+
+
 def world_seed_of(result: dict) -> int:
     """The world seed an evaluation ran in, read from the command it records (the default when it names none)."""
     import shlex
@@ -370,9 +376,9 @@ def markdown(report: dict) -> str:
     t4 = _table("Table 4: online test, mean +- std over runs", ["model", "condition", *[h for _, h in ONLINE_COLUMNS]],
                 [[m["label"], c, *[_pm(d, k) for k, _ in ONLINE_COLUMNS]]
                  for m in models for c, d in m["online"].items()])
-    return (f"## Model comparison\n\n{t2}\n{t3}\n{t4}\nSame test drives for every model: "
-            f"{report.get('world') or 'world seed ' + str(report['world_seed'])}, {report['drives']['online']} online and {report['drives']['offline']} offline "
-            f"drives each; online with {report.get('agents', 'static')} agents and sensor trouble "
+    return (f"## Model comparison\n\n{t2}\n{t3}\n{t4}\nSame test drives for every model: {_world_of(report)}, "
+            f"{report['drives']['online']} online and {report['drives']['offline']} offline drives each; online with "
+            f"{report.get('agents', 'static')} agents and sensor trouble "
             f"{', '.join(report.get('sensor_trouble', [])) or 'none'}.\n\nCommand: `{report['command']}`\n")
 
 
@@ -424,8 +430,7 @@ def plot(report: dict, online_runs: dict[str, list[dict]], path: Path) -> Path:
     ax2.set_xticks(np.arange(len(conds)), conds)
     ax2.set_ylabel("total metric")
     ax2.set_title("offline: total metric (lower is better)")
-    fig.suptitle(f"model comparison, {report.get('world') or 'world seed ' + str(report['world_seed'])}",
-                 fontsize=10)
+    fig.suptitle(f"model comparison, {_world_of(report)}", fontsize=10)
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=80, bbox_inches="tight")
     plt.close(fig)
@@ -461,15 +466,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"comparing {', '.join(f'{lb} ({ck.model_name})' for lb, ck in zip(labels, loaded))} in {out}/",
           file=sys.stderr)
     routes, conds = None, [c for c in args.conditions.split(",") if c]
-    worlds: list = []
-
-    def the_world():  # this comparison's world, made (or read from the cache) once, when first needed
-        if not worlds:
-            worlds.append(world_from_args(args))
-        return worlds[0]
-
-    def the_world_named() -> str:
-        return f"world file {args.world} (--world)" if args.world else f"world seed {args.world_seed} (--world-seed)"
+    # this comparison's world, made (or read from the cache) once, when first needed
+    the_world = functools.cache(lambda: world_from_args(args))
     models, online_runs = [], {}
     for path, label, ck, off_dir, on_dir in zip(checkpoints, labels, loaded, offline_dirs, online_dirs):
         for d in [*args.from_dirs, out]:  # the output folder last: a comparison run again there goes on
@@ -482,7 +480,7 @@ def run(args: argparse.Namespace) -> int:
             other = other_world(res, args, the_world)
             if other is not None:
                 raise CompareError(f"{label}: its {kind} results are from {other}, this comparison's is "
-                                   f"{the_world_named()}")
+                                   f"{world_named(args)} ({'--world' if args.world else '--world-seed'})")
             arch = res.get("architecture", res.get("model")) if kind == "online" else res.get("model")
             if arch is not None and arch != ck.model_name:
                 raise CompareError(f"{label}: its {kind} results are of model {arch!r}, the checkpoint holds "
@@ -507,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
     for m in models:
         del m["offline_drives"], m["online_drives"]
     report = {"models": models, "world_seed": the_world().seed, "world_hash": the_world().content_hash,
-              "world": f"world file {args.world}" if args.world else f"world seed {args.world_seed}",
+              "world": world_named(args),
               "agents": args.agents,
               "sensor_trouble": sorted(args.sensor_trouble), "command": command_line(),
               "drives": {k: len(v) for k, v in drives_used.items()}, "test_drives": drives_used}

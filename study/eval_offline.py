@@ -71,6 +71,11 @@ def world_fields(world) -> dict:
     return {"world_seed": world.seed, "world_hash": world.content_hash, "world_source": str(world.source)}
 
 
+def world_named(args) -> str:
+    """How tables and messages name the world of ``--world`` / ``--world-seed``."""
+    return f"world file {args.world}" if args.world else f"world seed {args.world_seed}"
+
+
 def command_line() -> str:
     argv = sys.argv
     if argv[1:2] and argv[1] in ("eval-offline", "eval-online", "train", "collect", "compare"):
@@ -84,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
     from deepipc.checkpoint import load_checkpoint
     from deepipc.dataset import DrivingDataset
     from deepipc.evaluate import OFFLINE_COLUMNS, evaluate_offline_run, markdown_table, summarize, write_results
+    from drivers_mock.cli_args import world_from_args
+    from drivers_mock.world import recorded_in
     from study.dataset_build import build_cache
 
     if args.threads:
@@ -94,9 +101,6 @@ def run(args: argparse.Namespace) -> int:
         policy_note = f"policy betas from {origin}: {weights}"
     else:
         weights, policy_note = None, f"{ckpt.model_name} drives with its own controller (deepipc.models)"
-    from drivers_mock.cli_args import world_from_args
-    from drivers_mock.world import recorded_in
-
     world = world_from_args(args)
     routes = test_routes(args, world)
     conds = [c for c in args.conditions.split(",") if c]

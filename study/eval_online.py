@@ -307,7 +307,8 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
     town = f"town {world_seed}" if not args.world else f"world {args.world}"
     md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), {town}", name)
     trouble = sorted({e for r in records for e in r["sensor_trouble"]})
-    note = (f"{f'World file {args.world} (seed {world_seed})' if args.world else f'World seed {world_seed}'}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
+    where = f"World file {args.world} (seed {world_seed})" if args.world else f"World seed {world_seed}"
+    note = (f"{where}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
             f"A run = one drive of each selected route ({', '.join(routes)}) with one run "
             f"seed; interventions and their time are summed over the run's routes (the paper's per-run score), then "
             f"mean +- std over the runs. Per route drive: " + "; ".join(
