@@ -95,6 +95,15 @@ STOP_ROUTE_M = 4.0
 STOP_MARGIN_S = 1.0
 
 
+@dataclass(frozen=True)
+class StopSets:
+    """:meth:`DrivingDataset.stop_sets`: bool per sample (index order) and each sample's threshold."""
+    stopped: np.ndarray  # the expert's plan under the threshold, mid-drive, the route going on
+    near: np.ndarray  # ``stopped`` dilated by the margin: the stop with its slowing and pulling away (stop_mask)
+    going: np.ndarray  # the expert drives on: after the start, the route going on, no stop within the margin
+    threshold_m: np.ndarray  # the plan length under which a plan counts as a stop (fraction of the run's cruise)
+
+
 class DatasetError(ValueError):
     """A recording or cache cannot be used; the message says why."""
 
@@ -253,12 +262,22 @@ class DrivingDataset:
         a person stepping out, a few seconds in a drive of minutes (about 2 % of its samples); the model has to
         learn from them that a person in the lane means stop (see ``TrainOptions.stop_oversample``). Reads only
         the small per-sample arrays."""
+        return self.stop_sets(fraction, margin_s, after_s, route_m).near
+
+    def stop_sets(self, fraction: float = STOP_FRACTION, margin_s: float = STOP_MARGIN_S,
+                  after_s: float = START_S, route_m: float = STOP_ROUTE_M) -> "StopSets":
+        """The samples of :meth:`stop_mask` split the way the offline test judges a model's stops (per sample, in
+        index order): ``stopped``, where the expert's own plan is under the threshold (the mask before dilating by
+        ``margin_s``); ``going``, where the expert drives on: after the start, the route going on, and not within
+        ``margin_s`` of a stop; and each sample's threshold in metres (``fraction`` of its recording's cruise), so a
+        model's plan is held to the expert's own rule."""
         if not 0 < fraction < 1:
             raise ValueError(f"fraction must be in (0, 1), got {fraction}")
         if not margin_s >= 0:
             raise ValueError(f"margin_s must be >= 0, got {margin_s}")
         idx = np.asarray(self.index, dtype=np.int64).reshape(-1, 2)
-        out = np.zeros(len(idx), dtype=bool)
+        sets = StopSets(np.zeros(len(idx), bool), np.zeros(len(idx), bool), np.zeros(len(idx), bool),
+                        np.zeros(len(idx), np.float64))
         for ri, run in enumerate(self.runs):
             stamps = np.asarray(run.arrays["stamp_ns"]).astype(np.int64)
             if len(stamps) == 0:
@@ -266,7 +285,9 @@ class DrivingDataset:
             reach = np.linalg.norm(np.asarray(run.arrays["waypoints"], dtype=np.float64)[:, -1], axis=1)
             route = np.linalg.norm(np.asarray(run.arrays["route"], dtype=np.float64)[:, -1], axis=1)
             t = stamps - stamps.min()
-            slow = (t > int(after_s * NS)) & (reach < fraction * np.median(reach)) & (route > route_m)
+            threshold = fraction * np.median(reach)
+            eligible = (t > int(after_s * NS)) & (route > route_m)
+            slow = eligible & (reach < threshold)
             # dilate by margin_s on the run's own clock (every sample of the run, before striding by ``every``)
             ts = np.sort(t[slow])
             near = np.zeros(len(t), dtype=bool)
@@ -275,8 +296,11 @@ class DrivingDataset:
                 hi = np.searchsorted(ts, t + int(margin_s * NS), side="right")
                 near = hi > lo
             sel = idx[:, 0] == ri
-            out[sel] = near[idx[sel, 1]]
-        return out
+            j = idx[sel, 1]
+            sets.stopped[sel], sets.near[sel] = slow[j], near[j]
+            sets.going[sel] = eligible[j] & ~near[j]
+            sets.threshold_m[sel] = threshold
+        return sets
 
     def __getitem__(self, i: int) -> dict:
         import torch

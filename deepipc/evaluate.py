@@ -39,19 +39,24 @@ ONLINE_COLUMNS = (("interventions", "interventions"), ("intervention_s", "interv
 
 @torch.no_grad()
 def evaluate_offline_run(model: torch.nn.Module, dataset, *, policy_weights: PolicyWeights | None = None,
-                         control_config: ControlConfig | None = None, limit: int | None = None) -> dict:
+                         control_config: ControlConfig | None = None, limit: int | None = None,
+                         stops=None) -> dict:
     """Table 3's numbers for one run (``dataset``: a ``DrivingDataset`` over that run's samples, in time order).
-    ``model``: any registered network; ``policy_weights`` apply to DeepIPC's policy only."""
+    ``model``: any registered network; ``policy_weights`` apply to DeepIPC's policy only. With ``stops``
+    (``dataset.stop_sets()``) it also judges the model's stops, see :func:`stop_figures`."""
     model.eval()
     spec = spec_of(model)
     ctrl = spec.controller(control_config, policy_weights)
     metrics = OfflineMetrics(model.config.num_classes)
     n = len(dataset) if limit is None else min(limit, len(dataset))
+    reach = np.full(n, np.nan)  # the model's plan length per sample (its last waypoint's distance)
     for i in range(n):
         s = dataset[i]
         t0 = time.perf_counter()
         out = spec.outputs(spec.forward(model, {k: s[k][None] for k in SAMPLE_INPUTS}))
         wp = out.waypoints[0].numpy() if out.waypoints is not None else None
+        if wp is not None:
+            reach[i] = float(np.hypot(*wp[-1]))
         dec = ctrl.step(wp, float(out.steering[0]) if out.steering is not None else math.nan,
                         float(out.throttle[0]) if out.throttle is not None else math.nan, s["wheel_speeds"].numpy())
         metrics.latency.add((time.perf_counter() - t0) * 1e3)
@@ -61,7 +66,27 @@ def evaluate_offline_run(model: torch.nn.Module, dataset, *, policy_weights: Pol
     r = metrics.result()
     return {"tm": r.total_metric, "iou": r.iou, "mae_wp": r.mae_waypoints, "mae_st": r.mae_steering,
             "mae_th": r.mae_throttle, "latency_ms": float(np.mean(metrics.latency.samples_ms)),
-            "latency_ms_median": r.latency_ms_median, "tm_with_wp": r.total_metric_with_wp, "samples": n}
+            "latency_ms_median": r.latency_ms_median, "tm_with_wp": r.total_metric_with_wp, "samples": n,
+            **(stop_figures(reach, stops, n) if stops is not None else {})}
+
+
+def stop_figures(reach_m: np.ndarray, stops, n: int) -> dict:
+    """Does the model stop where the expert stops? Over the first ``n`` samples: ``stop_recall``, the fraction of
+    the expert's mid-drive stops (``stops.stopped``) where the model's plan is under the same threshold as the
+    expert's (``stops.threshold_m``: half the run's cruise), and ``false_stops``, the same fraction where the expert
+    drives on (``stops.going``); NaN where the run has no such sample or the model plans no waypoints (Huang).
+    Among moving agents these say offline, in seconds, what the online test's take-overs say in hours: a model that
+    keeps its cruise plan while the expert stands for a person stepping out has a low ``stop_recall``."""
+    short = reach_m[:n] < stops.threshold_m[:n]  # NaN reach (no waypoints) is never short
+    has_plan = bool(np.isfinite(reach_m[:n]).any())
+    out = {}
+    for name, sel in (("stop", stops.stopped[:n]), ("go", stops.going[:n])):
+        k = int(sel.sum())
+        out[f"{name}_samples"] = k
+        out[f"{name}_short"] = int(short[sel].sum()) if has_plan else None
+    out["stop_recall"] = out["stop_short"] / out["stop_samples"] if has_plan and out["stop_samples"] else math.nan
+    out["false_stops"] = out["go_short"] / out["go_samples"] if has_plan and out["go_samples"] else math.nan
+    return out
 
 
 def summarize(runs: Sequence[dict], columns: Sequence[str], group: str = "condition") -> dict[str, dict]:
@@ -77,6 +102,32 @@ def summarize(runs: Sequence[dict], columns: Sequence[str], group: str = "condit
             d[f"{c}_sum"] = float(v.sum()) if len(v) else math.nan
         out[g] = d
     return out
+
+
+def stops_table(runs: Sequence[dict], model: str = "") -> str:
+    """The offline test's stops per condition, over its runs' samples (``stop_samples``, ``stop_short``,
+    ``go_samples``, ``go_short`` of :func:`stop_figures`, summed over each run's routes); "" when no run has an
+    expert's mid-drive stop (every drive among standing objects), so Table 3 of a static test is unchanged."""
+    if not any(r.get("stop_samples") for r in runs):
+        return ""
+
+    def pct(k, n):
+        return "-" if k is None or not n else f"{100.0 * k / n:.1f} % of {n}"
+
+    lines = ["### Stops: where the expert stops mid-drive for something ahead", "",
+             "| model | condition | runs | plan stopped with the expert | plan stopped while the expert drives on |",
+             "|---|---|---|---|---|"]
+    for cond in dict.fromkeys(r["condition"] for r in runs):
+        rs = [r for r in runs if r["condition"] == cond]
+        total = {k: (None if any(r.get(k) is None for r in rs) else sum(r[k] for r in rs))
+                 for k in ("stop_samples", "stop_short", "go_samples", "go_short")}
+        lines.append(f"| {model} | {cond} | {len(rs)} | {pct(total['stop_short'], total['stop_samples'])} | "
+                     f"{pct(total['go_short'], total['go_samples'])} |")
+    lines += ["", "A plan is stopped when its last waypoint is nearer than half the run's cruise, the rule that marks "
+              "the expert's own stops (`deepipc.dataset.DrivingDataset.stop_sets`): the first column is the share of "
+              "the expert's stops (mid-drive, the route going on) where the model's plan stopped too, the second the "
+              "share of the samples where the expert drives on (1 s or more from a stop) where it stopped anyway."]
+    return "\n".join(lines) + "\n"
 
 
 def _fmt(v: float) -> str:

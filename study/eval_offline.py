@@ -10,6 +10,11 @@ new ``runs/eval-offline-<time>/``, so the committed ``results/`` change only wit
 one line with, per condition, ``tm_mean``, ``iou_mean``, ``mae_wp``, ``mae_st``, ``mae_th``, ``latency_ms``.
 The checkpoint may hold any registered model (``deepipc``, ``aim-mt``, ``huang``: :mod:`deepipc.models`); a model
 without waypoints (Huang) has no MAE_wp (NaN in the JSON, "-" in the table).
+
+Where the test drives hold the expert's mid-drive stops (among moving agents: a person stepping out), a second
+table says whether the model's plan stopped where the expert's did, and how often it stopped while the expert drove
+on (``deepipc.evaluate.stop_figures``): the offline view of the online test's take-overs for moving agents. Each
+run's counts are in ``offline_runs.csv`` and in ``per_run`` of the JSON.
 """
 
 from __future__ import annotations
@@ -88,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
 
     from deepipc.checkpoint import load_checkpoint
     from deepipc.dataset import DrivingDataset
-    from deepipc.evaluate import OFFLINE_COLUMNS, evaluate_offline_run, markdown_table, summarize, write_results
+    from deepipc.evaluate import (OFFLINE_COLUMNS, evaluate_offline_run, markdown_table, stops_table, summarize,
+                                   write_results)
     from drivers_mock.cli_args import world_from_args
     from drivers_mock.world import recorded_in
     from study.dataset_build import build_cache
@@ -131,13 +137,14 @@ def run(args: argparse.Namespace) -> int:
     for r in sel:
         t0 = time.perf_counter()
         ds = DrivingDataset([r], ckpt.config, every=args.every)
-        res = evaluate_offline_run(ckpt.model, ds, policy_weights=weights, limit=args.limit)
+        res = evaluate_offline_run(ckpt.model, ds, policy_weights=weights, limit=args.limit, stops=ds.stop_sets())
         res.update(route=r.meta["route"], condition=r.meta["condition"], run_seed=r.meta.get("run_seed"),
                    recording=r.meta.get("source"))
         results.append(res)
         print(f"{r.meta['route']} {r.meta['condition']} r{r.meta.get('run_seed')}: TM {res['tm']:.4f} IoU "
               f"{res['iou']:.4f} wp {res['mae_wp']:.4f} st {res['mae_st']:.4f} th {res['mae_th']:.4f} "
-              f"{res['latency_ms']:.1f} ms ({res['samples']} samples, {time.perf_counter() - t0:.0f} s)",
+              f"{res['latency_ms']:.1f} ms ({res['samples']} samples, {time.perf_counter() - t0:.0f} s)"
+              + (f"; stopped with the expert {res['stop_short']}/{res['stop_samples']}" if res["stop_samples"] else ""),
               file=sys.stderr)
     # Table 3 is over the runs: each run's metrics first (all its routes), then mean +- std over the runs.
     by_run: dict = {}
@@ -149,6 +156,8 @@ def run(args: argparse.Namespace) -> int:
         row = {"condition": cond, "run_seed": seed, "routes": len(rs), "samples": tot}
         for c, _ in OFFLINE_COLUMNS:
             row[c] = sum(x[c] * x["samples"] for x in rs) / tot
+        for k in ("stop_samples", "stop_short", "go_samples", "go_short"):
+            row[k] = None if any(x[k] is None for x in rs) else sum(x[k] for x in rs)
         run_rows.append(row)
     summary = summarize(run_rows, [c for c, _ in OFFLINE_COLUMNS])
     name = Path(args.checkpoint).stem
@@ -161,6 +170,9 @@ def run(args: argparse.Namespace) -> int:
             f"{f'; every {args.every}th sample' if args.every > 1 else ''}"
             f"{f'; first {args.limit} samples per run' if args.limit else ''}.\n\n"
             f"Command: `{command_line()}`")
+    stops_md = stops_table(run_rows, name)
+    if stops_md:
+        md += "\n" + stops_md
     print(md)
     paths = write_results(out, "offline", results, summary, md,
                           {"note": note, "per_run": run_rows, "checkpoint": str(args.checkpoint),

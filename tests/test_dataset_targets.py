@@ -146,6 +146,49 @@ def test_stop_mask_marks_a_mid_drive_stop_with_its_onset_and_pulling_away():
             ds.stop_mask(**bad)
 
 
+def test_stop_sets_split_the_drive_into_the_experts_stops_and_its_driving_on():
+    from deepipc.dataset import DrivingDataset
+
+    reach = np.full(120, 3.75)  # as above: a stop at 12-14 s, the start and the goal excluded
+    reach[:8] = np.linspace(0.2, 3.5, 8)
+    reach[48:56] = 0.3
+    route = np.full(120, 20.0)
+    route[-8:] = 2.0
+    ds = DrivingDataset.__new__(DrivingDataset)
+    ds.runs = [_recording(reach, route), _recording(np.full(40, 2.0), t0_ns=int(9e9))]
+    ds.index = [(0, j) for j in range(120)] + [(1, j) for j in range(0, 40, 2)]
+    sets = ds.stop_sets(margin_s=1.0)
+    assert np.nonzero(sets.stopped)[0].tolist() == list(range(48, 56))
+    assert (sets.near == ds.stop_mask(margin_s=1.0)).all()
+    # driving on: after the 5 s start, not within 1 s of the stop, the route going on
+    assert np.nonzero(sets.going[:120])[0].tolist() == list(range(21, 44)) + list(range(60, 112))
+    assert not (sets.going & sets.near).any() and not (sets.going & sets.stopped).any()
+    assert sets.threshold_m[:120] == pytest.approx(0.5 * 3.75) and sets.threshold_m[120:] == pytest.approx(1.0)
+    assert sets.going[120:].tolist() == [False] * 11 + [True] * 9  # every second sample, later than 5 s of 10
+
+
+def test_stop_figures_hold_the_models_plan_to_the_experts_rule():
+    from types import SimpleNamespace
+
+    from deepipc.evaluate import stop_figures, stops_table
+
+    stopped = np.array([0, 0, 1, 1, 1, 1, 0, 0], bool)
+    going = np.array([1, 1, 0, 0, 0, 0, 1, 1], bool)
+    sets = SimpleNamespace(stopped=stopped, going=going, threshold_m=np.full(8, 1.5))
+    plan = np.array([3.7, 1.0, 3.7, 1.2, 0.1, 1.6, 3.7, 3.7])  # stops in 2 of the expert's 4, once while it goes
+    f = stop_figures(plan, sets, 8)
+    assert (f["stop_samples"], f["stop_short"], f["go_samples"], f["go_short"]) == (4, 2, 4, 1)
+    assert f["stop_recall"] == 0.5 and f["false_stops"] == 0.25
+    assert f["stop_samples"] == 4 and stop_figures(plan, sets, 2)["stop_samples"] == 0  # the first n samples only
+    assert np.isnan(stop_figures(plan, sets, 2)["stop_recall"])
+    no_plan = stop_figures(np.full(8, np.nan), sets, 8)  # a model without waypoints (Huang) is not judged
+    assert no_plan["stop_short"] is None and np.isnan(no_plan["stop_recall"])
+    runs = [{"condition": "noon", **f}, {"condition": "noon", **f}, {"condition": "evening", **no_plan}]
+    md = stops_table(runs, "m")
+    assert "| m | noon | 2 | 50.0 % of 8 | 25.0 % of 8 |" in md and "| m | evening | 1 | - | - |" in md
+    assert stops_table([{"condition": "noon", "stop_samples": 0}]) == ""  # a static test: no table
+
+
 def test_stop_oversample_multiplies_the_other_weights():
     from deepipc.train import Trainer, TrainOptions
 
