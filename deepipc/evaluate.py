@@ -50,6 +50,7 @@ def evaluate_offline_run(model: torch.nn.Module, dataset, *, policy_weights: Pol
     metrics = OfflineMetrics(model.config.num_classes)
     n = len(dataset) if limit is None else min(limit, len(dataset))
     reach = np.full(n, np.nan)  # the model's plan length per sample (its last waypoint's distance)
+    expert_reach = np.full(n, np.nan)  # the expert's
     for i in range(n):
         s = dataset[i]
         t0 = time.perf_counter()
@@ -57,6 +58,7 @@ def evaluate_offline_run(model: torch.nn.Module, dataset, *, policy_weights: Pol
         wp = out.waypoints[0].numpy() if out.waypoints is not None else None
         if wp is not None:
             reach[i] = float(np.hypot(*wp[-1]))
+        expert_reach[i] = float(np.hypot(*s["waypoints"][-1].numpy()))
         dec = ctrl.step(wp, float(out.steering[0]) if out.steering is not None else math.nan,
                         float(out.throttle[0]) if out.throttle is not None else math.nan, s["wheel_speeds"].numpy())
         metrics.latency.add((time.perf_counter() - t0) * 1e3)
@@ -67,16 +69,18 @@ def evaluate_offline_run(model: torch.nn.Module, dataset, *, policy_weights: Pol
     return {"tm": r.total_metric, "iou": r.iou, "mae_wp": r.mae_waypoints, "mae_st": r.mae_steering,
             "mae_th": r.mae_throttle, "latency_ms": float(np.mean(metrics.latency.samples_ms)),
             "latency_ms_median": r.latency_ms_median, "tm_with_wp": r.total_metric_with_wp, "samples": n,
-            **(stop_figures(reach, stops, n) if stops is not None else {})}
+            **(stop_figures(reach, stops, n, expert_reach) if stops is not None else {})}
 
 
-def stop_figures(reach_m: np.ndarray, stops, n: int) -> dict:
+def stop_figures(reach_m: np.ndarray, stops, n: int, expert_reach_m: np.ndarray | None = None) -> dict:
     """Does the model stop where the expert stops? Over the first ``n`` samples: ``stop_recall``, the fraction of
     the expert's mid-drive stops (``stops.stopped``) where the model's plan is under the same threshold as the
     expert's (``stops.threshold_m``: half the run's cruise), and ``false_stops``, the same fraction where the expert
     drives on (``stops.going``); NaN where the run has no such sample or the model plans no waypoints (Huang).
     Among moving agents these say offline, in seconds, what the online test's take-overs say in hours: a model that
-    keeps its cruise plan while the expert stands for a person stepping out has a low ``stop_recall``."""
+    keeps its cruise plan while the expert stands for a person stepping out has a low ``stop_recall``.
+    ``stop_plan_m_sum`` and ``stop_expert_plan_m_sum`` (with ``expert_reach_m``): the sums of the model's and the
+    expert's plan lengths over the expert's stops (divide by ``stop_samples``), the graded view of the same."""
     short = reach_m[:n] < stops.threshold_m[:n]  # NaN reach (no waypoints) is never short
     has_plan = bool(np.isfinite(reach_m[:n]).any())
     out = {}
@@ -84,6 +88,9 @@ def stop_figures(reach_m: np.ndarray, stops, n: int) -> dict:
         k = int(sel.sum())
         out[f"{name}_samples"] = k
         out[f"{name}_short"] = int(short[sel].sum()) if has_plan else None
+    sel = stops.stopped[:n]
+    out["stop_plan_m_sum"] = float(reach_m[:n][sel].sum()) if has_plan else None
+    out["stop_expert_plan_m_sum"] = float(expert_reach_m[:n][sel].sum()) if expert_reach_m is not None else None
     out["stop_recall"] = out["stop_short"] / out["stop_samples"] if has_plan and out["stop_samples"] else math.nan
     out["false_stops"] = out["go_short"] / out["go_samples"] if has_plan and out["go_samples"] else math.nan
     return out
@@ -104,6 +111,9 @@ def summarize(runs: Sequence[dict], columns: Sequence[str], group: str = "condit
     return out
 
 
+STOP_COUNTS = ("stop_samples", "stop_short", "go_samples", "go_short", "stop_plan_m_sum", "stop_expert_plan_m_sum")
+
+
 def stops_table(runs: Sequence[dict], model: str = "") -> str:
     """The offline test's stops per condition, over its runs' samples (``stop_samples``, ``stop_short``,
     ``go_samples``, ``go_short`` of :func:`stop_figures`, summed over each run's routes); "" when no run has an
@@ -115,18 +125,22 @@ def stops_table(runs: Sequence[dict], model: str = "") -> str:
         return "-" if k is None or not n else f"{100.0 * k / n:.1f} % of {n}"
 
     lines = ["### Stops: where the expert stops mid-drive for something ahead", "",
-             "| model | condition | runs | plan stopped with the expert | plan stopped while the expert drives on |",
-             "|---|---|---|---|---|"]
+             "| model | condition | runs | plan stopped with the expert | plan there, model / expert (m) "
+             "| plan stopped while the expert drives on |",
+             "|---|---|---|---|---|---|"]
     for cond in dict.fromkeys(r["condition"] for r in runs):
         rs = [r for r in runs if r["condition"] == cond]
-        total = {k: (None if any(r.get(k) is None for r in rs) else sum(r[k] for r in rs))
-                 for k in ("stop_samples", "stop_short", "go_samples", "go_short")}
-        lines.append(f"| {model} | {cond} | {len(rs)} | {pct(total['stop_short'], total['stop_samples'])} | "
+        total = {k: (None if any(r.get(k) is None for r in rs) else sum(r[k] for r in rs)) for k in STOP_COUNTS}
+        k = total["stop_samples"]
+        plans = ("-" if not k or total["stop_plan_m_sum"] is None or total["stop_expert_plan_m_sum"] is None else
+                 f"{total['stop_plan_m_sum'] / k:.2f} / {total['stop_expert_plan_m_sum'] / k:.2f}")
+        lines.append(f"| {model} | {cond} | {len(rs)} | {pct(total['stop_short'], k)} | {plans} | "
                      f"{pct(total['go_short'], total['go_samples'])} |")
     lines += ["", "A plan is stopped when its last waypoint is nearer than half the run's cruise, the rule that marks "
               "the expert's own stops (`deepipc.dataset.DrivingDataset.stop_sets`): the first column is the share of "
               "the expert's stops (mid-drive, the route going on) where the model's plan stopped too, the second the "
-              "share of the samples where the expert drives on (1 s or more from a stop) where it stopped anyway."]
+              "mean plan length of each there, the third the share of the samples where the expert drives on (1 s or "
+              "more from a stop) where it stopped anyway."]
     return "\n".join(lines) + "\n"
 
 

@@ -176,8 +176,9 @@ def test_stop_figures_hold_the_models_plan_to_the_experts_rule():
     going = np.array([1, 1, 0, 0, 0, 0, 1, 1], bool)
     sets = SimpleNamespace(stopped=stopped, going=going, threshold_m=np.full(8, 1.5))
     plan = np.array([3.7, 1.0, 3.7, 1.2, 0.1, 1.6, 3.7, 3.7])  # stops in 2 of the expert's 4, once while it goes
-    f = stop_figures(plan, sets, 8)
+    f = stop_figures(plan, sets, 8, np.full(8, 0.25))
     assert (f["stop_samples"], f["stop_short"], f["go_samples"], f["go_short"]) == (4, 2, 4, 1)
+    assert f["stop_plan_m_sum"] == pytest.approx(6.6) and f["stop_expert_plan_m_sum"] == 1.0
     assert f["stop_recall"] == 0.5 and f["false_stops"] == 0.25
     assert f["stop_samples"] == 4 and stop_figures(plan, sets, 2)["stop_samples"] == 0  # the first n samples only
     assert np.isnan(stop_figures(plan, sets, 2)["stop_recall"])
@@ -185,7 +186,8 @@ def test_stop_figures_hold_the_models_plan_to_the_experts_rule():
     assert no_plan["stop_short"] is None and np.isnan(no_plan["stop_recall"])
     runs = [{"condition": "noon", **f}, {"condition": "noon", **f}, {"condition": "evening", **no_plan}]
     md = stops_table(runs, "m")
-    assert "| m | noon | 2 | 50.0 % of 8 | 25.0 % of 8 |" in md and "| m | evening | 1 | - | - |" in md
+    assert "| m | noon | 2 | 50.0 % of 8 | 1.65 / 0.25 | 25.0 % of 8 |" in md
+    assert "| m | evening | 1 | - | - | - |" in md
     assert stops_table([{"condition": "noon", "stop_samples": 0}]) == ""  # a static test: no table
 
 
