@@ -60,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=None, help="samples per run at most (quick checks)")
     p.add_argument("--every", type=int, default=1,
                    help="evaluate every k-th sample of each run (default 1 = all; the PID then steps at 4/k Hz)")
+    p.add_argument("--split", default="test", choices=("test", "trainval"),
+                   help="whose routes to replay (default test; trainval: the drives a model was trained on, e.g. "
+                        "to see whether it learnt the expert's stops where it was taught them)")
 
 
 def test_routes(args, world=None) -> list[str]:
@@ -67,7 +70,7 @@ def test_routes(args, world=None) -> list[str]:
     from study.collect import select_routes
 
     world = world or world_from_args(args)
-    names = world.route_names("test")
+    names = world.route_names(getattr(args, "split", "test"))
     return select_routes(names, args.routes) if args.routes else names
 
 

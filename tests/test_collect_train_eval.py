@@ -459,3 +459,17 @@ def test_a_world_file_drives_collect_and_both_evaluations(checkpoint, tmp_path, 
     assert "no test recordings" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="--world FILE drives that one world"):
         eval_online.run(parse(eval_online, base + ["--towns", "2", "--out", str(tmp_path / "on2")]))
+
+
+def test_eval_offline_replays_the_training_routes_with_split_trainval():
+    """``--split trainval`` replays the drives a model was taught on (did it learn the expert's stops there?)."""
+    from study import eval_offline
+
+    p = argparse.ArgumentParser()
+    eval_offline.add_arguments(p)
+    train = eval_offline.test_routes(p.parse_args(["--split", "trainval"]))
+    test = eval_offline.test_routes(p.parse_args([]))
+    assert train and all(n.startswith("trainval_") for n in train)
+    assert test and all(n.startswith("test_") for n in test)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--split", "val"])
