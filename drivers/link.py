@@ -177,6 +177,7 @@ class SerialLink:
     def write(self, data: bytes) -> bool:
         import serial
 
+        failed = None
         with self._wlock:
             ser = self._ser
             if ser is None:
@@ -189,10 +190,15 @@ class SerialLink:
                 return False
             except (serial.SerialException, OSError) as e:
                 self._update(tx_dropped=self._status.tx_dropped + 1, error=f"write failed: {e}")
-                self._close_port(f"write failed: {e}")
-                return False
-            self._update(tx_bytes=self._status.tx_bytes + len(data))
-            return True
+                failed = f"write failed: {e}"
+            else:
+                self._update(tx_bytes=self._status.tx_bytes + len(data))
+                return True
+        # Closed after the lock is released: _close_port takes it, and it is not re-entrant. Closing inside it
+        # deadlocked the core's thread on a failed write, and the reader thread behind it when its read failed too:
+        # the bridge went silent instead of reporting its port down (a cable pulled mid-write).
+        self._close_port(failed)
+        return False
 
     def status(self) -> LinkStatus:
         return self._status

@@ -179,6 +179,48 @@ def test_a_pty_that_goes_away_is_reported_down_and_writes_are_refused():
         link.close()
 
 
+def test_a_failed_write_closes_the_port_without_locking_up_the_link():
+    """A cable pulled while a command is being written: the write fails, the port is reported down, and the link
+    goes on (the next write is refused at once; the reader re-opens). It once closed the port under its own
+    non-re-entrant write lock and hung the bridge, so nothing reported the WHILL gone."""
+    import serial
+
+    class Port:
+        in_waiting = 0
+
+        def __init__(self):
+            self.closed = False
+
+        def write(self, data):
+            raise serial.SerialException("write failed: [Errno 5] Input/output error")
+
+        def read(self, n):
+            time.sleep(0.01)
+            return b""
+
+        def close(self):
+            self.closed = True
+
+    ports = []
+
+    def opener(port, baud, **kw):
+        ports.append(Port())
+        return ports[-1]
+
+    link = SerialLink("fake", 9600, reopen_after_s=None, opener=opener, name="t").start()
+    done = threading.Event()
+    try:
+        result = []
+        threading.Thread(target=lambda: (result.append(link.write(b"x")), done.set()), daemon=True).start()
+        assert done.wait(5), "the failed write never returned: the link locked itself up"
+        assert result == [False] and ports[0].closed
+        assert link.status().tx_dropped == 1 and "write failed" in link.status().error
+        assert _wait(lambda: len(ports) >= 2 and link.status().connected), "the reader did not re-open the port"
+    finally:
+        if done.is_set():  # a locked-up link would hang close() too: fail, do not hang the suite
+            link.close()
+
+
 def test_a_device_path_is_opened_exclusively():
     dev = PtyDevice().start()
     a = SerialLink(dev.path, 9600, name="a").start()

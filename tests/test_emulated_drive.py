@@ -23,8 +23,9 @@ pytest.importorskip("pyubx2")
 UNPLUG_FOR_S = 3.0  # seconds from the step that sees the trigger file
 PROCESSES = "router,whill_emu,whill,gnss_emu,gnss,imu_emu,imu,localization,expert"
 # The launch's --duration counts from its start, so it must outlast every wait below added up (90 s to be ready,
-# then 40 + 40 + 20 + 5 + 20 + 10): a launch that ended on its own while a slow machine was still starting made
-# the cable drill fail as "never pulled". The fixture stops the launch when the tests are done.
+# then 40 + 40 + 20 + 5 + 20 + 10), or a slow machine could end it mid-test. The fixture stops it when done.
+# ("The cable was never pulled" in CI was the bridge, not the launch: a write failing as the cable came out
+# closed the port under the link's own lock and hung the bridge; tests/test_drivers_link.py keeps that.)
 LAUNCH_S = 300
 
 
