@@ -114,6 +114,11 @@ def summarize(runs: Sequence[dict], columns: Sequence[str], group: str = "condit
 STOP_COUNTS = ("stop_samples", "stop_short", "go_samples", "go_short", "stop_plan_m_sum", "stop_expert_plan_m_sum")
 
 
+def sum_stop_counts(rows: Sequence[dict]) -> dict:
+    """:data:`STOP_COUNTS` summed over ``rows`` (routes of a run, or runs of a condition); None where any is None."""
+    return {k: (None if any(r.get(k) is None for r in rows) else sum(r[k] for r in rows)) for k in STOP_COUNTS}
+
+
 def stops_table(runs: Sequence[dict], model: str = "") -> str:
     """The offline test's stops per condition, over its runs' samples (``stop_samples``, ``stop_short``,
     ``go_samples``, ``go_short`` of :func:`stop_figures`, summed over each run's routes); "" when no run has an
@@ -130,7 +135,7 @@ def stops_table(runs: Sequence[dict], model: str = "") -> str:
              "|---|---|---|---|---|---|"]
     for cond in dict.fromkeys(r["condition"] for r in runs):
         rs = [r for r in runs if r["condition"] == cond]
-        total = {k: (None if any(r.get(k) is None for r in rs) else sum(r[k] for r in rs)) for k in STOP_COUNTS}
+        total = sum_stop_counts(rs)
         k = total["stop_samples"]
         plans = ("-" if not k or total["stop_plan_m_sum"] is None or total["stop_expert_plan_m_sum"] is None else
                  f"{total['stop_plan_m_sum'] / k:.2f} / {total['stop_expert_plan_m_sum'] / k:.2f}")

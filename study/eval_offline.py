@@ -96,8 +96,8 @@ def run(args: argparse.Namespace) -> int:
 
     from deepipc.checkpoint import load_checkpoint
     from deepipc.dataset import DrivingDataset
-    from deepipc.evaluate import (OFFLINE_COLUMNS, STOP_COUNTS, evaluate_offline_run, markdown_table, stops_table,
-                                   summarize, write_results)
+    from deepipc.evaluate import (OFFLINE_COLUMNS, evaluate_offline_run, markdown_table, stops_table,
+                                   sum_stop_counts, summarize, write_results)
     from drivers_mock.cli_args import world_from_args
     from drivers_mock.world import recorded_in
     from study.dataset_build import build_cache
@@ -159,8 +159,7 @@ def run(args: argparse.Namespace) -> int:
         row = {"condition": cond, "run_seed": seed, "routes": len(rs), "samples": tot}
         for c, _ in OFFLINE_COLUMNS:
             row[c] = sum(x[c] * x["samples"] for x in rs) / tot
-        for k in STOP_COUNTS:
-            row[k] = None if any(x[k] is None for x in rs) else sum(x[k] for x in rs)
+        row.update(sum_stop_counts(rs))
         run_rows.append(row)
     summary = summarize(run_rows, [c for c, _ in OFFLINE_COLUMNS])
     name = Path(args.checkpoint).stem
