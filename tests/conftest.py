@@ -9,6 +9,7 @@ import queue
 import re
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -122,6 +123,41 @@ class Child:
                 self.popen.wait()
         self._t.join(timeout=2)
         return self.popen.returncode
+
+
+class WakeProbe:
+    """How late this host wakes a sleeping thread, measured while a timing test runs: a thread sleeps 2 ms again and
+    again and records each oversleep. A wall-clock timing test on a shared 2-core box measures the host's scheduler
+    as well as the code; this puts a number on the host's share, so that the test's bound can be the code's budget
+    plus what the host added at that moment, and a failure says which of the two it was."""
+
+    SLEEP_S = 0.002
+
+    def __init__(self):
+        self.late_ms: list[float] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t = time.monotonic()
+            time.sleep(self.SLEEP_S)
+            self.late_ms.append((time.monotonic() - t - self.SLEEP_S) * 1e3)
+
+    def __enter__(self) -> "WakeProbe":
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+
+    def mean(self) -> float:
+        return statistics.fmean(self.late_ms) if self.late_ms else 0.0
+
+    def quantile(self, q: float) -> float:
+        late = sorted(self.late_ms)
+        return late[min(len(late) - 1, int(q * len(late)))] if late else 0.0
 
 
 @pytest.fixture

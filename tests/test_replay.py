@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import PROCS
+from conftest import PROCS, WakeProbe
 from bus import keys as K
 from bus.codec import decode, encode
 from bus.mcap_io import McapWriter, RecordingWriter, iter_file, list_channels
@@ -187,21 +187,30 @@ def _replay(children, router, *args):
     return c
 
 
+HOPS = 3  # processes a replayed message waits to be woken in: the replay, the router, the subscriber
+
+
 @pytest.mark.parametrize("rate", [1.0, 2.0])
 def test_replay_reproduces_counts_and_timing(children, router, session, tmp_path, rate):
-    """Tolerance (stated; generous for a loaded 2-core box, bus latency included): inter-message intervals at a
-    subscriber match the recorded log-time intervals / rate with a median error under 5 ms and a 95th percentile
-    under 25 ms; arrival offsets from the first message match the recorded offsets / rate, up to a constant
-    latency, with a median error under 5 ms and a 95th percentile under 25 ms; the whole span is within 0.1 s.
-    (Typical on this box: medians 0.2-2.5 ms, 95th percentiles 1-9 ms.)"""
+    """Tolerance (stated; bus latency included): inter-message intervals at a subscriber match the recorded log-time
+    intervals / rate with a median error under 5 ms and a 95th percentile under 25 ms; arrival offsets from the
+    first message match the recorded offsets / rate, up to a constant latency, with a median error under 5 ms and a
+    95th percentile under 25 ms; the whole span is within 0.1 s. (Typical on a quiet 2-core box: medians 0.1-0.3 ms,
+    95th percentiles 0.3-1.2 ms; with six busy processes beside it, medians 3 ms, 95th percentiles 5-9 ms.)
+
+    Each bound is that budget plus what the host's scheduler added while the test ran (a WakeProbe: its mean for the
+    medians, its 95th percentile for the rest), once for each of the three processes a message waits to be woken in
+    (the replay, the router, the subscriber): a box loaded by other work (a median interval error of 6 ms was seen
+    once in CI) is not a replay fault, and the failure message says what the host added."""
     path = tmp_path / "live.mcap"
     rec = write_log(path, duration_s=2.0, names={"gnss.fix": 10, "imu.raw": 100, "camera.rgbd": 10},
                     status_nodes=())
     sub, q = _collect(session, f"{REPLAY_PREFIX}/{VEH}/**")
     total = sum(len(v) for v in rec.values())
-    c = _replay(children, router, path, "--rate", rate)
-    got = _drain(q, total)
-    assert c.popen.wait(20) == 0
+    with WakeProbe() as host:
+        c = _replay(children, router, path, "--rate", rate)
+        got = _drain(q, total)
+        assert c.popen.wait(20) == 0
     c.stop()
     sub.undeclare()
     summ = json.loads(c.lines[-1])
@@ -227,13 +236,17 @@ def test_replay_reproduces_counts_and_timing(children, router, session, tmp_path
     latency = statistics.median(signed)
     errs = sorted(abs(e - latency) / 1e6 for e in signed)
     ip95, op95 = sorted(ierr)[int(0.95 * len(ierr))], errs[int(0.95 * len(errs))]
-    print(f"timing error at rate {rate}: intervals median {statistics.median(ierr):.2f} ms, p95 {ip95:.2f} ms, "
-          f"max {max(ierr):.2f} ms; offsets median {statistics.median(errs):.2f} ms, p95 {op95:.2f} ms")
-    assert statistics.median(ierr) < 5.0 and ip95 < 25.0, (statistics.median(ierr), ip95)
-    assert statistics.median(errs) < 5.0 and op95 < 25.0, (statistics.median(errs), op95)
+    host_mean, host_p95 = HOPS * host.mean(), HOPS * host.quantile(0.95)
+    figures = (f"timing error at rate {rate}: intervals median {statistics.median(ierr):.2f} ms, p95 {ip95:.2f} ms, "
+               f"max {max(ierr):.2f} ms; offsets median {statistics.median(errs):.2f} ms, p95 {op95:.2f} ms; the host "
+               f"added up to {host_mean:.2f} ms (mean) and {host_p95:.2f} ms (p95) over {len(host.late_ms)} wake-ups "
+               f"x {HOPS} processes")
+    print(figures)
+    assert statistics.median(ierr) < 5.0 + host_mean and ip95 < 25.0 + host_p95, figures
+    assert statistics.median(errs) < 5.0 + host_mean and op95 < 25.0 + host_p95, figures
     span_rec = (recorded[-1][0] - origin_log) / NS / rate
     span_wall = (max(arrived.values()) - origin_wall) / NS
-    assert abs(span_wall - span_rec) < 0.1
+    assert abs(span_wall - span_rec) < 0.1 + host_p95 / 1e3, (span_wall, span_rec, figures)
 
 
 def _toyplant(children, router):
