@@ -191,6 +191,9 @@ SCHEMAS: tuple[Schema, ...] = (
         "camera_stamp_ns": STAMP, "route_stamp_ns": STAMP, "whill_stamp_ns": STAMP,
         "compute_ms": f(lo=0.0),
         "model": f("str", doc="checkpoint or config name"),
+        "yielding": opt("bool", doc="the yield guard holds the vehicle: throttle is 0 (deepipc.yield_guard)"),
+        "yield_reason": opt("str", doc="what the guard yields to, or slows past, and how far ahead; empty if not"),
+        "clear_m": opt(lo=0.0, doc="along the plan to the guard's nearest person or vehicle; absent: none in view"),
     }, {
         "seg": ArraySpec("uint8", ("H", "W"), MONITOR_MAX_HW, required=False, max_value=NUM_CLASSES - 1),
         "bev": ArraySpec("uint8", ("H", "W"), MONITOR_MAX_HW, required=False, max_value=NUM_CLASSES - 1),

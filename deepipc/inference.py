@@ -105,6 +105,21 @@ class Prediction:
         """Whether this prediction's model has a BEV map (DeepIPC) to show."""
         return self._bev_grid is not None
 
+    def points_of(self, classes) -> tuple[np.ndarray, np.ndarray]:
+        """The pixels the network segmented as one of ``classes``, as (N, 2) local points (x right, y forward: the
+        camera's X and Z, as the BEV map takes them) with their (N,) class indices; pixels without a finite depth
+        or with a depth of 0 are left out (no measurement: NaN, which the BEV map turns into 0)."""
+        if self._point_cloud is None:
+            raise ValueError(f"this prediction ({self.model_name}) carries no point cloud")
+        pc = np.asarray(self._point_cloud)[0]
+        seg = self.seg_class_map
+        if pc.shape[:2] != seg.shape:
+            raise ValueError(f"point cloud {pc.shape[:2]} and class map {seg.shape} differ in size")
+        mask = np.isin(seg, np.asarray(classes, dtype=seg.dtype))
+        xz = pc[mask][:, (0, 2)]
+        ok = np.isfinite(xz).all(axis=1) & (xz[:, 1] > 0.0)
+        return xz[ok], seg[mask][ok]
+
     @cached_property
     def bev_occupancy(self) -> np.ndarray:
         """(C, Hb, Wb) bool: class c seen in cell (row, col). Recomputed from the class map and point cloud with

@@ -8,6 +8,11 @@ inputs are not all fresh and valid is skipped and counted, never acted on; a cyc
 skipped too (the plan would repeat the last one). When the camera or the route source changes generation (a
 restart or a swap), the PID histories are reset.
 
+The yield guard (``--yield-guard on``, the default; :mod:`deepipc.yield_guard`) tracks the people and vehicles the
+network segments and sets the plan's throttle to 0 while one is, or is about to be, in the plan's way within the
+distance the vehicle needs to stop; the plan says so (``yielding``, ``yield_reason``, ``clear_m``) and the node
+logs each stop. Its tracks are kept across a camera restart: a hold is released only by clear plans.
+
 Model choice: ``--checkpoint PATH`` (the default is the project's shipped checkpoint when there is one), or
 ``--untrained CONFIG`` (with ``--model``) for a clearly labelled random model (pipeline smoke runs). The checkpoint
 names its model (``deepipc``, ``aim-mt``, ``huang``: ``deepipc.models``), and the node runs whichever it is; the
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -74,9 +80,10 @@ class InferenceCore(Core):
     EARLY_NS = 50_000_000
 
     def __init__(self, predictor, *, model_name: str, timer: Callable[[], float] = time.perf_counter,
-                 publish_images: bool = True):
+                 publish_images: bool = True, yield_guard=None):
         super().__init__()
         self.predictor = predictor
+        self.yield_guard = yield_guard  # deepipc.yield_guard.YieldGuard, or None: the model's throttle unguarded
         self.model_name = model_name
         self.timer = timer  # measures compute time only; never changes behaviour
         self.publish_images = publish_images
@@ -126,17 +133,44 @@ class InferenceCore(Core):
             arrays["seg"] = block_max(pred.seg_class_map.astype(np.uint8))
             if pred.has_bev:  # the baselines have no BEV map
                 arrays["bev"] = block_max(np.clip(pred.bev_class_map, 0, None).astype(np.uint8))
+        throttle, guard = float(pred.throttle), {}
+        if self.yield_guard is not None:
+            throttle, guard = self._guard(pred, route, whill, cam.stamp_ns)
         compute_ms = (self.timer() - t0) * 1e3
         self.counters["plans"] += 1
-        self.note = f"{self.model_name}: {compute_ms:.0f} ms" + (" (UNTRAINED model)" if pred.untrained else "")
+        self.note = f"{self.model_name}: {compute_ms:.0f} ms" + (" (UNTRAINED model)" if pred.untrained else "") \
+            + (f"; {guard['yield_reason']}" if guard.get("yield_reason") else "")
         return [Out("plan.prediction", {
             "waypoints": plan_waypoints(pred.waypoints).tolist(),
             "mlp_steering": to_bus(float(pred.mlp_steering)), "mlp_throttle": float(pred.mlp_throttle),
             "pid_steering": to_bus(float(pred.pid_steering)), "pid_throttle": float(pred.pid_throttle),
-            "steering": to_bus(float(pred.steering)), "throttle": float(pred.throttle),
+            "steering": to_bus(float(pred.steering)), "throttle": throttle,
             "camera_stamp_ns": cam.stamp_ns, "route_stamp_ns": route.stamp_ns, "whill_stamp_ns": whill.stamp_ns,
-            "compute_ms": compute_ms, "model": self.model_name,
+            "compute_ms": compute_ms, "model": self.model_name, **guard,
         }, arrays, valid=True)]
+
+    def _guard(self, pred, route, whill, camera_stamp_ns: int) -> tuple[float, dict]:
+        """The yield guard's throttle and the plan's fields that say what it saw (deepipc.yield_guard)."""
+        from deepipc.yield_guard import look
+
+        from vehicle.whill import TRACK_WIDTH_M, WHEEL_RADIUS_M
+
+        g = self.yield_guard
+        left, right = whill["left_radps"] * WHEEL_RADIUS_M, whill["right_radps"] * WHEEL_RADIUS_M
+        points, classes = pred.points_of(g.cfg.classes)
+        speed = (left + right) / 2  # the wheels' own odometry: every model's decision does not carry a speed
+        tracks = g.tracker.update(points, classes, camera_stamp_ns, speed, (right - left) / TRACK_WIDTH_M)
+        view = look(tracks, pred.waypoints, [route["rp1"], route["rp2"]], g.cfg, camera_stamp_ns)
+        was = g.holding
+        throttle, why = g.step(view, abs(speed), float(pred.throttle))
+        if g.holding and not was:
+            self.counters["yield_stops"] += 1
+            log.info("inference: %s", why)
+        if why:
+            self.counters["yield_plans"] += 1  # plans whose throttle the guard cut or capped
+        clear = min(view.clear_m, view.standing_m)
+        return throttle, {"yielding": throttle == 0.0 and bool(why), "yield_reason": why,
+                          **({"clear_m": clear} if math.isfinite(clear) else {})}
 
     def on_generation_change(self, input_name: str, old_gen, new_gen) -> None:
         if input_name in ("camera", "route"):
@@ -166,6 +200,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--calibration", default=None,
                    help="int8: data-set caches of trainval recordings to calibrate on (quantized once, then cached)")
     g.add_argument("--no-images", action="store_true", help="do not publish the seg/BEV monitoring images")
+    g.add_argument("--yield-guard", choices=("on", "off"), default="on",
+                   help="cut the throttle while a person or vehicle the model segments is in the plan's way "
+                        "(deepipc.yield_guard; default on; off: the model's own throttle, as the paper drives)")
 
 
 def build_predictor(args: argparse.Namespace):
@@ -217,7 +254,17 @@ def _build_predictor(args: argparse.Namespace):
 
 def build(args: argparse.Namespace) -> InferenceCore:
     predictor, name = build_predictor(args)
-    return InferenceCore(predictor, model_name=name, publish_images=not args.no_images)
+    return InferenceCore(predictor, model_name=name, publish_images=not args.no_images,
+                         yield_guard=make_yield_guard(args.yield_guard))
+
+
+def make_yield_guard(choice: str):
+    """The guard of ``--yield-guard on|off`` (None for off)."""
+    if choice not in ("on", "off"):
+        raise ValueError(f"--yield-guard must be on or off, got {choice!r}")
+    from deepipc.yield_guard import YieldGuard
+
+    return YieldGuard() if choice == "on" else None
 
 
 def main(argv: list[str] | None = None) -> int:

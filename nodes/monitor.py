@@ -170,6 +170,8 @@ class DriveMonitorCore(Core):
             text += f"  steer {cmd['steering']:+.2f} throttle {cmd['throttle']:.2f}"
         if self.safety and self.safety.get("intervening"):
             text += "  SAFETY DRIVER"
+        elif plan is not None and plan.get("yielding"):
+            text += "  YIELDING"  # the inference node's yield guard holds the vehicle (deepipc.yield_guard)
         if plan is not None and plan["model"].startswith("untrained"):
             text += "  (untrained model)"
         frame = compose_frame(rgb, seg, bev, wps, rps, text)

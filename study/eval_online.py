@@ -42,14 +42,14 @@ from vehicle.whill import SPEED_SETTING_MPS
 
 def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, model_name: str = "deepipc",
               max_s: float | None = None, stall_s: float = 60.0, camera_hz: float | None = None,
-              cache_dir=None, log=None, agents: str = "static", trouble=()) -> dict:
+              cache_dir=None, log=None, agents: str = "static", trouble=(), yield_guard: str = "on") -> dict:
     """One closed-loop drive with the safety driver (``agents``: ``moving`` or ``static``, as ``--agents``;
-    ``trouble``: sensor trouble, a ``drivers_mock.trouble`` spec, as ``--sensor-trouble``). Returns the run's
-    record (with the driven path)."""
+    ``trouble``: sensor trouble, a ``drivers_mock.trouble`` spec, as ``--sensor-trouble``; ``yield_guard``: ``on``
+    or ``off``, as ``--yield-guard``). Returns the run's record (with the driven path)."""
     from drivers_mock.safety import SafetyDriverCore
     from drivers_mock.sim import build_sim
     from nodes.actuator import ActuatorConfig, ActuatorCore
-    from nodes.inference import InferenceCore
+    from nodes.inference import InferenceCore, make_yield_guard
     from deepipc.route import GeoRoute
     from nodes.localization import LocalizationCore
     from bus.lockstep import Lockstep, decoded
@@ -64,7 +64,8 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
         ls.add(core)
     ls.add(LocalizationCore(GeoRoute(route, sim.route.latlon)))
     predictor.reset()
-    inf = InferenceCore(predictor, model_name=model_name, publish_images=False)
+    inf = InferenceCore(predictor, model_name=model_name, publish_images=False,
+                        yield_guard=make_yield_guard(yield_guard))
     ls.add(inf)
     ls.add(ActuatorCore(ActuatorConfig(engage_at_start=True)))
     safety = SafetyDriverCore(sim.route, sim.scene)
@@ -120,6 +121,8 @@ def drive_run(world, route: str, condition: str, run_seed: int, predictor, *, mo
            "end": "arrived" if st["arrived"] else ("stalled" if st["t"] < limit - 1 else "time limit"),
            "compute_ms_mean": float(np.mean(st["compute_ms"])) if st["compute_ms"] else math.nan,
            "safety_stuck_cycles": int(safety.counters.get("stuck_cycles", 0)),
+           "yield_guard": yield_guard, "yield_stops": int(inf.counters.get("yield_stops", 0)),
+           "yield_plans": int(inf.counters.get("yield_plans", 0)),
            "wall_s": time.perf_counter() - t0, "events": list(safety.events), "path": st["path"]}
     return rec, sim
 
@@ -185,6 +188,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-s", type=float, default=60.0, help="end a run after this long without progress")
     p.add_argument("--camera-hz", type=float, default=None, help="camera rate (default the real 10 Hz)")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--yield-guard", choices=("on", "off"), default="on",
+                   help="the inference node's yield guard (deepipc.yield_guard): on (default, as the pipeline "
+                        "drives) or off (the model's own throttle, as the paper's online test)")
     p.add_argument("--agents", choices=AGENT_MODES, default="static",
                    help="moving: pedestrians, cyclists and cars walk and drive; static: the world's agents stand "
                         "still (default static, today's runs)")
@@ -262,7 +268,8 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
             for seed in range(1, args.runs + 1):
                 rec, sim = drive_run(world, route, cond, seed, predictor, model_name=name, max_s=args.max_s,
                                      stall_s=args.stall_s, camera_hz=args.camera_hz, cache_dir=args.world_cache,
-                                     agents=args.agents, trouble=args.sensor_trouble)
+                                     agents=args.agents, trouble=args.sensor_trouble,
+                                     yield_guard=args.yield_guard)
                 rec["world_seed"], rec["world_hash"] = world_seed, world.content_hash
                 if args.expert_check:
                     limit = args.max_s if args.max_s is not None else \
@@ -282,7 +289,8 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
                 records.append(rec)
                 print(f"town {world_seed} {route} {cond} r{seed}: {rec['end']}, progress {rec['progress']:.2f}, "
                       f"{rec['interventions']} interventions ({rec['intervention_s']:.1f} s), "
-                      f"{rec['collisions']} collisions, {rec['drive_s']:.0f} s simulated in {rec['wall_s']:.0f} s",
+                      f"{rec['collisions']} collisions, {rec['yield_stops']} yield stops, {rec['drive_s']:.0f} s "
+                      f"simulated in {rec['wall_s']:.0f} s",
                       file=sys.stderr, flush=True)
     # Table 4 is per run: a run = the drive of every selected route with one run seed.
     by_run: dict = {}
@@ -308,7 +316,8 @@ def evaluate_town(args, world_seed: int, conds: list[str], predictor, name: str,
     md = markdown_table(summary, ONLINE_COLUMNS, f"Online test (paper Table 4), {town}", name)
     trouble = sorted({e for r in records for e in r["sensor_trouble"]})
     where = f"World file {args.world} (seed {world_seed})" if args.world else f"World seed {world_seed}"
-    note = (f"{where}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}. "
+    note = (f"{where}; agents {args.agents}; sensor trouble {', '.join(trouble) or 'none'}; yield guard "
+            f"{args.yield_guard}. "
             f"A run = one drive of each selected route ({', '.join(routes)}) with one run "
             f"seed; interventions and their time are summed over the run's routes (the paper's per-run score), then "
             f"mean +- std over the runs. Per route drive: " + "; ".join(
