@@ -28,8 +28,9 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    the guard still looks where it will go. A track is in the way at time t (0 to ``horizon_s``) when its shape,
    moved to its predicted centre, comes within ``half_width_m`` + an uncertainty of the corridor:
    ``speed_sigma_mps`` * t for a track with a velocity, ``unknown_speed_mps`` * t for one first seen now (it may
-   walk anywhere), none for one standing (slower than ``standing_mps`` over ``standing_sightings`` sightings: a
-   parked car or a waiting person stays where it is, and if it sets off the next plans see it move), and that rate
+   walk anywhere), none for one standing (slower than ``standing_mps``, ``parked_standing_mps`` for a parked
+   class, over ``standing_sightings`` sightings: a parked car or a waiting person stays where it is, and if it sets
+   off the next plans see it move), and that rate
    more per second it has been out of sight; a time counts only up to
    ``arrival_margin_s`` after the vehicle, at cruise, would reach that place (where a parked car's uncertain edge
    will be after the vehicle has passed it does not matter). Its distance is how far along the corridor the first
@@ -82,6 +83,9 @@ class YieldGuardConfig:
     step_s: float = 0.25
     speed_sigma_mps: float = 0.2
     standing_mps: float = 0.3  # slower than this, seen standing_sightings times: standing
+    # the same for a parked class: a car's centroid wanders as more of it comes into view (0.3-0.5 m/s measured
+    # for parked cars passed at cruise), and a car that moves at all moves faster than this
+    parked_standing_mps: float = 1.0
     standing_sightings: int = 3
     unknown_speed_mps: float = 1.4  # a walking pace, any direction
     max_speed_mps: float = 4.0
@@ -100,7 +104,8 @@ class YieldGuardConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"YieldGuardConfig.{name} must be a positive number, got {v!r}")
-        for name in ("standoff_m", "reaction_s", "speed_sigma_mps", "standing_mps", "unknown_speed_mps", "memory_s",
+        for name in ("standoff_m", "reaction_s", "speed_sigma_mps", "standing_mps", "parked_standing_mps",
+                     "unknown_speed_mps", "memory_s",
                      "resume_margin_m", "arrival_margin_s", "standing_standoff_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -310,8 +315,9 @@ class Tracker:
 
 def standing(track: Track, cfg: YieldGuardConfig) -> bool:
     """Seen often enough, and slowly enough, to be taken as standing still."""
+    slow = cfg.parked_standing_mps if track.cls in cfg.parked else cfg.standing_mps
     return (track.velocity is not None and track.sightings >= cfg.standing_sightings
-            and float(np.hypot(*track.velocity)) < cfg.standing_mps)
+            and float(np.hypot(*track.velocity)) < slow)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,9 @@ straying far from the route is *imminent* (a moving agent of ``drivers_mock.agen
 at each predicted instant, and named: "collision with a pedestrian in 1.2 s") -> it takes over by publishing ``control.manual`` (which the WHILL obeys
 over ``control.cmd``): it brakes and then steers back onto the route's lane with the expert's planner, slowly.
 It hands back once the vehicle is on the lane, heading along it, and at least ``min_takeover_s`` has passed.
+It also takes over a vehicle that has stood still on its route for ``idle_takeover_s`` while autonomy commands it
+(after it first drove): a person would not wait for ever behind a car the autonomy will not pass or beside a person
+it will not leave; that take-over is handed back once the vehicle has got ``idle_handback_m`` further.
 Interventions are counted with their total time on ``sim.safety`` (10 Hz), as the paper's online test scores.
 """
 
@@ -37,6 +40,9 @@ class SafetyOptions:
     takeover_speed_scale: float = 0.6
     clearance_m: float = 0.05
     stuck_s: float = 2.0  # boxed in this long: the vehicle is put back onto the lane
+    idle_takeover_s: float = 15.0
+    idle_speed_mps: float = 0.05
+    idle_handback_m: float = 3.0
 
 
 class SafetyDriverCore(Core):
@@ -62,6 +68,9 @@ class SafetyDriverCore(Core):
         self.total_ns = 0
         self.last_ns: int | None = None
         self.reason = ""
+        self.idle_since_ns: int | None = None  # autonomy has held the vehicle still since
+        self.has_driven = False
+        self.idle_from: tuple[float, float] | None = None  # where a stand-still take-over began
         self.ticks = 0
         self.events: list[dict] = []  # where and why each take-over happened (trajectory plots)
 
@@ -154,12 +163,17 @@ class SafetyDriverCore(Core):
                 danger = f"{abs(plan.cross_track_m):.1f} m off the route"
             elif cmd is not None:
                 danger = self.imminent(x, y, yaw, st, th, pose["v_mps"], t_s)
+            idle = self._idle(pose["v_mps"], cmd is not None and not plan.done, now_ns)
+            if not danger and not self.intervening and idle >= self.opt.idle_takeover_s:
+                danger = f"stood still for {idle:.0f} s"
             # With no fresh command there is nothing to judge: the WHILL drops a command 200 ms after it arrived
             # and stops by itself. (Judging "no command" as steering 0 at the current speed made a safety driver
             # restarted mid-route take over on every curve: 2.4 s of manual control after its kill -9.)
             if not self.intervening and danger:
                 self.intervening = True
-                self.braking = "off the route" not in danger  # a real danger ahead: stop first
+                self.braking = "off the route" not in danger and not danger.startswith("stood still")
+                self.idle_from = (x, y) if danger.startswith("stood still") else None
+                self.idle_since_ns = None
                 self.since_ns = now_ns
                 self.interventions += 1
                 self.reason = danger
@@ -169,9 +183,12 @@ class SafetyDriverCore(Core):
                 held = (now_ns - self.since_ns) / NS
                 on_lane = (abs(plan.cross_track_m) < self.opt.handback_cross_track_m
                            and abs(plan.heading_error_rad) < self.opt.handback_heading_rad)
-                if held >= self.opt.min_takeover_s and (on_lane or plan.done) and not danger:
+                got_on = self.idle_from is None or plan.done or \
+                    math.hypot(x - self.idle_from[0], y - self.idle_from[1]) >= self.opt.idle_handback_m
+                if held >= self.opt.min_takeover_s and (on_lane or plan.done) and not danger and got_on:
                     self.intervening = False
                     self.reason = ""
+                    self.idle_from = None
             if self.intervening:
                 steering, throttle = self.takeover(x, y, yaw, pose["v_mps"], plan, bool(danger), t_s)
                 outs.append(Out("control.manual", {"steering": steering, "throttle": throttle, "plan_seq": -1}))
@@ -191,6 +208,19 @@ class SafetyDriverCore(Core):
         self.note = (f"{self.interventions} interventions, {self.total_ns / NS:.1f} s"
                      + (f"; TAKING OVER: {self.reason}" if self.intervening else ""))
         return outs
+
+
+    def _idle(self, v_mps: float, commanded: bool, now_ns: int) -> float:
+        """Seconds autonomy has held the vehicle still (0 while it moves, before it first drove, or without a
+        fresh command: a pipeline still starting is not a vehicle standing)."""
+        if abs(v_mps) > 0.3:
+            self.has_driven = True
+        if self.intervening or not commanded or not self.has_driven or abs(v_mps) >= self.opt.idle_speed_mps:
+            self.idle_since_ns = None
+            return 0.0
+        if self.idle_since_ns is None:
+            self.idle_since_ns = now_ns
+        return (now_ns - self.idle_since_ns) / NS
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

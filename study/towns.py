@@ -39,7 +39,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 CAUSES = ("collided", "imminent collision", "imminent collision with a moving agent", "leaving the drivable area",
-          "off the route", "other")
+          "off the route", "stood still", "other")
 TRAINING_WORLD_SEEDS = (0,)  # the shipped checkpoints' recordings (checkpoints/README.md, "Data")
 
 
@@ -81,6 +81,8 @@ def cause_of(reason: str) -> str:
         return "leaving the drivable area"
     if r.endswith("off the route"):
         return "off the route"
+    if r.startswith("stood still"):
+        return "stood still"
     return "other"
 
 

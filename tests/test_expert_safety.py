@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers_mock.expert import ExpertCore
-from drivers_mock.safety import SafetyDriverCore
+from drivers_mock.safety import SafetyDriverCore, SafetyOptions
 from drivers_mock.sim import build_sim
 from drivers_mock.world import world_for_seed
 from bus.core import Core, Out
@@ -187,3 +187,48 @@ def test_the_expert_goes_round_on_the_side_with_room_not_through_a_squeeze(world
     _, ex, log, end = _expert_drive(world, "test_05", run_seed=1)
     assert ex.done, f"not done after {end / S:.0f} s ({ex.note})"
     assert log.collisions == 0 and log.off_road == 0
+
+
+class DrivesThenStands(Core):
+    """An autonomy that drives straight on for ``drive_s`` (0: never) and then commands a stop for good."""
+
+    name = "stands"
+    outputs = ("control.cmd",)
+    rate_hz = 20.0
+
+    def __init__(self, drive_s: float):
+        super().__init__()
+        self.drive_s, self.t0 = drive_s, None
+
+    def step(self, inp, now_ns):
+        self.t0 = now_ns if self.t0 is None else self.t0
+        throttle = 0.5 if (now_ns - self.t0) / S < self.drive_s else 0.0
+        return [Out("control.cmd", {"steering": 0.0, "throttle": throttle, "plan_seq": -1})]
+
+
+def test_a_vehicle_autonomy_holds_still_on_its_route_is_taken_over_and_driven_on(world):
+    """A deadlock (the autonomy waits for ever behind something it will not pass) counts as an intervention: after
+    idle_takeover_s the safety driver drives on along the route, and hands back only once it got idle_handback_m
+    further. A vehicle that never drove (a pipeline still starting) is left alone."""
+    route = world.route_names("test")[0]
+    opt = SafetyOptions()
+    for drive_s, seconds in ((2.0, 2.0 + opt.idle_takeover_s + 15.0), (0.0, opt.idle_takeover_s + 5.0)):
+        sim = build_sim(world, route=route, devices=("whill",), run_seed=0)
+        ls = Lockstep()
+        ls.add(sim.whill)
+        ls.add(DrivesThenStands(drive_s))
+        safety = SafetyDriverCore(sim.route, sim.scene)
+        ls.add(safety)
+        log = PoseLog(ls)
+        ls.run_for(seconds)
+        if drive_s == 0.0:
+            assert safety.interventions == 0 and not safety.events
+            continue
+        assert log.collisions == 0
+        stood = [e for e in safety.events if e["reason"].startswith("stood still")]
+        assert len(stood) == 1 and stood[0]["reason"] == f"stood still for {opt.idle_takeover_s:.0f} s", safety.events
+        assert opt.idle_takeover_s + 1.5 < stood[0]["t_s"] < opt.idle_takeover_s + 3.5  # after driving ~2 s
+        poses = np.array(log.poses)
+        at = int(np.argmin(np.hypot(*(poses - [stood[0]["x_m"], stood[0]["y_m"]]).T)))
+        assert np.hypot(*(poses[-1] - poses[at])) >= opt.idle_handback_m  # driven on past the blockage
+        assert not safety.intervening  # and handed back

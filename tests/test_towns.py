@@ -27,10 +27,11 @@ def test_every_reason_the_safety_driver_gives_has_a_cause():
     assert cause_of("2.1 m off the route") == "off the route"
     assert cause_of("collision with a pedestrian in 1.2 s") == "imminent collision with a moving agent"
     assert cause_of("collision with a vehicle in 0.4 s") == "imminent collision with a moving agent"
+    assert cause_of("stood still for 15 s") == "stood still"
     assert cause_of("a goose") == "other"  # counted, never dropped
     assert causes([{"reason": "collision in 1.0 s"}, {"reason": "repositioned"}, {"reason": "collided"}]) == \
         {"collided": 1, "imminent collision": 1, "imminent collision with a moving agent": 0,
-         "leaving the drivable area": 0, "off the route": 0, "other": 0}
+         "leaving the drivable area": 0, "off the route": 0, "stood still": 0, "other": 0}
 
 
 def _rec(ws, cond, seed, route, interventions, progress=1.0, length=100.0, reasons=(), collisions=0):
