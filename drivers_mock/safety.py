@@ -15,6 +15,7 @@ Interventions are counted with their total time on ``sim.safety`` (10 Hz), as th
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from dataclasses import dataclass
 
@@ -27,6 +28,8 @@ from drivers_mock.world import WorldRoute
 from bus.core import Core, Inputs, Out
 from units import NS
 from vehicle.whill import DriveLimits, command_to_wheels
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -178,6 +181,7 @@ class SafetyDriverCore(Core):
                 self.interventions += 1
                 self.reason = danger
                 self.events.append({"t_s": now_ns / NS, "x_m": x, "y_m": y, "reason": danger})
+                log.info("safety: taking over at (%.1f, %.1f): %s", x, y, danger)
                 self.counters["interventions"] = self.interventions
             elif self.intervening:
                 held = (now_ns - self.since_ns) / NS
@@ -186,6 +190,7 @@ class SafetyDriverCore(Core):
                 got_on = self.idle_from is None or plan.done or \
                     math.hypot(x - self.idle_from[0], y - self.idle_from[1]) >= self.opt.idle_handback_m
                 if held >= self.opt.min_takeover_s and (on_lane or plan.done) and not danger and got_on:
+                    log.info("safety: handing back after %.1f s", held)
                     self.intervening = False
                     self.reason = ""
                     self.idle_from = None
