@@ -46,6 +46,7 @@ class SafetyOptions:
     idle_takeover_s: float = 15.0
     idle_speed_mps: float = 0.05
     idle_handback_m: float = 3.0
+    idle_end_m: float = 5.0  # this near the route's end it has arrived (localization's reach radius is 4 m)
 
 
 class SafetyDriverCore(Core):
@@ -166,7 +167,9 @@ class SafetyDriverCore(Core):
                 danger = f"{abs(plan.cross_track_m):.1f} m off the route"
             elif cmd is not None:
                 danger = self.imminent(x, y, yaw, st, th, pose["v_mps"], t_s)
-            idle = self._idle(pose["v_mps"], cmd is not None and not plan.done, now_ns)
+            end = self.route.path_xy[-1]
+            at_end = plan.done or math.hypot(x - end[0], y - end[1]) < self.opt.idle_end_m
+            idle = self._idle(pose["v_mps"], cmd is not None and not at_end, now_ns)
             if not danger and not self.intervening and idle >= self.opt.idle_takeover_s:
                 danger = f"stood still for {idle:.0f} s"
             # With no fresh command there is nothing to judge: the WHILL drops a command 200 ms after it arrived

@@ -209,7 +209,8 @@ class DrivesThenStands(Core):
 def test_a_vehicle_autonomy_holds_still_on_its_route_is_taken_over_and_driven_on(world):
     """A deadlock (the autonomy waits for ever behind something it will not pass) counts as an intervention: after
     idle_takeover_s the safety driver drives on along the route, and hands back only once it got idle_handback_m
-    further. A vehicle that never drove (a pipeline still starting) is left alone."""
+    further. A vehicle that never drove (a pipeline still starting), or that stands at the route's end (it has
+    arrived), is left alone."""
     route = world.route_names("test")[0]
     opt = SafetyOptions()
     for drive_s, seconds in ((2.0, 2.0 + opt.idle_takeover_s + 15.0), (0.0, opt.idle_takeover_s + 5.0)):
@@ -232,3 +233,17 @@ def test_a_vehicle_autonomy_holds_still_on_its_route_is_taken_over_and_driven_on
         at = int(np.argmin(np.hypot(*(poses - [stood[0]["x_m"], stood[0]["y_m"]]).T)))
         assert np.hypot(*(poses[-1] - poses[at])) >= opt.idle_handback_m  # driven on past the blockage
         assert not safety.intervening  # and handed back
+    # arrived: standing 3 m short of the end (localization's 4 m reach radius) is no deadlock
+    sim = build_sim(world, route=route, devices=("whill",), run_seed=0)
+    path = sim.route.path_xy
+    d = path[-1] - path[-2]
+    back = path[-1] - 3.0 * d / np.hypot(*d)
+    sim = build_sim(world, route=route, devices=("whill",), run_seed=0,
+                    start_pose=(float(back[0]), float(back[1]), math.atan2(d[1], d[0])))
+    ls = Lockstep()
+    ls.add(sim.whill)
+    ls.add(DrivesThenStands(0.5))
+    safety = SafetyDriverCore(sim.route, sim.scene)
+    ls.add(safety)
+    ls.run_for(opt.idle_takeover_s + 5.0)
+    assert safety.has_driven and safety.interventions == 0, safety.events
