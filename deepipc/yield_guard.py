@@ -105,8 +105,7 @@ class YieldGuardConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"YieldGuardConfig.{name} must be a positive number, got {v!r}")
         for name in ("standoff_m", "reaction_s", "speed_sigma_mps", "standing_mps", "parked_standing_mps",
-                     "unknown_speed_mps", "memory_s",
-                     "resume_margin_m", "arrival_margin_s", "standing_standoff_m"):
+                     "unknown_speed_mps", "memory_s", "resume_margin_m", "arrival_margin_s", "standing_standoff_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"YieldGuardConfig.{name} must be a number >= 0, got {v!r}")
@@ -116,12 +115,11 @@ class YieldGuardConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"YieldGuardConfig.{name} must be an integer >= 1, got {v!r}")
-        if not self.classes or any(not (isinstance(c, int) and 0 <= c < len(CLASS_NAMES)) for c in self.classes):
-            raise ValueError(f"YieldGuardConfig.classes must be class indices in [0, {len(CLASS_NAMES) - 1}], "
-                             f"got {self.classes!r}")
-        if any(not (isinstance(c, int) and 0 <= c < len(CLASS_NAMES)) for c in self.parked):
-            raise ValueError(f"YieldGuardConfig.parked must be class indices in [0, {len(CLASS_NAMES) - 1}], "
-                             f"got {self.parked!r}")
+        for name, may_be_empty in (("classes", False), ("parked", True)):
+            v = getattr(self, name)
+            if (not v and not may_be_empty) or any(not (isinstance(c, int) and 0 <= c < len(CLASS_NAMES)) for c in v):
+                raise ValueError(f"YieldGuardConfig.{name} must be class indices in [0, {len(CLASS_NAMES) - 1}], "
+                                 f"got {v!r}")
 
     def need_m(self, speed_mps: float, standoff_m: float | None = None) -> float:
         """How much clear way the vehicle needs at this speed to stop short of the standoff (default

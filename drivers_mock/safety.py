@@ -170,15 +170,16 @@ class SafetyDriverCore(Core):
             end = self.route.path_xy[-1]
             at_end = plan.done or math.hypot(x - end[0], y - end[1]) < self.opt.idle_end_m
             idle = self._idle(pose["v_mps"], cmd is not None and not at_end, now_ns)
-            if not danger and not self.intervening and idle >= self.opt.idle_takeover_s:
+            stood_still = not danger and not self.intervening and idle >= self.opt.idle_takeover_s
+            if stood_still:
                 danger = f"stood still for {idle:.0f} s"
             # With no fresh command there is nothing to judge: the WHILL drops a command 200 ms after it arrived
             # and stops by itself. (Judging "no command" as steering 0 at the current speed made a safety driver
             # restarted mid-route take over on every curve: 2.4 s of manual control after its kill -9.)
             if not self.intervening and danger:
                 self.intervening = True
-                self.braking = "off the route" not in danger and not danger.startswith("stood still")
-                self.idle_from = (x, y) if danger.startswith("stood still") else None
+                self.braking = "off the route" not in danger and not stood_still  # a real danger ahead: stop first
+                self.idle_from = (x, y) if stood_still else None
                 self.idle_since_ns = None
                 self.since_ns = now_ns
                 self.interventions += 1
@@ -216,7 +217,6 @@ class SafetyDriverCore(Core):
         self.note = (f"{self.interventions} interventions, {self.total_ns / NS:.1f} s"
                      + (f"; TAKING OVER: {self.reason}" if self.intervening else ""))
         return outs
-
 
     def _idle(self, v_mps: float, commanded: bool, now_ns: int) -> float:
         """Seconds autonomy has held the vehicle still (0 while it moves, before it first drove, or without a

@@ -152,14 +152,13 @@ class InferenceCore(Core):
     def _guard(self, pred, route, whill, camera_stamp_ns: int) -> tuple[float, dict]:
         """The yield guard's throttle and the plan's fields that say what it saw (deepipc.yield_guard)."""
         from deepipc.yield_guard import look
-
-        from vehicle.whill import TRACK_WIDTH_M, WHEEL_RADIUS_M
+        from vehicle.whill import WHEEL_RADIUS_M, wheels_to_twist
 
         g = self.yield_guard
-        left, right = whill["left_radps"] * WHEEL_RADIUS_M, whill["right_radps"] * WHEEL_RADIUS_M
+        # the wheels' own odometry: not every model's decision carries a speed
+        speed, omega = wheels_to_twist(whill["left_radps"] * WHEEL_RADIUS_M, whill["right_radps"] * WHEEL_RADIUS_M)
         points, classes = pred.points_of(g.cfg.classes)
-        speed = (left + right) / 2  # the wheels' own odometry: every model's decision does not carry a speed
-        tracks = g.tracker.update(points, classes, camera_stamp_ns, speed, (right - left) / TRACK_WIDTH_M)
+        tracks = g.tracker.update(points, classes, camera_stamp_ns, speed, omega)
         view = look(tracks, pred.waypoints, [route["rp1"], route["rp2"]], g.cfg, camera_stamp_ns)
         was = g.holding
         throttle, why = g.step(view, abs(speed), float(pred.throttle))

@@ -59,18 +59,22 @@ def test_expert_completes_every_route_without_collision(world):
 
 
 class Scripted(Core):
-    """A scripted autonomy at the paper's speed with a constant steering, whatever is in the way."""
+    """A scripted autonomy with a constant steering and throttle (default: the paper's speed), whatever is in the
+    way; with ``stop_after_s``, it commands a stop for good from then on (0: from the start)."""
 
     name = "scripted"
     outputs = ("control.cmd",)
     rate_hz = 20.0
 
-    def __init__(self, steering: float):
+    def __init__(self, steering: float, throttle: float = 0.74, stop_after_s: float | None = None):
         super().__init__()
-        self.steering = steering
+        self.steering, self.throttle, self.stop_after_s, self.t0 = steering, throttle, stop_after_s, None
 
     def step(self, inp, now_ns):
-        return [Out("control.cmd", {"steering": self.steering, "throttle": 0.74, "plan_seq": -1})]
+        self.t0 = now_ns if self.t0 is None else self.t0
+        stopped = self.stop_after_s is not None and (now_ns - self.t0) / S >= self.stop_after_s
+        return [Out("control.cmd", {"steering": self.steering, "throttle": 0.0 if stopped else self.throttle,
+                                    "plan_seq": -1})]
 
 
 def _facing_an_obstacle(world, gap_m: float = 6.0):
@@ -96,11 +100,11 @@ def _facing_an_obstacle(world, gap_m: float = 6.0):
     raise AssertionError("no obstacle on drivable ground to drive at in the test region")
 
 
-def _drive(world, route, pose, steering, with_safety, seconds=15.0):
+def _drive(world, route, pose, steering, with_safety, seconds=15.0, autonomy: Core | None = None):
     sim = build_sim(world, route=route, devices=("whill",), run_seed=0, start_pose=pose)
     ls = Lockstep()
     ls.add(sim.whill)
-    ls.add(Scripted(steering))
+    ls.add(autonomy or Scripted(steering))
     safety = SafetyDriverCore(sim.route, sim.scene) if with_safety else None
     if safety:
         ls.add(safety)
@@ -189,23 +193,6 @@ def test_the_expert_goes_round_on_the_side_with_room_not_through_a_squeeze(world
     assert log.collisions == 0 and log.off_road == 0
 
 
-class DrivesThenStands(Core):
-    """An autonomy that drives straight on for ``drive_s`` (0: never) and then commands a stop for good."""
-
-    name = "stands"
-    outputs = ("control.cmd",)
-    rate_hz = 20.0
-
-    def __init__(self, drive_s: float):
-        super().__init__()
-        self.drive_s, self.t0 = drive_s, None
-
-    def step(self, inp, now_ns):
-        self.t0 = now_ns if self.t0 is None else self.t0
-        throttle = 0.5 if (now_ns - self.t0) / S < self.drive_s else 0.0
-        return [Out("control.cmd", {"steering": 0.0, "throttle": throttle, "plan_seq": -1})]
-
-
 def test_a_vehicle_autonomy_holds_still_on_its_route_is_taken_over_and_driven_on(world):
     """A deadlock (the autonomy waits for ever behind something it will not pass) counts as an intervention: after
     idle_takeover_s the safety driver drives on along the route, and hands back only once it got idle_handback_m
@@ -214,14 +201,8 @@ def test_a_vehicle_autonomy_holds_still_on_its_route_is_taken_over_and_driven_on
     route = world.route_names("test")[0]
     opt = SafetyOptions()
     for drive_s, seconds in ((2.0, 2.0 + opt.idle_takeover_s + 15.0), (0.0, opt.idle_takeover_s + 5.0)):
-        sim = build_sim(world, route=route, devices=("whill",), run_seed=0)
-        ls = Lockstep()
-        ls.add(sim.whill)
-        ls.add(DrivesThenStands(drive_s))
-        safety = SafetyDriverCore(sim.route, sim.scene)
-        ls.add(safety)
-        log = PoseLog(ls)
-        ls.run_for(seconds)
+        log, safety = _drive(world, route, None, 0.0, True, seconds,
+                             autonomy=Scripted(0.0, throttle=0.5, stop_after_s=drive_s))
         if drive_s == 0.0:
             assert safety.interventions == 0 and not safety.events
             continue
@@ -234,16 +215,9 @@ def test_a_vehicle_autonomy_holds_still_on_its_route_is_taken_over_and_driven_on
         assert np.hypot(*(poses[-1] - poses[at])) >= opt.idle_handback_m  # driven on past the blockage
         assert not safety.intervening  # and handed back
     # arrived: standing 3 m short of the end (localization's 4 m reach radius) is no deadlock
-    sim = build_sim(world, route=route, devices=("whill",), run_seed=0)
-    path = sim.route.path_xy
+    path = build_sim(world, route=route, devices=("whill",), run_seed=0).route.path_xy
     d = path[-1] - path[-2]
     back = path[-1] - 3.0 * d / np.hypot(*d)
-    sim = build_sim(world, route=route, devices=("whill",), run_seed=0,
-                    start_pose=(float(back[0]), float(back[1]), math.atan2(d[1], d[0])))
-    ls = Lockstep()
-    ls.add(sim.whill)
-    ls.add(DrivesThenStands(0.5))
-    safety = SafetyDriverCore(sim.route, sim.scene)
-    ls.add(safety)
-    ls.run_for(opt.idle_takeover_s + 5.0)
+    _, safety = _drive(world, route, (float(back[0]), float(back[1]), math.atan2(d[1], d[0])), 0.0, True,
+                       opt.idle_takeover_s + 5.0, autonomy=Scripted(0.0, throttle=0.5, stop_after_s=0.5))
     assert safety.has_driven and safety.interventions == 0, safety.events
