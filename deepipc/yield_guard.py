@@ -19,14 +19,21 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    class.
 2. **Tracks.** Each plan carries the tracks into the vehicle's new frame by wheel odometry, moves them by their
    velocity, and matches the blobs to them (nearest first, within a gate of ``max_speed_mps`` over the time since
-   the track was last seen). A matched track's velocity is the smoothed displacement since its last sighting. A
-   track not seen again coasts for ``memory_s``: a person who walked out of the camera's view at the side of the
-   road (its field of view ends ~2.7 m aside at 3.7 m ahead) is still walking towards the path.
+   the track was last seen). A matched track's velocity is the smoothed displacement since its last sighting, when
+   both show the object alike: a sighting of another apparent size (pixels x distance^2, ``size_change``) shows
+   another part of it (it came into view, or went out of it at the image's border), and its centroid moves without
+   it (a track that stands keeps standing; one without a velocity keeps none). A track known to stand stays where it is when
+   out of sight; one that moves coasts on its velocity. A track not seen again is kept for ``memory_s``: a person who walked out of the camera's view at the side of the
+   road (its field of view ends ~2.7 m aside at 3.7 m ahead) is still walking towards the path. One believed within
+   ``near_m`` of the vehicle's front stays until it is behind the vehicle or ``hidden_memory_s`` has passed: the
+   camera does not see low things that close.
 3. **The way.** The corridor is the plan's polyline (the vehicle, then waypoints +1, +2, +3 s) continued straight on
    along its last leg to ``lookahead_m``; where the plan is shorter than ``short_plan_m`` (the model is stopping, or
    stands still) or ends behind the vehicle, the local route points give the way instead, so a vehicle halted by
    the guard still looks where it will go. A track is in the way at time t (0 to ``horizon_s``) when its shape,
-   moved to its predicted centre, comes within ``half_width_m`` + an uncertainty of the corridor:
+   moved to its predicted centre, comes within ``half_width_m`` (``standing_half_width_m``, the vehicle's own
+   outline and clearance, for one standing) + an uncertainty of the corridor, beyond the vehicle's front
+   (``front_m``):
    ``speed_sigma_mps`` * t for a track with a velocity, ``unknown_speed_mps`` * t for one first seen now (it may
    walk anywhere), none for one standing (slower than ``standing_mps``, ``parked_standing_mps`` for a parked
    class, over ``standing_sightings`` sightings: a parked car or a waiting person stays where it is, and if it sets
@@ -71,8 +78,17 @@ PARKED_CLASS_NAMES: tuple[str, ...] = ("car", "truck", "bus", "train", "motorcyc
 class YieldGuardConfig:
     classes: tuple[int, ...] = tuple(CLASS_NAMES.index(n) for n in YIELD_CLASS_NAMES)
     parked: tuple[int, ...] = tuple(CLASS_NAMES.index(n) for n in PARKED_CLASS_NAMES)
-    half_width_m: float = 0.45  # half the WHILL's width (0.35 m) and a margin
+    half_width_m: float = 0.45  # half the WHILL's width (0.31 m), the safety driver's clearance and a margin
+    # a thing standing beside the plan: in the way only when the WHILL's outline would touch it (0.31 m and the
+    # 0.05 m clearance a safety driver keeps, drivers_mock.safety), not within the margin kept for things that
+    # move: slowing for one the plan already passes changes the model's line (its plans at a creep are shorter,
+    # and bent towards the side it is passing on, measured in an unseen town) and led it into what it was passing
+    standing_half_width_m: float = 0.38
     lookahead_m: float = 8.0
+    # the WHILL's front is this far ahead of the camera (0.78 m ahead of its axle, the camera 0.40 m): what is
+    # nearer is beside the vehicle, not in its way (a person standing beside its front, found "0.1 m ahead" of the
+    # camera, held it for good)
+    front_m: float = 0.38
     short_plan_m: float = 1.0
     standoff_m: float = 1.5
     reaction_s: float = 0.5  # a plan period (0.25 s), the network's time and the command's way to the wheels
@@ -90,8 +106,18 @@ class YieldGuardConfig:
     unknown_speed_mps: float = 1.4  # a walking pace, any direction
     max_speed_mps: float = 4.0
     velocity_smoothing: float = 0.5  # weight of the new measurement
+    # a sighting whose apparent size (pixels x distance^2, which stays put as a whole object nears) differs from
+    # the last one's by more than this factor shows another part of the object (more came into view, some left it,
+    # its segmentation changed): its centroid's shift is not motion (a person standing 0.4 m beside the path grew
+    # 45 -> 3352 pixels over 1.5 s of approach, 14x its growth in view, and seemed to walk at 0.3 m/s, measured)
+    size_change: float = 1.5
     arrival_margin_s: float = 0.5  # a track counts where it is until this long after the vehicle would get there
     memory_s: float = 2.0
+    # a track not seen whose centre is this near ahead (and as near aside) is kept until it is behind the vehicle
+    # or hidden_memory_s: the crop's lower edge meets the ground 3 m ahead (a 1.10 m high camera), so a low thing
+    # this close is out of view, and not seeing it says nothing of whether it went
+    near_m: float = 1.5
+    hidden_memory_s: float = 20.0
     resume_plans: int = 2
     resume_speed_mps: float = 1.25  # the WHILL's speed setting (vehicle.whill)
     resume_margin_m: float = 0.5
@@ -100,15 +126,18 @@ class YieldGuardConfig:
 
     def __post_init__(self) -> None:
         for name in ("half_width_m", "lookahead_m", "short_plan_m", "decel_mps2", "cell_m", "horizon_s", "step_s",
-                     "max_speed_mps", "resume_speed_mps", "creep_mps"):
+                     "max_speed_mps", "resume_speed_mps", "creep_mps", "standing_half_width_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"YieldGuardConfig.{name} must be a positive number, got {v!r}")
         for name in ("standoff_m", "reaction_s", "speed_sigma_mps", "standing_mps", "parked_standing_mps",
-                     "unknown_speed_mps", "memory_s", "resume_margin_m", "arrival_margin_s", "standing_standoff_m"):
+                     "unknown_speed_mps", "memory_s", "resume_margin_m", "arrival_margin_s", "standing_standoff_m",
+                     "near_m", "hidden_memory_s", "front_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"YieldGuardConfig.{name} must be a number >= 0, got {v!r}")
+        if not (isinstance(self.size_change, (int, float)) and 1 < self.size_change < math.inf):
+            raise ValueError(f"YieldGuardConfig.size_change must be a number > 1, got {self.size_change!r}")
         if not (isinstance(self.velocity_smoothing, (int, float)) and 0 < self.velocity_smoothing <= 1):
             raise ValueError(f"YieldGuardConfig.velocity_smoothing must be in (0, 1], got {self.velocity_smoothing!r}")
         for name in ("min_points", "resume_plans", "standing_sightings"):
@@ -206,6 +235,11 @@ class Blob:
     points: int
     shape: np.ndarray  # (K, 2) up to OUTLINE_POINTS of its points, relative to the centre
 
+    @property
+    def size(self) -> float:
+        """Its apparent size: pixels x distance^2 (m^2 x pixels per m^2 at 1 m: constant for a whole object)."""
+        return self.points * float(self.centre @ self.centre)
+
 
 OUTLINE_POINTS = 48  # a blob's points kept for its shape (evenly over the pixels): a car is long, not round
 
@@ -215,6 +249,8 @@ def blobs(points_xy: np.ndarray, classes: np.ndarray, cfg: YieldGuardConfig) -> 
     corridor, each of at least ``cfg.min_points`` points."""
     p = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
     c = np.asarray(classes).reshape(-1)
+    if len(c) != len(p):
+        raise ValueError(f"{len(p)} points and {len(c)} classes: one class per point")
     reach = cfg.lookahead_m + cfg.half_width_m + cfg.unknown_speed_mps * cfg.horizon_s
     ok = np.isfinite(p).all(axis=1) & (np.abs(p[:, 0]) <= reach) & (p[:, 1] > -reach) & (p[:, 1] <= reach)
     p, c = p[ok], c[ok]
@@ -251,6 +287,11 @@ class Track:
     shape: np.ndarray = field(default_factory=lambda: np.zeros((1, 2)))  # its points about the centre, as last seen
     turned_rad: float = 0.0  # how far the vehicle turned since: the shape is turned back by it
     sightings: int = 1
+    size: float = 0.0  # the last sighting's Blob.size
+
+    def hidden(self, cfg: YieldGuardConfig) -> bool:
+        """Believed to be where the camera does not see low things (``cfg.near_m``)."""
+        return bool(0.0 <= self.centre[1] <= cfg.near_m and abs(self.centre[0]) <= cfg.near_m)
 
 
 class Tracker:
@@ -267,7 +308,10 @@ class Tracker:
     def update(self, points_xy: np.ndarray, classes: np.ndarray, stamp_ns: int, v_mps: float,
                omega_radps: float) -> list[Track]:
         """This frame's points (seen at ``stamp_ns``; the vehicle moving at ``v_mps``, ``omega_radps`` since the
-        last frame) into the tracks, which it returns. A stamp that goes back or jumps over ``memory_s`` (a
+        last frame) into the tracks, which it returns. Only a sighting of the object as it was last seen measures
+        motion: one of another apparent size (``size_change``: a part came into view or left it) moves the track
+        and keeps its velocity (none yet: it still may walk anywhere), because the centroid of the part in view
+        moves without the object. A stamp that goes back or jumps over ``memory_s`` (a
         restarted camera, a stall), or an odometry that is not finite, forgets every track."""
         cfg = self.cfg
         dt = 0.0
@@ -284,7 +328,8 @@ class Tracker:
                 t.seen_at = ego_motion(t.seen_at, v_mps, omega_radps, dt)[0]
                 if t.velocity is not None:
                     t.velocity = rotate(t.velocity, -dth)[0]
-                    t.centre = t.centre + t.velocity * dt
+                    if not standing(t, cfg):  # what stands stays put out of sight (its velocity is noise)
+                        t.centre = t.centre + t.velocity * dt
         found = blobs(points_xy, classes, cfg)
         pairs = sorted((float(np.hypot(*(b.centre - t.centre))), i, j) for i, b in enumerate(found)
                        for j, t in enumerate(self.tracks))
@@ -298,15 +343,18 @@ class Tracker:
                 continue
             measured = (b.centre - t.seen_at) / since
             s = cfg.velocity_smoothing
-            t.velocity = measured if t.velocity is None else s * measured + (1 - s) * t.velocity
-            t.centre, t.seen_at, t.radius_m, t.cls, t.seen_ns = b.centre, b.centre.copy(), b.radius_m, b.cls, stamp_ns
-            t.shape, t.turned_rad = b.shape, 0.0
+            if 1 / cfg.size_change <= b.size / max(t.size, 1e-9) <= cfg.size_change:  # the same part in view
+                t.velocity = measured if t.velocity is None else s * measured + (1 - s) * t.velocity
+            t.centre, t.seen_at, t.radius_m, t.seen_ns = b.centre, b.centre.copy(), b.radius_m, stamp_ns
+            t.cls = b.cls
+            t.shape, t.turned_rad, t.size = b.shape, 0.0, b.size
             t.sightings += 1
             used_b.add(i)
             used_t.add(j)
         self.tracks = [t for j, t in enumerate(self.tracks)
-                       if j in used_t or (stamp_ns - t.seen_ns) / 1e9 <= cfg.memory_s]
-        self.tracks += [Track(b.centre, b.radius_m, b.cls, None, stamp_ns, b.centre.copy(), b.shape)
+                       if j in used_t or (stamp_ns - t.seen_ns) / 1e9 <= cfg.memory_s
+                       or (t.hidden(cfg) and (stamp_ns - t.seen_ns) / 1e9 <= cfg.hidden_memory_s)]
+        self.tracks += [Track(b.centre, b.radius_m, b.cls, None, stamp_ns, b.centre.copy(), b.shape, size=b.size)
                         for i, b in enumerate(found) if i not in used_b]
         return self.tracks
 
@@ -352,15 +400,18 @@ def look(tracks: list[Track], waypoints, route_points, cfg: YieldGuardConfig, no
         else:
             centres = tr.centre + t[:, None] * tr.velocity
             slack = cfg.speed_sigma_mps * (t + unseen)
+        parked = stands and tr.cls in cfg.parked
         shape = rotate(tr.shape, -tr.turned_rad) if tr.turned_rad else tr.shape
-        s, d = along_and_aside((centres[:, None, :] + shape[None]).reshape(-1, 2), path)
+        pts = (centres[:, None, :] + shape[None]).reshape(-1, 2)
+        s, d = along_and_aside(pts, path)
         when = np.repeat(t, len(shape))
-        inside = ((d <= cfg.half_width_m + np.repeat(slack, len(shape))) & (s <= cfg.lookahead_m)
+        half = cfg.standing_half_width_m if stands else cfg.half_width_m
+        inside = ((d <= half + np.repeat(slack, len(shape))) & (s <= cfg.lookahead_m) & (pts[:, 1] > cfg.front_m)
                   & (when <= s / cfg.resume_speed_mps + cfg.arrival_margin_s))
         if inside.any():
             hits += 1
             first = float(s[inside].min())
-            if stands and tr.cls in cfg.parked:
+            if parked:
                 if first < still:
                     still, still_track = first, tr
             elif first < best:

@@ -146,6 +146,66 @@ def test_a_parked_car_in_the_way_is_passed_at_a_creep_and_never_hit():
     assert g.step(view, 1.25, 1.0)[1].startswith("yielding to a person standing, 2.") and g.holding
 
 
+def test_what_stands_beside_the_path_the_plan_already_passes_is_not_slowed_for():
+    """Only a standing thing the WHILL's outline would touch is in the way: slowing for one the plan clears (the
+    margin kept for moving things) changed the model's line and led it into what it was passing. Not yet known
+    to stand, or moving, the margin holds."""
+    for cls in (CAR, PERSON):
+        tr, now = walk((-0.55, 2.5), (0.0, 0.0), CFG.standing_sightings, cls=cls)  # nearest point ~0.41 m aside
+        view = look(tr.tracks, STRAIGHT, ROUTE, CFG, now)
+        assert view.standing_class == -1 and view.clear_m == math.inf
+        assert YieldGuard().step(view, 1.25, 1.0) == (1.0, "")
+        tr, now = walk((-0.55, 2.5), (0.0, 0.0), 2, cls=cls)  # seen twice: not yet known to stand
+        assert math.isfinite(look(tr.tracks, STRAIGHT, ROUTE, CFG, now).clear_m)
+    tr, now = walk((-0.45, 2.5), (0.0, 0.0), CFG.standing_sightings, cls=CAR)  # closer: the outline would touch it
+    assert look(tr.tracks, STRAIGHT, ROUTE, CFG, now).standing_class == CAR
+
+
+def test_a_standing_thing_lost_from_view_close_ahead_is_remembered_where_it_stands():
+    """Close in front the camera does not see low things: not seeing one there says nothing. It stays (without
+    drifting on a velocity it never had) until the vehicle is past it; one lost further ahead is forgotten."""
+    tr, now = walk((0.1, 1.0), (0.0, 0.0), CFG.standing_sightings, cls=CAR)
+    tr.tracks[0].velocity = np.array([0.15, 0.3])  # the centroid's wander as the thing leaves the view
+    step = 250_000_000
+    for later in range(now + step, now + int((CFG.memory_s + 3.0) * 1e9), step):  # frames go on, it is not in them
+        tracks = seen(stamp_ns=later, tracker=tr)[0]
+    assert len(tracks) == 1 and np.allclose(tracks[0].centre, [0.1, 1.0], atol=0.1)
+    view = look(tracks, STRAIGHT, ROUTE, CFG, later)
+    assert YieldGuard().step(view, 1.25, 1.0)[1].startswith("stopped short of a standing car")
+    assert seen(stamp_ns=later + step, tracker=tr, v=6.0)[0] == []  # 1.5 m on: behind the vehicle, gone
+
+    def unseen_for(y, seconds):
+        tr, now = walk((0.1, y), (0.0, 0.0), CFG.standing_sightings, cls=CAR)
+        for t in range(now + step, now + int(seconds * 1e9) + 1, step):
+            tracks = seen(stamp_ns=t, tracker=tr)[0]
+        return tracks
+    assert len(unseen_for(3.0, CFG.memory_s)) == 1 and unseen_for(3.0, CFG.memory_s + 0.25) == []
+    assert len(unseen_for(1.0, CFG.hidden_memory_s)) == 1 and unseen_for(1.0, CFG.hidden_memory_s + 0.25) == []
+
+
+def test_a_sighting_of_part_of_the_object_does_not_measure_motion():
+    """A person standing at the edge of the view as the vehicle passes: the part still in view (the far part), or
+    the part coming into view, seems to walk ahead. Such sightings (of another apparent size) move the track but
+    keep its velocity, so it stays standing."""
+    def passing(grow=1.0):
+        tr = Tracker(CFG)
+        for k in range(8):
+            seen_y = 3.0 - 1.25 * k * 0.25 + (0.4 * (k - 3) * 0.25 if k > 3 else 0.0)  # wanders ahead from plan 4
+            # a whole object's pixels grow as 1/distance^2; a part coming into view grows them faster
+            n = int(40 * (0.9 ** 2 + 3.0 ** 2) / (0.9 ** 2 + seen_y ** 2) * (grow ** (k - 3) if k > 3 else 1.0))
+            p, c = blob(-0.9, seen_y, n=n, seed=k)
+            tr.update(p, c, k * 250_000_000, 1.25, 0.0)
+        return tr.tracks[0]
+    whole = passing()
+    assert float(np.hypot(*whole.velocity)) > CFG.standing_mps  # the wander, taken as motion
+    for grow in (1.6, 1 / 1.6):  # coming into view, going out of it
+        part = passing(grow)
+        assert float(np.hypot(*part.velocity)) < 0.1 and part.sightings == 8
+        assert np.allclose(part.centre, [-0.9, 3.0 - 1.25 * 7 * 0.25 + 0.4], atol=0.15)  # where it was seen
+    with pytest.raises(ValueError, match="one class per point"):
+        blobs(blob(0.0, 2.0)[0], np.zeros(3, dtype=int), CFG)
+
+
 def test_a_few_mislabelled_pixels_never_stop_the_vehicle():
     pts, cls = blob(0.0, 2.0, n=CFG.min_points - 1)
     assert Tracker(CFG).update(pts, cls, 0, 0.0, 0.0) == []
@@ -251,6 +311,9 @@ def test_the_tracks_are_forgotten_on_a_stamp_that_goes_back_or_jumps():
     ("classes", (99,), "classes must be class indices"),
     ("classes", (), "classes must be class indices"),
     ("velocity_smoothing", 0.0, "velocity_smoothing must be in"),
+    ("standing_half_width_m", -0.1, "standing_half_width_m must be a positive number"),
+    ("hidden_memory_s", math.inf, "hidden_memory_s must be a number >= 0"),
+    ("size_change", 1.0, "size_change must be a number > 1"),
 ])
 def test_a_bad_config_is_refused_naming_the_field(field, value, needle):
     with pytest.raises(ValueError, match=needle.replace("(", r"\(").replace(")", r"\)")):
