@@ -18,15 +18,15 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    centroid (the median of its points), its shape (up to ``OUTLINE_POINTS`` of its points) and its most common
    class.
 2. **Tracks.** Each plan carries the tracks into the vehicle's new frame by wheel odometry, moves them by their
-   velocity, and matches the blobs to them (nearest first, within a gate of ``max_speed_mps`` over the time since
-   the track was last seen). A matched track's velocity is the smoothed displacement since its last sighting, when
-   both show the object alike: a sighting of another apparent size (pixels x distance^2, ``size_change``) shows
-   another part of it (it came into view, or went out of it at the image's border), and its centroid moves without
-   it (a track that stands keeps standing; one without a velocity keeps none). A track known to stand stays where it is when
-   out of sight; one that moves coasts on its velocity. A track not seen again is kept for ``memory_s``: a person who walked out of the camera's view at the side of the
-   road (its field of view ends ~2.7 m aside at 3.7 m ahead) is still walking towards the path. One believed within
-   ``near_m`` of the vehicle's front stays until it is behind the vehicle or ``hidden_memory_s`` has passed: the
-   camera does not see low things that close.
+   velocity, and matches the blobs to them (nearest first, within a gate of ``max_speed_mps`` over the time since the
+   track was last seen). A matched track's velocity is the smoothed displacement since its last sighting, when both
+   show the object alike: a sighting of another apparent size (pixels x distance^2, ``size_change``) shows another
+   part of it (it came into view, or went out of it at the image's border), and its centroid moves without it (a
+   track that stands keeps standing; one without a velocity keeps none). A track known to stand stays where it is
+   when out of sight; one that moves coasts on its velocity. A track not seen again is kept for ``memory_s``: a
+   person who walked out of the camera's view at the side of the road (its field of view ends ~2.7 m aside at 3.7 m
+   ahead) is still walking towards the path. One believed within ``near_m`` ahead of the camera stays until it is
+   behind the vehicle or ``hidden_memory_s`` has passed: the camera does not see low things that close.
 3. **The way.** The corridor is the plan's polyline (the vehicle, then waypoints +1, +2, +3 s) continued straight on
    along its last leg to ``lookahead_m``; where the plan is shorter than ``short_plan_m`` (the model is stopping, or
    stands still) or ends behind the vehicle, the local route points give the way instead, so a vehicle halted by
@@ -121,7 +121,11 @@ class YieldGuardConfig:
     resume_plans: int = 2
     resume_speed_mps: float = 1.25  # the WHILL's speed setting (vehicle.whill)
     resume_margin_m: float = 0.5
-    standing_standoff_m: float = 0.5  # a standing object in the way: stop this short of it
+    # a standing object in the way: stop this short of it (from the camera, as every distance along the corridor):
+    # 0.62 m ahead of the WHILL's front, beyond where a creep's next 1.2 s would take it (0.48 m) and the 0.05 m
+    # a safety driver keeps clear (drivers_mock.safety): at 0.5 m (0.12 m from the front) a creep past a parked car
+    # the model did not steer round enough was taken over, measured in an unseen town
+    standing_standoff_m: float = 1.0
     creep_mps: float = 0.4  # and pass it no faster than this within need(resume_speed_mps)
 
     def __post_init__(self) -> None:

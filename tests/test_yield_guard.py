@@ -130,9 +130,10 @@ def test_a_parked_car_in_the_way_is_passed_at_a_creep_and_never_hit():
     """The model steers round parked cars as it was taught; the guard gives it the time (a hold behind the car
     would last for ever) and stops short if it does not steer. A person standing in the way is waited for."""
     g = YieldGuard()
-    tr, now = walk((0.2, 2.5), (0.0, 0.0), CFG.standing_sightings, cls=CAR)
+    tr, now = walk((0.2, 2.8), (0.0, 0.0), CFG.standing_sightings, cls=CAR)
     view = look(tr.tracks, STRAIGHT, ROUTE, CFG, now)
-    assert view.clear_m == math.inf and 2.0 < view.standing_m < 2.6 and view.standing_class == CAR
+    assert view.clear_m == math.inf and view.standing_class == CAR
+    assert CFG.need_m(1.25, CFG.standing_standoff_m) < view.standing_m < CFG.need_m(1.25)  # room to creep
     throttle, why = g.step(view, 1.25, 1.0)
     assert throttle == pytest.approx(CFG.creep_mps / CFG.resume_speed_mps)
     assert why.startswith("slowing past a standing car")
