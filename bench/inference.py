@@ -28,13 +28,18 @@ same fast backend (OpenVINO for every model where it is installed; the baselines
 
 FLOPs are counted from the conv/linear/GRU layers (``deepipc.flops``, DeepIPC only: null for the baselines);
 "achieved GFLOP/s" divides them by the median end-to-end latency, so it includes preprocessing and control. With
-``--json`` the last line is one JSON object: {"cpu": {"model", "flags", "openvino"}, "paper": {"model", "params",
-"eager_ms", "fast_ms", "fast_backend", "wp_dev_m", "gflops", ...}, "lite": {...}} (a baseline's configs are keyed
-``aim-mt-paper``, ``huang-lite``, ...): ``cpu`` names the processor, the instruction sets of
-``deepipc.cpu.FLAGS_OF_INTEREST`` it has and OpenVINO's capabilities, so figures from different machines are never
-mixed up.
+``--json`` the last line is one JSON object: {"cpu": {"model", "flags", "openvino", "isa_cap"}, "paper": {"model",
+"params", "eager_ms", "fast_ms", "fast_backend", "wp_dev_m", "gflops", ...}, "lite": {...}} (a baseline's configs
+are keyed ``aim-mt-paper``, ``huang-lite``, ...): ``cpu`` names the processor, the instruction sets of
+``deepipc.cpu.FLAGS_OF_INTEREST`` it has, OpenVINO's capabilities and any instruction-set cap, so figures from
+different machines are never mixed up.
 
     .venv/bin/python bench/inference.py --precision auto --json   # what the inference node would pick, and why
+    ONEDNN_MAX_CPU_ISA=AVX2 .venv/bin/python bench/inference.py --precision fp32 --json  # an AVX2-only CPU's kernels
+
+Under an instruction-set cap (``ONEDNN_MAX_CPU_ISA``, :mod:`deepipc.cpu`) OpenVINO's kernels keep to it: an AVX-512
+machine then runs what an AVX2-only one would (the same kernels on another core, so a ratio to fp32 carries over
+better than a latency), and ``cpu.isa_cap`` in the JSON says so.
 
     .venv/bin/python bench/inference.py --model deepipc,aim-mt,huang --interleave --precision bf16 --json
 

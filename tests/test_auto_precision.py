@@ -68,6 +68,24 @@ def test_openvino_has_the_last_word_on_what_is_native():
         and "native precisions fp32, bf16, int8" in line
 
 
+def test_an_instruction_set_cap_is_what_the_cpu_can_do(tmp_path):
+    """ONEDNN_MAX_CPU_ISA=AVX2 on an AMX Xeon: OpenVINO's kernels keep to AVX2 while its capabilities still list
+    BF16, so the capped flags decide: an AVX-512 machine measures what an AVX2-only one runs."""
+    f = tmp_path / "cpuinfo"
+    f.write_text(XEON_AMX)
+    full = detect(("BF16", "FP32", "INT8"), f, environ={})
+    capped = detect(("BF16", "FP32", "INT8"), f, environ={"ONEDNN_MAX_CPU_ISA": "avx2"})
+    assert full.isa_cap is None and full.native_precisions() == ("fp32", "bf16", "int8")
+    assert capped.isa_cap == "AVX2" and capped.flags == ("avx2", "fma") and capped.openvino == ("FP32", "INT8")
+    assert capped.native_precisions() == ("fp32", "int8") and "(capped at AVX2)" in capped.describe()
+    assert capped.key() != full.key() and capped.to_dict()["isa_cap"] == "AVX2"
+    bf16 = detect(("BF16", "FP32", "INT8"), f, environ={"DNNL_MAX_CPU_ISA": "AVX512_CORE_BF16"})
+    assert bf16.native_bf16 and not bf16.has("amx_bf16")
+    assert detect(None, f, environ={"ONEDNN_MAX_CPU_ISA": "ALL"}).isa_cap is None  # no cap at all
+    with pytest.raises(ValueError, match="ONEDNN_MAX_CPU_ISA='avx3' is not a oneDNN ISA name"):
+        detect(None, f, environ={"ONEDNN_MAX_CPU_ISA": "avx3"})
+
+
 # --- the choice ---------------------------------------------------------------------------------------------------
 
 
