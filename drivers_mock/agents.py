@@ -31,6 +31,10 @@ from drivers_mock import classes as C
 from drivers_mock import materials as MAT
 
 MODES = ("moving", "static")
+# what every command that uses the world runs unless told (--agents): a campus has people walking across the path.
+# The library's own functions (Scene, build_sim, place_from) keep static, the world as it was, for callers that do
+# not name one (the tests' fixed scenes, the committed results made before moving agents).
+DEFAULT_MODE = "moving"
 KINDS = ("person", "rider", "car")
 NOUN = {"person": "pedestrian", "rider": "cyclist", "car": "vehicle"}  # how a person names it
 SPEED_RANGE = {"person": (0.3, 2.5), "rider": (1.0, 7.0), "car": (1.0, 12.0)}

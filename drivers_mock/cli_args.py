@@ -3,8 +3,8 @@
 All mock devices of one run must build the same scene (the same obstacles in the same places), so they all take
 the same world options and derive everything from them: ``--world-seed`` (or ``--world FILE``), ``--route``,
 ``--run-seed``, ``--start-pose`` (where the vehicle starts is kept clear of obstacles) and ``--agents``
-(``moving``: pedestrians, cyclists and cars move, and the run adds its own along the route; ``static``, the
-default: the world file's agents stand still and the run adds none, today's runs).
+(``moving``, the default: pedestrians, cyclists and cars move, and the run adds its own along the route;
+``static``: the world file's agents stand still and the run adds none, the runs before moving agents).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import argparse
 import math
 from dataclasses import dataclass
 
-from drivers_mock.agents import MODES as AGENT_MODES
+from drivers_mock.agents import DEFAULT_MODE as DEFAULT_AGENTS, MODES as AGENT_MODES
 from drivers_mock.lighting import CONDITIONS
 from drivers_mock.scene import Scene
 from drivers_mock.world import DEFAULT_WORLD_SEED, WorldRoute, World, WorldError, resolve_world
@@ -42,10 +42,10 @@ def add_world_args(p: argparse.ArgumentParser, *, route: bool = True, condition:
                             "first point")
         g.add_argument("--run-seed", type=int, default=0,
                        help="which run: places parked cars and people and seeds the sensor noise (default 0)")
-        g.add_argument("--agents", choices=AGENT_MODES, default="static",
+        g.add_argument("--agents", choices=AGENT_MODES, default=DEFAULT_AGENTS,
                        help="moving: pedestrians, cyclists and cars walk and drive (the world file's and the run's "
-                            "own along the route); static: the world file's stand still, the run adds none "
-                            "(default static)")
+                            f"own along the route); static: the world file's stand still, the run adds none "
+                            f"(default {DEFAULT_AGENTS})")
     if condition:
         g.add_argument("--condition", choices=CONDITIONS, default="noon", help="lighting (default noon)")
 
@@ -95,4 +95,4 @@ def place_from(world: World, route: str | WorldRoute | None = None, run_seed: in
 def place_from_args(args: argparse.Namespace) -> SimPlace:
     return place_from(world_from_args(args), getattr(args, "route", None), getattr(args, "run_seed", 0),
                       getattr(args, "start_pose", None), getattr(args, "world_cache", None),
-                      getattr(args, "agents", "static"))
+                      getattr(args, "agents", DEFAULT_AGENTS))

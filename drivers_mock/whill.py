@@ -251,7 +251,7 @@ def build(args: argparse.Namespace, plant: type[MockWhill] = MockWhill) -> MockW
     if state is not None:
         core.place_id = {"world": args.world or None, "world_seed": args.world_seed, "route": args.route,
                          "run_seed": args.run_seed, "start": [round(float(v), 6) for v in place.start_pose],
-                         "agents": getattr(args, "agents", "static")}
+                         "agents": args.agents}
         core.load_plant, core.persist = state.load, state.save
     return core
 

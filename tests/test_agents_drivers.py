@@ -164,6 +164,30 @@ def test_the_study_commands_take_agents_and_keep_their_recordings_apart(tmp_path
         p.parse_args(["--agents", "flying"])
 
 
+def test_every_command_that_uses_the_world_moves_its_agents_unless_told():
+    """Moving agents are every command's default (drivers_mock.agents.DEFAULT_MODE, the process list's agents var);
+    --agents static gives the world of before."""
+    import argparse
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    from drivers_mock.agents import DEFAULT_MODE
+    from study import collect, compare, eval_online
+
+    assert DEFAULT_MODE == "moving"
+    adders = [m.add_arguments for m in (collect, compare, eval_online)]
+    adders += [importlib.import_module(f"drivers_mock.{n}").add_args
+               for n in ("camera", "whill", "gnss", "imu", "expert", "safety")]
+    for add in adders:
+        p = argparse.ArgumentParser()
+        add(p)
+        assert p.parse_args([]).agents == "moving", add.__module__
+        assert p.parse_args(["--agents", "static"]).agents == "static", add.__module__
+    with open(Path(__file__).resolve().parent.parent / "deploy" / "processes.toml", "rb") as f:
+        assert tomllib.load(f)["vars"]["agents"] == "moving"
+
+
 def test_a_driver_that_sees_only_the_cameras_view_can_stop_for_every_crossing():
     """The crossings are timed so that a camera-limited driver can see the person in time: the expert that yields
     only to what the model's view has shown it, driving as the autonomy, is never taken over by the safety driver

@@ -236,9 +236,9 @@ def test_results_of_another_scenario_are_refused(compared, tmp_path):
     _, ckpts, out = compared
     argv = [a for c in ckpts for a in ("--checkpoint", c)] + ["--from", str(out), "--out", str(tmp_path / "x")]
     with pytest.raises(CompareError, match=r"deepipc_tiny: its online results drove with \(agents, sensor trouble\) "
-                                           r"\[\('static', \(\)\)\], this comparison's are \('moving', \(\)\)"):
-        compare.run(_args(argv + ["--agents", "moving"]))
-    with pytest.raises(CompareError, match=r"this comparison's are \('static', \('gnss.float',\)\)"):
+                                           r"\[\('moving', \(\)\)\], this comparison's are \('static', \(\)\)"):
+        compare.run(_args(argv + ["--agents", "static"]))
+    with pytest.raises(CompareError, match=r"this comparison's are \('moving', \('gnss.float',\)\)"):
         compare.run(_args(argv + ["--sensor-trouble", "gnss.float"]))
 
 

@@ -398,6 +398,6 @@ def test_the_study_commands_take_sensor_trouble_and_keep_their_recordings_apart(
     assert eval_online.run(args) == 0
     result = json.loads((tmp_path / "res" / "online.json").read_text())
     assert result["runs"][0]["sensor_trouble"] == ["camera.drops", "gnss.float"]
-    assert compare.scenarios_of(result) == {("static", ("camera.drops", "gnss.float"))}
+    assert compare.scenarios_of(result) == {("moving", ("camera.drops", "gnss.float"))}  # (the default agents)
     assert compare.scenarios_of({"runs": [{"route": "test_01"}]}) == {("static", ())}  # records of before
     assert "sensor trouble camera.drops, gnss.float" in (tmp_path / "res" / "online.md").read_text()
