@@ -25,8 +25,9 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    track that stands keeps standing; one without a velocity keeps none). A track known to stand stays where it is
    when out of sight; one that moves coasts on its velocity. A track not seen again is kept for ``memory_s``: a
    person who walked out of the camera's view at the side of the road (its field of view ends ~2.7 m aside at 3.7 m
-   ahead) is still walking towards the path. One believed within ``near_m`` ahead of the camera stays until it is
-   behind the vehicle or ``hidden_memory_s`` has passed: the camera does not see low things that close.
+   ahead) is still walking towards the path. One believed within ``near_m`` ahead of the camera, which the vehicle
+   has come nearer to since, stays until it is behind the vehicle or ``hidden_memory_s`` has passed: the camera
+   does not see low things that close.
 3. **The way.** The corridor is the plan's polyline (the vehicle, then waypoints +1, +2, +3 s) continued straight on
    along its last leg to ``lookahead_m``; where the plan is shorter than ``short_plan_m`` (the model is stopping, or
    stands still) or ends behind the vehicle, the local route points give the way instead, so a vehicle halted by
@@ -113,10 +114,14 @@ class YieldGuardConfig:
     size_change: float = 1.5
     arrival_margin_s: float = 0.5  # a track counts where it is until this long after the vehicle would get there
     memory_s: float = 2.0
-    # a track not seen whose centre is this near ahead (and as near aside) is kept until it is behind the vehicle
-    # or hidden_memory_s: the crop's lower edge meets the ground 3 m ahead (a 1.10 m high camera), so a low thing
-    # this close is out of view, and not seeing it says nothing of whether it went
+    # a track not seen whose centre is this near ahead (and as near aside), and that the vehicle has come at least
+    # hidden_approach_m nearer to since it was last seen, is kept until it is behind the vehicle or hidden_memory_s:
+    # the crop's lower edge meets the ground 3 m ahead (a 1.10 m high camera), so a low thing the vehicle drives up
+    # to goes out of view, and not seeing it says nothing of whether it went. One no nearer than where it was last
+    # seen is where the camera saw it: not seeing it there is seeing it gone (a truck the safety driver had moved the
+    # vehicle past, held as "0.8 m ahead" for 15 s, measured)
     near_m: float = 1.5
+    hidden_approach_m: float = 0.1
     hidden_memory_s: float = 20.0
     resume_plans: int = 2
     resume_speed_mps: float = 1.25  # the WHILL's speed setting (vehicle.whill)
@@ -136,7 +141,7 @@ class YieldGuardConfig:
                 raise ValueError(f"YieldGuardConfig.{name} must be a positive number, got {v!r}")
         for name in ("standoff_m", "reaction_s", "speed_sigma_mps", "standing_mps", "parked_standing_mps",
                      "unknown_speed_mps", "memory_s", "resume_margin_m", "arrival_margin_s", "standing_standoff_m",
-                     "near_m", "hidden_memory_s", "front_m"):
+                     "near_m", "hidden_approach_m", "hidden_memory_s", "front_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"YieldGuardConfig.{name} must be a number >= 0, got {v!r}")
@@ -292,10 +297,13 @@ class Track:
     turned_rad: float = 0.0  # how far the vehicle turned since: the shape is turned back by it
     sightings: int = 1
     size: float = 0.0  # the last sighting's Blob.size
+    seen_range_m: float = math.inf  # how far from the camera it was when last seen
 
     def hidden(self, cfg: YieldGuardConfig) -> bool:
-        """Believed to be where the camera does not see low things (``cfg.near_m``)."""
-        return bool(0.0 <= self.centre[1] <= cfg.near_m and abs(self.centre[0]) <= cfg.near_m)
+        """Believed to be where the camera does not see low things (``cfg.near_m``), having gone there as the
+        vehicle drove up to it."""
+        return bool(0.0 <= self.centre[1] <= cfg.near_m and abs(self.centre[0]) <= cfg.near_m
+                    and float(np.hypot(*self.centre)) <= self.seen_range_m - cfg.hidden_approach_m)
 
 
 class Tracker:
@@ -351,14 +359,15 @@ class Tracker:
                 t.velocity = measured if t.velocity is None else s * measured + (1 - s) * t.velocity
             t.centre, t.seen_at, t.radius_m, t.seen_ns = b.centre, b.centre.copy(), b.radius_m, stamp_ns
             t.cls = b.cls
-            t.shape, t.turned_rad, t.size = b.shape, 0.0, b.size
+            t.shape, t.turned_rad, t.size, t.seen_range_m = b.shape, 0.0, b.size, float(np.hypot(*b.centre))
             t.sightings += 1
             used_b.add(i)
             used_t.add(j)
         self.tracks = [t for j, t in enumerate(self.tracks)
                        if j in used_t or (stamp_ns - t.seen_ns) / 1e9 <= cfg.memory_s
                        or (t.hidden(cfg) and (stamp_ns - t.seen_ns) / 1e9 <= cfg.hidden_memory_s)]
-        self.tracks += [Track(b.centre, b.radius_m, b.cls, None, stamp_ns, b.centre.copy(), b.shape, size=b.size)
+        self.tracks += [Track(b.centre, b.radius_m, b.cls, None, stamp_ns, b.centre.copy(), b.shape, size=b.size,
+                              seen_range_m=float(np.hypot(*b.centre)))
                         for i, b in enumerate(found) if i not in used_b]
         return self.tracks
 

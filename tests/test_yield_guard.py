@@ -163,25 +163,30 @@ def test_what_stands_beside_the_path_the_plan_already_passes_is_not_slowed_for()
 
 
 def test_a_standing_thing_lost_from_view_close_ahead_is_remembered_where_it_stands():
-    """Close in front the camera does not see low things: not seeing one there says nothing. It stays (without
-    drifting on a velocity it never had) until the vehicle is past it; one lost further ahead is forgotten."""
-    tr, now = walk((0.1, 1.0), (0.0, 0.0), CFG.standing_sightings, cls=CAR)
-    tr.tracks[0].velocity = np.array([0.15, 0.3])  # the centroid's wander as the thing leaves the view
+    """Close in front the camera does not see low things: one the vehicle drove up to and lost from view there stays
+    (without drifting on a velocity it never had) until the vehicle is past it. One lost where it was seen, with no
+    approach (the vehicle standing, or moved without its wheels turning), is gone; so is one lost further ahead."""
     step = 250_000_000
-    for later in range(now + step, now + int((CFG.memory_s + 3.0) * 1e9), step):  # frames go on, it is not in them
-        tracks = seen(stamp_ns=later, tracker=tr)[0]
-    assert len(tracks) == 1 and np.allclose(tracks[0].centre, [0.1, 1.0], atol=0.1)
-    view = look(tracks, STRAIGHT, ROUTE, CFG, later)
-    assert YieldGuard().step(view, 1.25, 1.0)[1].startswith("stopped short of a standing car")
-    assert seen(stamp_ns=later + step, tracker=tr, v=6.0)[0] == []  # 1.5 m on: behind the vehicle, gone
 
-    def unseen_for(y, seconds):
-        tr, now = walk((0.1, y), (0.0, 0.0), CFG.standing_sightings, cls=CAR)
-        for t in range(now + step, now + int(seconds * 1e9) + 1, step):
-            tracks = seen(stamp_ns=t, tracker=tr)[0]
-        return tracks
-    assert len(unseen_for(3.0, CFG.memory_s)) == 1 and unseen_for(3.0, CFG.memory_s + 0.25) == []
-    assert len(unseen_for(1.0, CFG.hidden_memory_s)) == 1 and unseen_for(1.0, CFG.hidden_memory_s + 0.25) == []
+    def lost(y0, approach_frames, unseen_s):
+        """Seen standing at y0 ahead, approached at 0.5 m/s; not seen from the 4th frame, the vehicle going on for
+        ``approach_frames`` frames and then standing; the tracks after ``unseen_s`` out of sight."""
+        tr, now = walk((0.1, y0), (0.0, 0.0), CFG.standing_sightings, cls=CAR, v_ego=0.5 if approach_frames else 0.0)
+        tr.tracks[0].velocity = np.array([0.15, 0.3])  # the centroid's wander as the thing leaves the view
+        k, tracks = 0, tr.tracks
+        for t in range(now + step, now + int(unseen_s * 1e9) + 1, step):
+            tracks = seen(stamp_ns=t, tracker=tr, v=0.5 if k < approach_frames else 0.0)[0]
+            k += 1
+        return tracks, tr
+
+    tracks, tr = lost(1.25, 2, CFG.memory_s + 3.0)  # last seen 1.0 m ahead, then driven 0.25 m nearer
+    assert len(tracks) == 1 and np.allclose(tracks[0].centre, [0.1, 0.75], atol=0.1)
+    view = look(tracks, STRAIGHT, ROUTE, CFG, tr.stamp_ns)
+    assert YieldGuard().step(view, 1.25, 1.0)[1].startswith("stopped short of a standing car")
+    assert seen(stamp_ns=tr.stamp_ns + step, tracker=tr, v=4.0)[0] == []  # 1 m on: behind the vehicle, gone
+    assert len(lost(1.25, 2, CFG.hidden_memory_s)[0]) == 1 and lost(1.25, 2, CFG.hidden_memory_s + 0.25)[0] == []
+    assert len(lost(1.0, 0, CFG.memory_s)[0]) == 1 and lost(1.0, 0, CFG.memory_s + 0.25)[0] == []  # not approached
+    assert lost(3.5, 2, CFG.memory_s + 0.25)[0] == []  # lost 3 m ahead, in view
 
 
 def test_a_sighting_of_part_of_the_object_does_not_measure_motion():
