@@ -245,6 +245,11 @@ class Blob:
     shape: np.ndarray  # (K, 2) up to OUTLINE_POINTS of its points, relative to the centre
 
     @property
+    def range_m(self) -> float:
+        """How far its centre is from the camera."""
+        return float(np.hypot(*self.centre))
+
+    @property
     def size(self) -> float:
         """Its apparent size: pixels x distance^2 (m^2 x pixels per m^2 at 1 m: constant for a whole object)."""
         return self.points * float(self.centre @ self.centre)
@@ -357,9 +362,8 @@ class Tracker:
             s = cfg.velocity_smoothing
             if 1 / cfg.size_change <= b.size / max(t.size, 1e-9) <= cfg.size_change:  # the same part in view
                 t.velocity = measured if t.velocity is None else s * measured + (1 - s) * t.velocity
-            t.centre, t.seen_at, t.radius_m, t.seen_ns = b.centre, b.centre.copy(), b.radius_m, stamp_ns
-            t.cls = b.cls
-            t.shape, t.turned_rad, t.size, t.seen_range_m = b.shape, 0.0, b.size, float(np.hypot(*b.centre))
+            t.centre, t.seen_at, t.radius_m, t.cls, t.seen_ns = b.centre, b.centre.copy(), b.radius_m, b.cls, stamp_ns
+            t.shape, t.turned_rad, t.size, t.seen_range_m = b.shape, 0.0, b.size, b.range_m
             t.sightings += 1
             used_b.add(i)
             used_t.add(j)
@@ -367,7 +371,7 @@ class Tracker:
                        if j in used_t or (stamp_ns - t.seen_ns) / 1e9 <= cfg.memory_s
                        or (t.hidden(cfg) and (stamp_ns - t.seen_ns) / 1e9 <= cfg.hidden_memory_s)]
         self.tracks += [Track(b.centre, b.radius_m, b.cls, None, stamp_ns, b.centre.copy(), b.shape, size=b.size,
-                              seen_range_m=float(np.hypot(*b.centre)))
+                              seen_range_m=b.range_m)
                         for i, b in enumerate(found) if i not in used_b]
         return self.tracks
 

@@ -35,6 +35,15 @@ MODES = ("moving", "static")
 # The library's own functions (Scene, build_sim, place_from) keep static, the world as it was, for callers that do
 # not name one (the tests' fixed scenes, the committed results made before moving agents).
 DEFAULT_MODE = "moving"
+
+
+def add_agents_arg(g, note: str = "") -> None:
+    """``--agents moving|static`` (default ``DEFAULT_MODE``), the one option every command that uses the world
+    takes; ``note`` adds what the choice means for that command (``"files end in _moving"``)."""
+    g.add_argument("--agents", choices=MODES, default=DEFAULT_MODE,
+                   help="moving: pedestrians, cyclists and cars walk and drive (the world file's and the run's own "
+                        "along the route); static: the world file's stand still and the run adds none, the world "
+                        f"before moving agents{'; ' + note if note else ''} (default {DEFAULT_MODE})")
 KINDS = ("person", "rider", "car")
 NOUN = {"person": "pedestrian", "rider": "cyclist", "car": "vehicle"}  # how a person names it
 SPEED_RANGE = {"person": (0.3, 2.5), "rider": (1.0, 7.0), "car": (1.0, 12.0)}

@@ -13,7 +13,7 @@ import argparse
 import math
 from dataclasses import dataclass
 
-from drivers_mock.agents import DEFAULT_MODE as DEFAULT_AGENTS, MODES as AGENT_MODES
+from drivers_mock.agents import DEFAULT_MODE as DEFAULT_AGENTS, add_agents_arg
 from drivers_mock.lighting import CONDITIONS
 from drivers_mock.scene import Scene
 from drivers_mock.world import DEFAULT_WORLD_SEED, WorldRoute, World, WorldError, resolve_world
@@ -42,10 +42,7 @@ def add_world_args(p: argparse.ArgumentParser, *, route: bool = True, condition:
                             "first point")
         g.add_argument("--run-seed", type=int, default=0,
                        help="which run: places parked cars and people and seeds the sensor noise (default 0)")
-        g.add_argument("--agents", choices=AGENT_MODES, default=DEFAULT_AGENTS,
-                       help="moving: pedestrians, cyclists and cars walk and drive (the world file's and the run's "
-                            f"own along the route); static: the world file's stand still, the run adds none "
-                            f"(default {DEFAULT_AGENTS})")
+        add_agents_arg(g)
     if condition:
         g.add_argument("--condition", choices=CONDITIONS, default="noon", help="lighting (default noon)")
 

@@ -355,7 +355,7 @@ def _rate(core: Core, hz: float) -> Core:
 
 # -- CLI -------------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from drivers_mock.agents import DEFAULT_MODE as DEFAULT_AGENTS, MODES as AGENT_MODES
+    from drivers_mock.agents import add_agents_arg
     from drivers_mock.cli_args import add_world_source
     from drivers_mock.trouble import add_trouble_arg
 
@@ -371,9 +371,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--starts", choices=("route", "obstacles"), default="route",
                    help="route: drive each whole route (default); obstacles: drive instead the ~24 m sections of "
                         "it that start at standstill with a parked car or a person in the lane ahead")
-    p.add_argument("--agents", choices=AGENT_MODES, default=DEFAULT_AGENTS,
-                   help="moving: pedestrians, cyclists and cars walk and drive (files end in _moving); static: the "
-                        f"world's agents stand still, the recordings before moving agents (default {DEFAULT_AGENTS})")
+    add_agents_arg(p, "files end in _moving")
     add_trouble_arg(p, "every run (files end in _trouble-<spec>)")
     p.add_argument("--expert-sees", choices=EXPERT_SEES, default="camera",
                    help="which moving agents the expert yields to: camera (default), those in the model's camera "

@@ -55,7 +55,7 @@ class CompareError(ValueError):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deepipc.models import MODEL_NAMES
-    from drivers_mock.agents import DEFAULT_MODE as DEFAULT_AGENTS, MODES as AGENT_MODES
+    from drivers_mock.agents import add_agents_arg
     from drivers_mock.cli_args import add_world_source
     from drivers_mock.trouble import add_trouble_arg
 
@@ -89,9 +89,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=1, help="offline: every k-th sample")
     p.add_argument("--max-s", type=float, default=None, help="online: simulated seconds per run at most")
     p.add_argument("--stall-s", type=float, default=60.0)
-    p.add_argument("--agents", choices=AGENT_MODES, default=DEFAULT_AGENTS,
-                   help="online: moving (pedestrians, cyclists and cars walk and drive) or static (the world's "
-                        f"agents stand still); default {DEFAULT_AGENTS}")
+    add_agents_arg(p, "the online drives")
     add_trouble_arg(p, "every online drive")
     p.add_argument("--camera-hz", type=float, default=None)
     p.add_argument("--plots", action="store_true", help="online: also each run's trajectory plot")

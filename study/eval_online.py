@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers_mock.agents import DEFAULT_MODE as DEFAULT_AGENTS, MODES as AGENT_MODES
+from drivers_mock.agents import add_agents_arg
 from drivers_mock.trouble import add_trouble_arg
 from study.eval_offline import add_common, command_line, out_dir
 from units import NS
@@ -191,9 +191,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yield-guard", choices=("on", "off"), default="on",
                    help="the inference node's yield guard (deepipc.yield_guard): on (default, as the pipeline "
                         "drives) or off (the model's own throttle, as the paper's online test)")
-    p.add_argument("--agents", choices=AGENT_MODES, default=DEFAULT_AGENTS,
-                   help="moving: pedestrians, cyclists and cars walk and drive; static: the world's agents stand "
-                        f"still, the runs before moving agents (default {DEFAULT_AGENTS})")
+    add_agents_arg(p)
     add_trouble_arg(p, "every drive")
     g = p.add_argument_group("unseen towns (study.towns)")
     g.add_argument("--towns", type=int, default=None, metavar="N",
