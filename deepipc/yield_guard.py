@@ -68,6 +68,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from vehicle.whill import BODY_FRONT_M, BODY_HALF_WIDTH_M, CAMERA_FORWARD_M
+
 from .classes import CLASS_NAMES
 
 YIELD_CLASS_NAMES: tuple[str, ...] = ("person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle")
@@ -79,17 +81,19 @@ PARKED_CLASS_NAMES: tuple[str, ...] = ("car", "truck", "bus", "train", "motorcyc
 class YieldGuardConfig:
     classes: tuple[int, ...] = tuple(CLASS_NAMES.index(n) for n in YIELD_CLASS_NAMES)
     parked: tuple[int, ...] = tuple(CLASS_NAMES.index(n) for n in PARKED_CLASS_NAMES)
-    half_width_m: float = 0.45  # half the WHILL's width (0.31 m), the safety driver's clearance and a margin
-    # a thing standing beside the plan: in the way only when the WHILL's outline would touch it (0.31 m and the
-    # 0.05 m clearance a safety driver keeps, drivers_mock.safety), not within the margin kept for things that
-    # move: slowing for one the plan already passes changes the model's line (its plans at a creep are shorter,
-    # and bent towards the side it is passing on, measured in an unseen town) and led it into what it was passing
-    standing_half_width_m: float = 0.38
+    # half the WHILL's width (vehicle.whill, 0.31 m), the safety driver's 0.05 m clearance and a margin: 0.45 m
+    half_width_m: float = BODY_HALF_WIDTH_M + 0.14
+    # a thing standing beside the plan: in the way only when the WHILL's outline would touch it (its half width,
+    # the 0.05 m clearance a safety driver keeps, drivers_mock.safety, and 0.02 m: 0.38 m), not within the margin
+    # kept for things that move: slowing for one the plan already passes changes the model's line (its plans at a
+    # creep are shorter, and bent towards the side it is passing on, measured in an unseen town) and led it into
+    # what it was passing
+    standing_half_width_m: float = BODY_HALF_WIDTH_M + 0.07
     lookahead_m: float = 8.0
-    # the WHILL's front is this far ahead of the camera (0.78 m ahead of its axle, the camera 0.40 m): what is
-    # nearer is beside the vehicle, not in its way (a person standing beside its front, found "0.1 m ahead" of the
+    # the WHILL's front is this far ahead of the camera (0.78 m ahead of its axle, the camera 0.40 m: 0.38 m): what
+    # is nearer is beside the vehicle, not in its way (a person standing beside its front, found "0.1 m ahead" of the
     # camera, held it for good)
-    front_m: float = 0.38
+    front_m: float = BODY_FRONT_M - CAMERA_FORWARD_M
     short_plan_m: float = 1.0
     standoff_m: float = 1.5
     reaction_s: float = 0.5  # a plan period (0.25 s), the network's time and the command's way to the wheels

@@ -29,6 +29,7 @@ import numpy as np
 
 from drivers_mock import classes as C
 from drivers_mock import materials as MAT
+from vehicle.whill import BODY_HALF_WIDTH_M
 
 MODES = ("moving", "static")
 # what every command that uses the world runs unless told (--agents): a campus has people walking across the path.
@@ -342,7 +343,7 @@ def place_agents(path_xy: np.ndarray, run_seed: int, class_at: Callable[[np.ndar
         # it keeps to the right kerb of the road (the vehicle's lane is near the road's middle), and only where
         # that leaves room to pass
         off = right[0] - SIZES[kind][1] - ONCOMING_KERB_GAP_M
-        if off < SIZES[kind][1] + 0.31 + ONCOMING_MIN_GAP_M:
+        if off < SIZES[kind][1] + BODY_HALF_WIDTH_M + ONCOMING_MIN_GAP_M:
             continue
         pts = (lane.path[i_gone:i_end + 1] - off * lane.normal[i_gone:i_end + 1])[::-1]
         if not path_ok(pts, kind, (ROAD,)):

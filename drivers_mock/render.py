@@ -49,6 +49,7 @@ from drivers_mock.raycast import View, paint, visible_pieces
 from drivers_mock.scene import Scene
 from atomic_file import write_bytes_atomic
 from drivers_mock.world import default_cache_dir
+from vehicle.whill import CAMERA_FORWARD_M, CAMERA_HEIGHT_M
 
 
 @dataclass(frozen=True)
@@ -61,9 +62,9 @@ class CameraModel:
     fy: float = 700.0
     cx: float = 640.0
     cy: float = 360.0
-    mount_forward_m: float = 0.40  # ahead of the vehicle's reference point (the drive axle)
+    mount_forward_m: float = CAMERA_FORWARD_M  # ahead of the vehicle's reference point (the drive axle)
     mount_left_m: float = 0.0
-    mount_height_m: float = 1.10
+    mount_height_m: float = CAMERA_HEIGHT_M
     baseline_m: float = 0.12
     min_depth_m: float = 0.2
     max_depth_m: float = 40.0

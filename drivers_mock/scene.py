@@ -25,6 +25,7 @@ from drivers_mock.agents import MODES, SIZES, Agent, place_agents
 from drivers_mock.primitives import VEHICLE_SIZE, Primitives, compile_objects
 from drivers_mock.raster import GroundGrid
 from drivers_mock.world import World
+from vehicle.whill import BODY_FRONT_M, BODY_HALF_WIDTH_M, BODY_REAR_M
 
 CLEAR_RADIUS_M = 4.0  # nothing is placed this close to a kept-clear point (the start of the route driven)
 
@@ -33,9 +34,9 @@ CLEAR_RADIUS_M = 4.0  # nothing is placed this close to a kept-clear point (the 
 class Footprint:
     """The vehicle's outline relative to its reference point (the middle of the drive-wheel axle)."""
 
-    front_m: float = 0.78
-    rear_m: float = 0.22
-    half_width_m: float = 0.31
+    front_m: float = BODY_FRONT_M
+    rear_m: float = BODY_REAR_M
+    half_width_m: float = BODY_HALF_WIDTH_M
 
     def rect(self, x: float, y: float, yaw: float) -> tuple[float, float, float, float, float]:
         """(centre x, centre y, yaw, half length, half width) of the outline at a pose."""

@@ -50,6 +50,15 @@ ACCEL_MAX = 0.8  # m/s^2, per wheel, speeding up
 DECEL_MAX = 1.5  # m/s^2, per wheel, slowing down
 COMMAND_HOLD_S = 0.2  # the WHILL drops a drive command this long after it arrived
 
+# The body's outline relative to the reference point (the middle of the drive-wheel axle), and where the ZED sits
+# on it: the mock's collisions and drivable-ground checks (drivers_mock.scene.Footprint), its camera
+# (drivers_mock.render.CameraModel) and the yield guard's corridor (deepipc.yield_guard) all read these.
+BODY_FRONT_M = 0.78  # the front edge, ahead of the axle
+BODY_REAR_M = 0.22  # the rear edge, behind it
+BODY_HALF_WIDTH_M = 0.31
+CAMERA_FORWARD_M = 0.40  # the camera's optical centre, ahead of the axle
+CAMERA_HEIGHT_M = 1.10  # and above the ground
+
 # The inputs a WHILL drives from, highest priority first: a live joystick overrides the actuator's command.
 COMMAND_INPUTS = ("manual", "cmd")
 
