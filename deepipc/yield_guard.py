@@ -22,7 +22,9 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    track was last seen). A matched track's velocity is the smoothed displacement since its last sighting, when both
    show the object alike: a sighting of another apparent size (pixels x distance^2, ``size_change``) shows another
    part of it (it came into view, or went out of it at the image's border), and its centroid moves without it (a
-   track that stands keeps standing; one without a velocity keeps none). A track known to stand stays where it is
+   track that stands keeps standing; one without a velocity keeps none), unless it lies farther from where the track
+   was believed to be than the two parts' extents explain: then it moved otherwise than believed, and its velocity
+   is unknown again (it may walk anywhere). A track known to stand stays where it is
    when out of sight; one that moves coasts on its velocity. A track not seen again is kept for ``memory_s``: a
    person who walked out of the camera's view at the side of the road (its field of view ends ~2.7 m aside at 3.7 m
    ahead) is still walking towards the path. One believed within ``near_m`` ahead of the camera, which the vehicle
@@ -38,8 +40,11 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    ``speed_sigma_mps`` * t for a track with a velocity, ``unknown_speed_mps`` * t for one first seen now (it may
    walk anywhere), none for one standing (slower than ``standing_mps``, ``parked_standing_mps`` for a parked
    class, over ``standing_sightings`` sightings: a parked car or a waiting person stays where it is, and if it sets
-   off the next plans see it move), and that rate
-   more per second it has been out of sight; a time counts only up to
+   off the next plans see it move), and that rate more per second it has been out of sight, counted up to
+   ``memory_s`` and not at all for a parked class standing (a hidden track, kept longer, would otherwise swell
+   over the way it stands beside, and hold a vehicle that cannot see it for good: a parked truck's side 0.77 m
+   from the plan, out of sight 2.5 s, held the vehicle 15 s until the safety driver took over, measured in the
+   training town among moving agents; a car that sets off is large and is seen moving); a time counts only up to
    ``arrival_margin_s`` after the vehicle, at cruise, would reach that place (where a parked car's uncertain edge
    will be after the vehicle has passed it does not matter). Its distance is how far along the corridor the first
    such place lies; the guard takes the nearest over the tracks.
@@ -366,6 +371,12 @@ class Tracker:
             s = cfg.velocity_smoothing
             if 1 / cfg.size_change <= b.size / max(t.size, 1e-9) <= cfg.size_change:  # the same part in view
                 t.velocity = measured if t.velocity is None else s * measured + (1 - s) * t.velocity
+            elif dist > t.radius_m + b.radius_m + cfg.speed_sigma_mps * since:
+                # another part, farther from where the track was believed to be than the two parts' extents
+                # explain: it moved otherwise than its velocity says (a person waiting at the kerb, lost from view
+                # at the side, came back 2 m nearer the path, still "standing", and was yielded to 1.2 s before
+                # the collision, measured in the training town): it may walk anywhere again
+                t.velocity = None
             t.centre, t.seen_at, t.radius_m, t.cls, t.seen_ns = b.centre, b.centre.copy(), b.radius_m, b.cls, stamp_ns
             t.shape, t.turned_rad, t.size, t.seen_range_m = b.shape, 0.0, b.size, b.range_m
             t.sightings += 1
@@ -417,7 +428,8 @@ def look(tracks: list[Track], waypoints, route_points, cfg: YieldGuardConfig, no
             slack = cfg.unknown_speed_mps * (t + unseen)
         elif stands:
             centres = np.repeat(tr.centre[None], len(t), axis=0)
-            slack = np.full(len(t), cfg.speed_sigma_mps * unseen)
+            grown = 0.0 if tr.cls in cfg.parked else cfg.speed_sigma_mps * min(unseen, cfg.memory_s)
+            slack = np.full(len(t), grown)
         else:
             centres = tr.centre + t[:, None] * tr.velocity
             slack = cfg.speed_sigma_mps * (t + unseen)

@@ -189,6 +189,53 @@ def test_a_standing_thing_lost_from_view_close_ahead_is_remembered_where_it_stan
     assert lost(3.5, 2, CFG.memory_s + 0.25)[0] == []  # lost 3 m ahead, in view
 
 
+def test_what_stands_hidden_beside_the_path_does_not_hold_the_vehicle_for_good():
+    """A thing remembered out of sight (hidden, close in front) is kept for long; its uncertainty must not swell
+    over the plan it stands beside while the vehicle waits, or it holds a vehicle that cannot see it for good. A
+    parked class gets none (a car that sets off is large and seen moving), anything else grows for ``memory_s``."""
+    step = 250_000_000
+
+    def hidden_beside(x, cls, unseen_s):
+        tr, now = walk((x, 1.25), (0.0, 0.0), CFG.standing_sightings, cls=cls, v_ego=0.5)
+        k, tracks = 0, tr.tracks
+        for t in range(now + step, now + int(unseen_s * 1e9) + 1, step):
+            tracks = seen(stamp_ns=t, tracker=tr, v=0.5 if k < 2 else 0.0)[0]
+            k += 1
+        assert len(tracks) == 1 and tracks[0].hidden(CFG), (x, cls)
+        return look(tracks, STRAIGHT, ROUTE, CFG, tr.stamp_ns)
+
+    for unseen_s in (CFG.memory_s + 1.0, 15.0):
+        view = hidden_beside(-0.75, CAR, unseen_s)  # its side 0.6 m from the plan: clear of the WHILL's outline
+        assert view.standing_m == math.inf and view.clear_m == math.inf, unseen_s
+        assert hidden_beside(-1.0, PERSON, unseen_s).clear_m == math.inf, unseen_s  # 0.85 m: beyond 0.38 + 0.4
+    # what stands in the plan is still stopped short of after as long
+    assert YieldGuard().step(hidden_beside(-0.1, CAR, 15.0), 0.0, 1.0)[1].startswith("stopped short of a standing car")
+
+
+def test_a_standing_person_seen_again_far_from_where_they_stood_may_walk_anywhere():
+    """A person waiting at the kerb, lost from view, comes back nearer the path as another part of them (more in
+    view): the size rule would keep their "standing" velocity, but the shift is more than any part of them explains:
+    they set off, and are yielded to as one that may walk anywhere. A shift within their extent keeps them standing."""
+    step = 250_000_000
+
+    def back_at(x):
+        tr, now = walk((3.0, 2.6), (0.0, 0.0), CFG.standing_sightings + 2)
+        assert look(tr.tracks, STRAIGHT, ROUTE, CFG, now).clear_m == math.inf  # standing 2.8 m aside: passed
+        for k in range(1, 6):  # 1.25 s out of sight
+            seen(stamp_ns=now + k * step, tracker=tr)
+        now += 6 * step
+        p, c = blob(x, 2.6, n=160, seed=7)  # four times the pixels: another part in view
+        tracks = tr.update(p, c, now, 0.0, 0.0)
+        assert len(tracks) == 1 and tracks[0].sightings == CFG.standing_sightings + 3
+        return tracks[0], look(tracks, STRAIGHT, ROUTE, CFG, now)
+
+    track, view = back_at(1.2)  # 1.8 m nearer the path
+    assert track.velocity is None and math.isfinite(view.clear_m)
+    assert YieldGuard().step(view, 1.25, 1.0)[1].startswith("yielding to a person")
+    track, view = back_at(2.8)  # 0.2 m: a part of them that was out of view
+    assert track.velocity is not None and view.clear_m == math.inf
+
+
 def test_a_sighting_of_part_of_the_object_does_not_measure_motion():
     """A person standing at the edge of the view as the vehicle passes: the part still in view (the far part), or
     the part coming into view, seems to walk ahead. Such sightings (of another apparent size) move the track but
