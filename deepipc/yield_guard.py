@@ -40,14 +40,14 @@ camera's Z), metres; speeds in m/s; yaw rates positive to the left; throttle in 
    ``speed_sigma_mps`` * t for a track with a velocity, ``unknown_speed_mps`` * t for one first seen now (it may
    walk anywhere), none for one standing (slower than ``standing_mps``, ``parked_standing_mps`` for a parked
    class, over ``standing_sightings`` sightings: a parked car or a waiting person stays where it is, and if it sets
-   off the next plans see it move), and that rate more per second it has been out of sight, counted up to
-   ``memory_s`` and not at all for a parked class standing (a hidden track, kept longer, would otherwise swell
-   over the way it stands beside, and hold a vehicle that cannot see it for good: a parked truck's side 0.77 m
-   from the plan, out of sight 2.5 s, held the vehicle 15 s until the safety driver took over, measured in the
-   training town among moving agents; a car that sets off is large and is seen moving); a time counts only up to
-   ``arrival_margin_s`` after the vehicle, at cruise, would reach that place (where a parked car's uncertain edge
-   will be after the vehicle has passed it does not matter). Its distance is how far along the corridor the first
-   such place lies; the guard takes the nearest over the tracks.
+   off the next plans see it move), and that rate more per second it has been out of sight. For one standing that
+   time counts up to ``memory_s`` only, and not at all for a parked class: a hidden track, kept longer, would
+   otherwise swell over the way it stands beside and hold a vehicle that cannot see it for good (a parked truck's
+   side 0.77 m from the plan, out of sight 2.5 s, held the vehicle 15 s until the safety driver took over, measured
+   in the training town among moving agents), and a car that sets off is large and is seen moving. A time counts
+   only up to ``arrival_margin_s`` after the vehicle, at cruise, would reach that place (where a parked car's
+   uncertain edge will be after the vehicle has passed it does not matter). Its distance is how far along the
+   corridor the first such place lies; the guard takes the nearest over the tracks.
 4. **Stop and go.** For a person, a rider or anything moving, the guard stops when that distance is below
 
        need(v) = standoff_m + v * reaction_s + v^2 / (2 * decel_mps2)
