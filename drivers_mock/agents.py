@@ -45,6 +45,8 @@ def add_agents_arg(g, note: str = "") -> None:
                    help="moving: pedestrians, cyclists and cars walk and drive (the world file's and the run's own "
                         "along the route); static: the world file's stand still and the run adds none, the world "
                         f"before moving agents{'; ' + note if note else ''} (default {DEFAULT_MODE})")
+
+
 KINDS = ("person", "rider", "car")
 NOUN = {"person": "pedestrian", "rider": "cyclist", "car": "vehicle"}  # how a person names it
 SPEED_RANGE = {"person": (0.3, 2.5), "rider": (1.0, 7.0), "car": (1.0, 12.0)}

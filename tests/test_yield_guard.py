@@ -72,6 +72,20 @@ def test_far_enough_ahead_it_lets_the_vehicle_drive_on():
     assert CFG.need_m(0.0) == CFG.standoff_m < 6.0 and CFG.need_m(1.25) < 6.0
 
 
+def lost_from_view(start, unseen_s, *, cls=CAR, approach_frames=2, wander=None, step_ns=250_000_000):
+    """A thing seen standing at ``start`` while the vehicle approached at 0.5 m/s (not at all when
+    ``approach_frames`` is 0), then not seen: the vehicle goes on for ``approach_frames`` frames and stands; the
+    tracks after ``unseen_s`` out of sight and the tracker. ``wander``: the velocity its centroid seemed to have."""
+    v_ego = 0.5 if approach_frames else 0.0
+    tr, now = walk(start, (0.0, 0.0), CFG.standing_sightings, cls=cls, v_ego=v_ego, step_ns=step_ns)
+    if wander is not None:
+        tr.tracks[0].velocity = np.array(wander, dtype=np.float64)
+    tracks = tr.tracks
+    for k, t in enumerate(range(now + step_ns, now + int(unseen_s * 1e9) + 1, step_ns)):
+        tracks = seen(stamp_ns=t, tracker=tr, v=v_ego if k < approach_frames else 0.0)[0]
+    return tracks, tr
+
+
 def test_someone_standing_beside_the_path_is_passed_once_tracked():
     # first seen, a person 1.3 m beside the path may walk anywhere: in the way
     assert math.isfinite(look(seen((-1.3, 3.0))[0], STRAIGHT, ROUTE, CFG, 0).clear_m)
@@ -169,15 +183,8 @@ def test_a_standing_thing_lost_from_view_close_ahead_is_remembered_where_it_stan
     step = 250_000_000
 
     def lost(y0, approach_frames, unseen_s):
-        """Seen standing at y0 ahead, approached at 0.5 m/s; not seen from the 4th frame, the vehicle going on for
-        ``approach_frames`` frames and then standing; the tracks after ``unseen_s`` out of sight."""
-        tr, now = walk((0.1, y0), (0.0, 0.0), CFG.standing_sightings, cls=CAR, v_ego=0.5 if approach_frames else 0.0)
-        tr.tracks[0].velocity = np.array([0.15, 0.3])  # the centroid's wander as the thing leaves the view
-        k, tracks = 0, tr.tracks
-        for t in range(now + step, now + int(unseen_s * 1e9) + 1, step):
-            tracks = seen(stamp_ns=t, tracker=tr, v=0.5 if k < approach_frames else 0.0)[0]
-            k += 1
-        return tracks, tr
+        return lost_from_view((0.1, y0), unseen_s, approach_frames=approach_frames,
+                              wander=(0.15, 0.3))  # the centroid's wander as the thing leaves the view
 
     tracks, tr = lost(1.25, 2, CFG.memory_s + 3.0)  # last seen 1.0 m ahead, then driven 0.25 m nearer
     assert len(tracks) == 1 and np.allclose(tracks[0].centre, [0.1, 0.75], atol=0.1)
@@ -193,14 +200,8 @@ def test_what_stands_hidden_beside_the_path_does_not_hold_the_vehicle_for_good()
     """A thing remembered out of sight (hidden, close in front) is kept for long; its uncertainty must not swell
     over the plan it stands beside while the vehicle waits, or it holds a vehicle that cannot see it for good. A
     parked class gets none (a car that sets off is large and seen moving), anything else grows for ``memory_s``."""
-    step = 250_000_000
-
     def hidden_beside(x, cls, unseen_s):
-        tr, now = walk((x, 1.25), (0.0, 0.0), CFG.standing_sightings, cls=cls, v_ego=0.5)
-        k, tracks = 0, tr.tracks
-        for t in range(now + step, now + int(unseen_s * 1e9) + 1, step):
-            tracks = seen(stamp_ns=t, tracker=tr, v=0.5 if k < 2 else 0.0)[0]
-            k += 1
+        tracks, tr = lost_from_view((x, 1.25), unseen_s, cls=cls)
         assert len(tracks) == 1 and tracks[0].hidden(CFG), (x, cls)
         return look(tracks, STRAIGHT, ROUTE, CFG, tr.stamp_ns)
 
